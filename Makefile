@@ -1,0 +1,30 @@
+# bevpf — the two commands of the quick start are `make demo` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup demo test bench clean
+
+setup: $(STAMP)
+
+# torch==2.14.1 / torchvision==0.29.1 come from the wheels on this machine's disk (see README).
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade --quiet pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/python -m app.sim_demo
+
+# pytest exits 5 when it collects no test; that is reported, not hidden.
+test: setup
+	@$(BIN)/pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 0; fi; exit $$rc
+
+bench: setup
+	$(BIN)/bevpf world bench
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -1,0 +1,1 @@
+"""bevpf application layer: the `bevpf` command line and (later) the web console."""

@@ -1,0 +1,1 @@
+"""Subcommands of the `bevpf` CLI (see `app.cli`)."""

@@ -1,0 +1,140 @@
+"""Typed configuration schemas, one per component.
+
+The schemas are the source of truth; YAML files in `configs/` are data validated against them.
+Unknown keys are errors (`extra="forbid"`). Angles are radians, distances metres, times seconds;
+anything else carries a unit suffix in its name.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Schema(BaseModel):
+    """Base for every config section: unknown keys are errors, values are validated on assignment."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+class FilterConfig(Schema):
+    """The particle filter (DESIGN.md §2–3; paper Sec. III-B and the authors' released code)."""
+
+    num_particles: int = Field(128, gt=0, description="Number of particles N.")
+    init_sigma_xy_m: float = Field(3.0, ge=0, description="Std of the Gaussian initialisation in x and y.")
+    init_sigma_yaw_rad: float = Field(math.radians(10.0), ge=0, description="Std of the initial heading.")
+    motion_noise: Literal["paper", "authors"] = Field(
+        "paper",
+        description="'paper': σ = frac · |u| per axis; 'authors': σ = frac · |u| · (1 + CV of the last "
+        "`cv_window` motions).",
+    )
+    motion_noise_frac: tuple[float, float, float] = Field(
+        (0.1, 0.1, 0.1), description="Noise std as a fraction of the measured motion, per axis (x, y, θ)."
+    )
+    motion_noise_floor: tuple[float, float, float] = Field(
+        (0.01, 0.01, 0.002), description="Lower bound of the noise std per axis (m, m, rad) for each step."
+    )
+    motion_cv_window: int = Field(5, gt=1, description="Motions in the coefficient of variation ('authors').")
+    tau_s: float = Field(1.0, gt=0, description="Likelihood temperature τ_s: log p = α · s / τ_s.")
+    use_uncertainty: bool = Field(True, description="Attenuate the likelihood with α(σ²).")
+    tau_alpha: float = Field(0.3, gt=0, description="τ_α in α = 1 / (1 + (σ²/τ_α)^γ).")
+    gamma: float = Field(2.0, gt=0, description="γ in α = 1 / (1 + (σ²/τ_α)^γ).")
+    sigma_ema_rate: float = Field(0.2, gt=0, le=1, description="EMA rate of the smoothed σ².")
+    sigma_ema_init: float = Field(1.0, gt=0, description="Initial value of the smoothed σ².")
+    ess_threshold_frac: float = Field(0.3, ge=0, le=1, description="Resample when ESS < frac · N.")
+    resample_jitter: tuple[float, float, float] = Field(
+        (0.1, 0.1, 0.1), description="Std of the jitter added after resampling (m, m, rad); zeros disable it."
+    )
+
+
+class MapConfig(Schema):
+    """The geo-referenced orthophoto."""
+
+    path: Path | None = Field(None, description="GeoTIFF of the orthophoto (any CRS; reprojected to UTM).")
+    res_m_per_px: float = Field(0.3, gt=0, description="Resolution after reprojection to UTM.")
+    cache_dir: Path | None = Field(None, description="Where reprojected maps are cached; None: beside the input.")
+    crop_size_px: int = Field(768, gt=0, description="Side of the aerial crop around the predicted pose.")
+
+
+class ModelConfig(Schema):
+    """The BEV-Patch network (paper Sec. III-C)."""
+
+    name: str = Field("lite", description="A registered architecture name.")
+    backbone: str = Field("convnext_tiny.dinov3_lvd1689m", description="timm backbone name.")
+    pretrained_path: Path | None = Field(None, description="Local timm safetensors checkpoint of the backbone.")
+    freeze_backbone: bool = Field(True, description="Keep the ground backbone frozen.")
+    ground_image_px: int = Field(512, gt=0, description="Side of the (square) ground image input.")
+    aerial_crop_px: int = Field(768, gt=0, description="Side of the aerial crop input.")
+    bev_cells: int = Field(224, gt=0, description="Side of the BEV grid, in map pixels.")
+    feature_dim: int = Field(32, gt=0, description="Channels D of the matched feature maps.")
+
+
+class TopicsConfig(Schema):
+    """Topic names per role in a recording; None: the role is absent."""
+
+    rgb: str | None = "/camera/color/image_raw"
+    depth: str | None = "/camera/depth/image_raw"
+    camera_info: str | None = "/camera/color/camera_info"
+    odometry: str | None = "/odom"
+    ground_truth: str | None = "/ground_truth/odom"
+    gps: str | None = "/gps/fix"
+    tf_static: str | None = "/tf_static"
+
+
+class SourceConfig(Schema):
+    """How to read a recording (DESIGN.md §4)."""
+
+    kind: Literal["rosbag", "tartandrive_scene", "tartandrive_kitti"] = "rosbag"
+    topics: TopicsConfig = Field(default_factory=TopicsConfig)
+    robot_frame: str = Field("base_link", description="TF frame of the robot body.")
+    camera_frame: str | None = Field(None, description="TF frame of the camera; None: the image header's.")
+    T_robot_camera: list[list[float]] | None = Field(
+        None, description="4×4 extrinsic overriding /tf_static (camera optical → robot)."
+    )
+    depth_pair_tolerance_s: float = Field(0.02, ge=0, description="Max |Δt| between paired RGB and depth.")
+    interp_tolerance_s: float = Field(0.2, ge=0, description="Max gap bridged when interpolating poses.")
+    depth_scale_m_per_unit: float = Field(0.001, gt=0, description="Metres per unit of integer depth images.")
+    max_depth_m: float = Field(100.0, gt=0, description="Depth beyond this is invalid.")
+
+
+class ServerConfig(Schema):
+    """The web console."""
+
+    host: str = Field("127.0.0.1", description="Bind address; anything but loopback needs a token.")
+    port: int = Field(8080, gt=0, lt=65536)
+    data_root: Path | None = Field(None, description="Logs and maps may only be opened below this folder.")
+    token_env: str = Field("BEVPF_TOKEN", description="Environment variable holding the operator token.")
+    private: bool = Field(False, description="Without the token, show nothing (instead of watch-only).")
+
+
+class TrainingConfig(Schema):
+    """Training of the BEV-Patch network (DESIGN.md §3)."""
+
+    lr: float = Field(1e-4, gt=0)
+    weight_decay: float = Field(1e-3, ge=0)
+    batch_size: int = Field(8, gt=0)
+    epochs: int = Field(20, gt=0)
+    grad_clip_norm: float = Field(1.0, gt=0)
+    num_negatives: int = Field(63, ge=1, description="Negatives per positive pose.")
+    negative_min_dist_m: float = Field(5.0, ge=0)
+    negative_max_dist_m: float = Field(100.0, gt=0)
+    negative_max_yaw_rad: float = Field(math.pi / 2, ge=0)
+    cross_batch_negatives: bool = True
+    temperature_init: float = Field(0.05, gt=0)
+    temperature_min: float = Field(0.01, gt=0)
+    map_res_jitter_m_per_px: tuple[float, float] = (0.15, 0.45)
+    seed: int = 0
+
+
+class BevpfConfig(Schema):
+    """Everything a run needs, one section per component; `--set section.key=value` overrides."""
+
+    filter: FilterConfig = Field(default_factory=FilterConfig)
+    map: MapConfig = Field(default_factory=MapConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    source: SourceConfig = Field(default_factory=SourceConfig)
+    server: ServerConfig = Field(default_factory=ServerConfig)
+    training: TrainingConfig = Field(default_factory=TrainingConfig)
