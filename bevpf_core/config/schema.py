@@ -11,13 +11,10 @@ import math
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-
-class Schema(BaseModel):
-    """Base for every config section: unknown keys are errors, values are validated on assignment."""
-
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+from bevpf_core.config.base import Schema
+from bevpf_core.config.model import ModelConfig
 
 
 class FilterConfig(Schema):
@@ -57,19 +54,6 @@ class MapConfig(Schema):
     res_m_per_px: float = Field(0.3, gt=0, description="Resolution after reprojection to UTM.")
     cache_dir: Path | None = Field(None, description="Where reprojected maps are cached; None: beside the input.")
     crop_size_px: int = Field(768, gt=0, description="Side of the aerial crop around the predicted pose.")
-
-
-class ModelConfig(Schema):
-    """The BEV-Patch network (paper Sec. III-C)."""
-
-    name: str = Field("lite", description="A registered architecture name.")
-    backbone: str = Field("convnext_tiny.dinov3_lvd1689m", description="timm backbone name.")
-    pretrained_path: Path | None = Field(None, description="Local timm safetensors checkpoint of the backbone.")
-    freeze_backbone: bool = Field(True, description="Keep the ground backbone frozen.")
-    ground_image_px: int = Field(512, gt=0, description="Side of the (square) ground image input.")
-    aerial_crop_px: int = Field(768, gt=0, description="Side of the aerial crop input.")
-    bev_cells: int = Field(224, gt=0, description="Side of the BEV grid, in map pixels.")
-    feature_dim: int = Field(32, gt=0, description="Channels D of the matched feature maps.")
 
 
 class TopicsConfig(Schema):
