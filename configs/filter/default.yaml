@@ -7,8 +7,9 @@ init_sigma_xy_m: 3.0            # code: Gaussian init (3 m, 3 m, 10°) around th
 init_sigma_yaw_rad: 0.17453293  # code: 10° in radians
 
 motion_noise: paper             # paper: σ = 10 % of the measured motion per axis
-                                # authors: gain · |u| · (1 + CV of the last 5 motions), from the code
-motion_noise_frac: [0.1, 0.1, 0.1]      # paper: 10 % per axis (x, y, θ); code calls it the gain
+                                # authors: frac · |u| · (1 + CV of the last 5 motions), from the code
+motion_noise_frac: [0.1, 0.1, 0.1]      # paper: 10 % per axis (x, y, θ). The code's run_pf.yaml uses
+                                        # action_gain [1, 1, 1] with 'authors': set both to reproduce it
 motion_noise_floor: [0.01, 0.01, 0.002] # ours: keeps a stationary robot's cloud from collapsing
 motion_cv_window: 5             # code: CV over the last 5 motions ("authors" variant only)
 

@@ -1,0 +1,53 @@
+"""Geometry: batched SE(2) functions, SE(3) → SE(2) conversions and the pinhole camera.
+
+The leaf of the package: imports only torch and numpy. All functions are pure and batched over
+leading dimensions; see each module's "Convention" block for frames and parameterisations.
+
+Usage::
+
+    from bevpf_core.geometry import se2
+    T_map_robot = se2.compose(T_map_odom, T_odom_robot)   # (..., 3) = (x, y, θ)
+    u_t = se2.relative(T_odom_prev, T_odom_curr)           # odometry increment
+"""
+
+from bevpf_core.geometry import camera, se2, se3
+from bevpf_core.geometry.camera import backproject, backproject_depth_image, camera_to_robot, project
+from bevpf_core.geometry.se2 import (
+    compose,
+    exp,
+    identity,
+    interpolate,
+    inverse,
+    log,
+    matrix3_from_se2,
+    relative,
+    se2_from_matrix3,
+    transform_points,
+    wrap_angle,
+)
+from bevpf_core.geometry.se3 import matrix4_from_se2, se2_from_matrix4, transform_points3, yaw_from_quaternion
+
+__all__ = [
+    "backproject",
+    "backproject_depth_image",
+    "camera",
+    "camera_to_robot",
+    "compose",
+    "exp",
+    "identity",
+    "interpolate",
+    "inverse",
+    "log",
+    "matrix3_from_se2",
+    "matrix4_from_se2",
+    "project",
+    "relative",
+    "se2",
+    "se2_from_matrix3",
+    "se2_from_matrix4",
+    "se3",
+    "transform_points",
+    "transform_points3",
+    "wrap_angle",
+    "yaw_from_quaternion",
+]
