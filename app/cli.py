@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.commands import ate
+from app.commands import ate, log
 
-COMMANDS = [ate]
+COMMANDS = [ate, log]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -57,7 +57,11 @@ class MapConfig(Schema):
 
 
 class TopicsConfig(Schema):
-    """Topic names per role in a recording; None: the role is absent."""
+    """Topic names per role in a recording; None: the role is absent.
+
+    For the folder layouts (`tartandrive_scene`, `tartandrive_kitti`) the names are the streams
+    (files or sub-folders) inside the recording's folder instead of ROS topics.
+    """
 
     rgb: str | None = "/camera/color/image_raw"
     depth: str | None = "/camera/depth/image_raw"
@@ -78,8 +82,19 @@ class SourceConfig(Schema):
     T_robot_camera: list[list[float]] | None = Field(
         None, description="4×4 extrinsic overriding /tf_static (camera optical → robot)."
     )
+    K: list[list[float]] | None = Field(
+        None, description="3×3 intrinsics for recordings without CameraInfo (overrides the topic)."
+    )
+    ground_truth_axes: Literal["enu", "tartandrive"] = Field(
+        "enu",
+        description="Axes of the ground-truth poses: 'enu' = UTM easting/northing; 'tartandrive' = "
+        "x north, y west (E = -y, N = x, θ = yaw + π/2), as TartanDrive's /odom.",
+    )
     depth_pair_tolerance_s: float = Field(0.02, ge=0, description="Max |Δt| between paired RGB and depth.")
     interp_tolerance_s: float = Field(0.2, ge=0, description="Max gap bridged when interpolating poses.")
+    gps_interp_tolerance_s: float = Field(
+        1.0, ge=0, description="Max gap bridged when interpolating GPS fixes (receivers run at 1–10 Hz)."
+    )
     depth_scale_m_per_unit: float = Field(0.001, gt=0, description="Metres per unit of integer depth images.")
     max_depth_m: float = Field(100.0, gt=0, description="Depth beyond this is invalid.")
 

@@ -19,7 +19,7 @@ class GpsFix:
     Attributes:
         xy_utm: (2,) float64 easting, northing in metres.
         cov_xy_m2: (2, 2) float64 position covariance in m².
-        zone: UTM zone as an EPSG code (e.g. 32619 for 19N).
+        epsg: the UTM zone as an EPSG code (e.g. 32619 for 19N).
     """
 
     xy_utm: np.ndarray
