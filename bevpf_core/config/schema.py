@@ -15,6 +15,7 @@ from pydantic import Field
 
 from bevpf_core.config.base import Schema
 from bevpf_core.config.model import ModelConfig
+from bevpf_core.config.training import TrainingConfig
 
 
 class FilterConfig(Schema):
@@ -107,25 +108,6 @@ class ServerConfig(Schema):
     data_root: Path | None = Field(None, description="Logs and maps may only be opened below this folder.")
     token_env: str = Field("BEVPF_TOKEN", description="Environment variable holding the operator token.")
     private: bool = Field(False, description="Without the token, show nothing (instead of watch-only).")
-
-
-class TrainingConfig(Schema):
-    """Training of the BEV-Patch network (DESIGN.md §3)."""
-
-    lr: float = Field(1e-4, gt=0)
-    weight_decay: float = Field(1e-3, ge=0)
-    batch_size: int = Field(8, gt=0)
-    epochs: int = Field(20, gt=0)
-    grad_clip_norm: float = Field(1.0, gt=0)
-    num_negatives: int = Field(63, ge=1, description="Negatives per positive pose.")
-    negative_min_dist_m: float = Field(5.0, ge=0)
-    negative_max_dist_m: float = Field(100.0, gt=0)
-    negative_max_yaw_rad: float = Field(math.pi / 2, ge=0)
-    cross_batch_negatives: bool = True
-    temperature_init: float = Field(0.05, gt=0)
-    temperature_min: float = Field(0.01, gt=0)
-    map_res_jitter_m_per_px: tuple[float, float] = (0.15, 0.45)
-    seed: int = 0
 
 
 class BevpfConfig(Schema):
