@@ -1,22 +1,100 @@
-"""The schema of the BEV-Patch network config (`configs/model/*.yaml`)."""
+"""The schema of the BEV-Patch network config (`configs/model/*.yaml`).
+
+The defaults are the published architecture (paper Sec. III-C and IV-B, DESIGN.md §3). Where the paper
+and the authors' released code differ, a field selects between them; its description says which is which.
+`bevpf_core.networks.model` holds the registered configs (`paper`, `lite`) as factory functions.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from bevpf_core.config.base import Schema
 
 
 class ModelConfig(Schema):
-    """The BEV-Patch network (paper Sec. III-C)."""
+    """The BEV-Patch network: ground encoder, BEV mapper, BEV encoder, aerial encoder, patch scoring."""
 
-    name: str = Field("lite", description="A registered architecture name.")
-    backbone: str = Field("convnext_tiny.dinov3_lvd1689m", description="timm backbone name.")
-    pretrained_path: Path | None = Field(None, description="Local timm safetensors checkpoint of the backbone.")
-    freeze_backbone: bool = Field(True, description="Keep the ground backbone frozen.")
-    ground_image_px: int = Field(512, gt=0, description="Side of the (square) ground image input.")
-    aerial_crop_px: int = Field(768, gt=0, description="Side of the aerial crop input.")
-    bev_cells: int = Field(224, gt=0, description="Side of the BEV grid, in map pixels.")
-    feature_dim: int = Field(32, gt=0, description="Channels D of the matched feature maps.")
+    name: str = Field("paper", description="Label of this architecture (the registry key it was built from).")
+
+    # Ground encoder (backbone + UPerNet).
+    ground_backbone: str = Field(
+        "convnext_tiny.dinov3_lvd1689m",
+        description="timm model name of the ground backbone; a pretrained tag (paper: DINOv3 ConvNeXt-Tiny) "
+        "picks the input normalisation, the weights come only from `ground_weights_path`.",
+    )
+    ground_weights_path: Path | None = Field(
+        None,
+        description="Local timm safetensors checkpoint of the ground backbone (e.g. the `model.safetensors` of "
+        "`timm/convnext_tiny.dinov3_lvd1689m`); None: random init.",
+    )
+    freeze_ground_backbone: bool = Field(True, description="Keep the ground backbone frozen (paper: frozen).")
+    ground_image_px: int = Field(512, gt=0, multiple_of=32, description="Side of the square ground image.")
+    ground_feature_stride: Literal[4, 8] = Field(
+        4, description="Stride of the UPerNet output (it fuses the backbone levels from this stride to 1/32)."
+    )
+    ground_hidden_dim: int = Field(128, gt=0, description="Channels of the UPerNet output and the lifted BEV.")
+
+    # BEV mapper (Lift-Splat).
+    lift_upsample: int = Field(
+        1,
+        ge=1,
+        description="Upsample the ground features by this factor before lifting (1: lift at feature "
+        "resolution; the authors' code lifts at the depth image's resolution).",
+    )
+    lift_min_depth_m: float = Field(0.1, ge=0, description="Depth below this is invalid for lifting.")
+    lift_max_depth_m: float = Field(
+        100.0, gt=0, description="Depth above this is invalid; also the scale of the depth input to the weight MLP."
+    )
+
+    # BEV encoder.
+    bev_cells: int = Field(224, gt=0, description="Side of the square BEV grid (H_b = W_b), in map pixels.")
+    bev_hidden_dim: int = Field(128, gt=0, description="Channels inside the BEV encoder.")
+    bev_residual_blocks: int = Field(3, ge=1, description="Stride-2 residual blocks (paper: 3; authors' code: 2).")
+    bev_attention_blocks: int = Field(
+        0,
+        ge=0,
+        description="Self-attention blocks with 2-D positional encoding after the residual blocks "
+        "(paper: 0; authors' code: 3).",
+    )
+    bev_attention_heads: int = Field(8, gt=0, description="Heads of each self-attention block.")
+
+    # Aerial encoder.
+    aerial_backbone: str = Field(
+        "convnext_tiny.dinov3_lvd1689m", description="timm model name of the aerial backbone (as `ground_backbone`)."
+    )
+    aerial_weights_path: Path | None = Field(
+        None, description="Local timm safetensors checkpoint of the aerial backbone; None: random init."
+    )
+    freeze_aerial_backbone: bool = Field(True, description="Keep the aerial backbone frozen (authors' code: frozen).")
+    aerial_crop_px: int = Field(768, gt=0, multiple_of=16, description="Side of the square aerial crop.")
+    aerial_proj_dims: tuple[int, int, int] = Field(
+        (64, 64, 32), description="1×1 projection channels of the 1/4, 1/8 and 1/16 aerial levels."
+    )
+
+    # Matching.
+    feature_dim: int = Field(32, gt=0, description="Channels D of the matched feature maps G and F.")
+    dropout: float = Field(0.1, ge=0, lt=1, description="Dropout in the UPerNet and BEV heads (training only).")
+    score_normalization: Literal["valid_cells", "grid_cells"] = Field(
+        "valid_cells",
+        description="'valid_cells' (authors' code): sum over valid BEV cells / their number; 'grid_cells' "
+        "(paper, Eq. 3): sum over all H_b·W_b cells / H_b·W_b.",
+    )
+    score_memory_budget_mib: float = Field(
+        256.0, gt=0, description="Working memory of the patch scoring; particles are scored in chunks that fit it."
+    )
+
+    @model_validator(mode="after")
+    def _bev_divisible(self) -> ModelConfig:
+        factor = 2**self.bev_residual_blocks
+        if self.bev_cells % factor:
+            raise ValueError(f"bev_cells={self.bev_cells} must be a multiple of 2**bev_residual_blocks = {factor}")
+        if self.bev_attention_blocks and (self.bev_hidden_dim % 4 or self.bev_hidden_dim % self.bev_attention_heads):
+            raise ValueError(
+                f"bev_hidden_dim={self.bev_hidden_dim} must be a multiple of 4 (2-D positional encoding) and of "
+                f"bev_attention_heads={self.bev_attention_heads}"
+            )
+        return self

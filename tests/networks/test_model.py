@@ -1,0 +1,183 @@
+"""`BevPatchNet` end to end: every registered config runs forward; freezing; the shipped YAML configs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from app.paths import config_file
+from bevpf_core.config import ModelConfig, load_section
+from bevpf_core.networks import (
+    MODEL_CONFIGS,
+    BevOutput,
+    BevPatchNet,
+    build_model,
+    feature_transform,
+    lite_config,
+    model_config,
+)
+
+RES = 0.3
+
+
+def frame_inputs(config: ModelConfig, batch: int, gen: torch.Generator):
+    """Random RGB and aerial crops; the depth of flat ground seen by a camera 1.5 m high, pitched 10° down."""
+    side = config.ground_image_px
+    f = side / 2
+    K = torch.tensor([[f, 0.0, side / 2 - 0.5], [0.0, f, side / 2 - 0.5], [0.0, 0.0, 1.0]])
+    c, s = math.cos(math.radians(10)), math.sin(math.radians(10))
+    R = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]) @ torch.tensor(
+        [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
+    )
+    T = torch.eye(4)
+    T[:3, :3], T[2, 3] = R, 1.5
+    v, u = torch.meshgrid(
+        torch.arange(side, dtype=torch.float32), torch.arange(side, dtype=torch.float32), indexing="ij"
+    )
+    rays_z = (torch.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, torch.ones_like(u)], -1) @ R.T)[..., 2]
+    depth = torch.where(rays_z < 0, -1.5 / rays_z.clamp(max=-1e-6), torch.zeros_like(rays_z))
+    crop = config.aerial_crop_px
+    half = crop * RES / 2
+    T_local_crop = torch.tensor([[RES, 0.0, -half], [0.0, -RES, half], [0.0, 0.0, 1.0]])
+    return dict(
+        rgb=torch.rand(batch, 3, side, side, generator=gen),
+        depth_m=depth.expand(batch, side, side).clone(),
+        K=K.expand(batch, 3, 3).clone(),
+        T_robot_camera=T.expand(batch, 4, 4).clone(),
+        crop=torch.rand(batch, 3, crop, crop, generator=gen),
+        T_local_feat=feature_transform(T_local_crop),
+    )
+
+
+def check_forward(net: BevPatchNet, batch: int, num_particles: int) -> None:
+    cfg = net.config
+    gen = torch.Generator().manual_seed(0)
+    inp = frame_inputs(cfg, batch, gen)
+    bev = net.encode_ground(inp["rgb"], inp["depth_m"], inp["K"], inp["T_robot_camera"], RES)
+    cells, dim = cfg.bev_cells, cfg.feature_dim
+    assert bev.G.shape == (batch, dim, cells, cells)
+    assert bev.C_logits.shape == bev.valid.shape == (batch, 1, cells, cells)
+    assert bev.valid.dtype == torch.bool and bev.log_sigma2.shape == bev.res_m_per_px.shape == (batch,)
+    # Flat ground fills a wedge of the grid, densely near the robot, sparsely far out (points lifted at
+    # feature resolution): 3.2 % of the cells for `paper`, 8.5 % for `lite`.
+    assert (bev.valid.flatten(1).sum(1) > 0.02 * cells * cells).all()
+    for t in (bev.G, bev.C_logits, bev.log_sigma2):
+        assert torch.isfinite(t).all()
+    F = net.encode_aerial(inp["crop"])
+    assert F.shape == (batch, dim, cfg.aerial_crop_px // 4, cfg.aerial_crop_px // 4) and torch.isfinite(F).all()
+    poses = torch.cat(
+        [5 * torch.randn(batch, num_particles, 2, generator=gen), torch.rand(batch, num_particles, 1, generator=gen)],
+        -1,
+    )
+    scores = net.score(bev, F, poses, inp["T_local_feat"].expand(batch, 3, 3))
+    assert scores.shape == (batch, num_particles) and torch.isfinite(scores).all() and (scores.abs() <= 1).all()
+    first = BevOutput(**{key: value[:1] for key, value in vars(bev).items()})
+    single = net.score(first, F[:1], poses[0], inp["T_local_feat"])  # one frame: (N, 3) poses → (N,)
+    torch.testing.assert_close(single, scores[0])
+
+
+def test_lite_forward(seeded):
+    with torch.inference_mode():
+        check_forward(build_model("lite").eval(), batch=2, num_particles=16)
+
+
+@pytest.mark.slow
+def test_paper_forward_at_full_size(seeded):
+    """512² ground image, 768² aerial crop, 224² BEV, D = 32 (random weights: no download here)."""
+    with torch.inference_mode():
+        check_forward(build_model("paper").eval(), batch=1, num_particles=8)
+
+
+def tiny_config(**changes) -> ModelConfig:
+    base = lite_config().model_dump()
+    base.update(ground_image_px=64, bev_cells=32, aerial_crop_px=64, **changes)
+    return ModelConfig(**base)
+
+
+def test_frozen_backbones_get_no_gradients_while_the_heads_train(seeded):
+    net = build_model(tiny_config(freeze_ground_backbone=True, freeze_aerial_backbone=False)).train()
+    gen = torch.Generator().manual_seed(1)
+    inp = frame_inputs(net.config, 2, gen)
+    bev = net.encode_ground(inp["rgb"], inp["depth_m"], inp["K"], inp["T_robot_camera"], RES)
+    F = net.encode_aerial(inp["crop"])
+    poses = torch.cat([2 * torch.randn(2, 4, 2, generator=gen), torch.rand(2, 4, 1, generator=gen)], -1)
+    loss = net.score(bev, F, poses, inp["T_local_feat"].expand(2, 3, 3)).sum() + bev.log_sigma2.sum()
+    loss.backward()
+    assert not net.ground_encoder.backbone.model.training  # frozen: eval even in train mode
+    assert all(p.grad is None for p in net.ground_encoder.backbone.parameters())
+    for part in (
+        net.ground_encoder.head,
+        net.bev_mapper,
+        net.bev_encoder,
+        net.aerial_encoder.backbone,
+        net.aerial_encoder.decoder,
+    ):
+        grads = [p.grad for p in part.parameters()]
+        assert all(g is not None for g in grads) and sum(float(g.abs().sum()) for g in grads) > 0, type(part).__name__
+
+
+def test_authors_bev_encoder_variant(seeded):
+    """The authors' code: 2 residual blocks + 3 self-attention blocks with positional encoding."""
+    net = build_model(tiny_config(bev_residual_blocks=2, bev_attention_blocks=3, bev_attention_heads=4)).eval()
+    assert len(net.bev_encoder.attention) == 3 and len(net.bev_encoder.residual) == 2
+    with torch.inference_mode():
+        check_forward(net, batch=1, num_particles=4)
+
+
+def test_resolution_can_differ_per_frame(seeded):
+    net = build_model(tiny_config()).eval()
+    inp = frame_inputs(net.config, 2, torch.Generator().manual_seed(2))
+    with torch.inference_mode():
+        bev = net.encode_ground(inp["rgb"], inp["depth_m"], inp["K"], inp["T_robot_camera"], torch.tensor([0.2, 0.5]))
+    assert bev.res_m_per_px.tolist() == pytest.approx([0.2, 0.5])
+    assert bev.valid[0].sum() > bev.valid[1].sum()  # the same ground covers fewer, larger cells
+
+
+def test_ground_image_size_must_suit_the_backbone(seeded):
+    net = build_model(tiny_config())
+    inp = frame_inputs(net.config, 1, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="multiple of 32, got 60×64"):
+        net.encode_ground(inp["rgb"][..., :60, :], inp["depth_m"], inp["K"], inp["T_robot_camera"], RES)
+    with pytest.raises(ValueError, match="multiple of 16, got 64×40"):
+        net.encode_aerial(inp["crop"][..., :40])
+
+
+@pytest.mark.parametrize("name", sorted(MODEL_CONFIGS))
+def test_shipped_yaml_equals_the_registered_config(name):
+    assert load_section(config_file("model", name), ModelConfig) == model_config(name)
+
+
+def test_registry_errors_and_copies():
+    with pytest.raises(KeyError, match=r"unknown model 'big'; registered: \['lite', 'paper'\]"):
+        model_config("big")
+    a = model_config("lite")
+    a.feature_dim = 8
+    assert model_config("lite").feature_dim == 16
+
+
+def test_config_rejects_bev_sizes_the_encoder_cannot_halve():
+    with pytest.raises(ValueError, match=r"bev_cells=100 must be a multiple of 2\*\*bev_residual_blocks = 8"):
+        ModelConfig(bev_cells=100)
+    with pytest.raises(ValueError, match="bev_hidden_dim=36 must be a multiple of 4"):
+        ModelConfig(bev_hidden_dim=36, bev_attention_blocks=3, bev_attention_heads=8)
+
+
+def test_ground_inputs_are_checked_where_they_enter(seeded):
+    net = build_model(tiny_config())
+    inp = frame_inputs(net.config, 2, torch.Generator().manual_seed(0))
+    args = dict(
+        rgb=inp["rgb"], depth_m=inp["depth_m"], K=inp["K"], T_robot_camera=inp["T_robot_camera"], res_m_per_px=RES
+    )
+    cases = {
+        "K": (inp["K"][:1], r"K must have shape \(2, 3, 3\) for B = 2 images, got \(1, 3, 3\)"),
+        "T_robot_camera": (inp["T_robot_camera"][:, :3], r"T_robot_camera must have shape \(2, 4, 4\)"),
+        "depth_m": (inp["depth_m"][:, None], r"depth_m must have shape \(2, ·, ·\)"),
+        "res_m_per_px": (torch.tensor([0.3, 0.3, 0.3]), "res_m_per_px must be one positive value or 2"),
+    }
+    for key, (value, message) in cases.items():
+        with pytest.raises(ValueError, match=message):
+            net.encode_ground(**{**args, key: value})
+    with pytest.raises(ValueError, match="depth_m must be float metres, got torch.int32"):
+        net.encode_ground(**{**args, "depth_m": (1000 * inp["depth_m"]).int()})
