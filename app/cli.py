@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.commands import ate, log
+from app.commands import ate, log, world
 
-COMMANDS = [ate, log]
+COMMANDS = [ate, log, world]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,46 @@
+"""Synthetic off-road worlds: terrain, trails, cover and objects; an aerial orthophoto; routes driven
+with an RGB-D camera, wheel odometry and GPS; written as a GeoTIFF, ROS 2 bags and a manifest.
+
+The aerial and the ground views are rendered from the same cover rasters and objects (shared
+structure) with different palettes, seasons and sun (different appearance), as real cross-view
+pairs are. Usage::
+
+    from bevpf_core.data.world import generate_world, load_manifest
+    manifest = generate_world("small", seed=0, out_dir="worlds/small")
+    train_bags = [r.bag for r in manifest.routes_in("train")]
+
+Modules, by concern: `presets` (typed parameters), `raster` (grids, noise), `terrain`, `trails`,
+`cover` (ground cover and objects), `scene` (the `World`), `palette` / `shading` (colours, light,
+textures), `aerial` (orthophoto, shadows), `render` (ground RGB-D camera), `routes`, `sensors`
+(odometry, GPS), `generate` (the whole world on disk), `contact_sheet`, `bench`.
+"""
+
+from bevpf_core.data.world.generate import (
+    Manifest,
+    RouteLog,
+    WorldAssets,
+    build_assets,
+    generate_world,
+    load_manifest,
+    prepare_world,
+)
+from bevpf_core.data.world.presets import PRESETS, WorldConfig, preset
+from bevpf_core.data.world.render import Camera, GroundRenderer
+from bevpf_core.data.world.scene import World, make_world
+
+__all__ = [
+    "PRESETS",
+    "Camera",
+    "GroundRenderer",
+    "Manifest",
+    "RouteLog",
+    "World",
+    "WorldAssets",
+    "WorldConfig",
+    "build_assets",
+    "generate_world",
+    "load_manifest",
+    "make_world",
+    "prepare_world",
+    "preset",
+]

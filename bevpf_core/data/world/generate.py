@@ -1,0 +1,589 @@
+"""Generate a synthetic world on disk: orthophoto GeoTIFF, one ROS 2 mcap bag per route, manifest, contact sheet.
+
+`generate_world(preset_or_config, seed, out_dir)` is the library entry point (the `bevpf world
+generate` command calls it). Everything is deterministic in (config, seed): two generations give
+identical manifests, including each route's `frames_sha256` over the rendered frames.
+
+Layout of `out_dir`:
+    manifest.yaml          the `Manifest` (paths inside are relative to `out_dir`)
+    aerial.tif             the orthophoto (RGB GeoTIFF, UTM, north-up)
+    bags/route_NN/         one ROS 2 mcap bag per route (`rosbag_writer.write_bag`)
+    bags/route_NN.yaml     its sidecar; metadata `map_path` is relative to the sidecar's folder
+    contact_sheet.png      the map with the routes by split and sample ground frames
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+import os
+import queue
+import shutil
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict
+from tqdm import tqdm
+
+from bevpf_core.data.frame import Frame, GpsFix
+from bevpf_core.data.world.aerial import Orthophoto, TopView, cast_shadows, render_orthophoto, splat_objects
+from bevpf_core.data.world.palette import Sun
+from bevpf_core.data.world.presets import WorldConfig, preset
+from bevpf_core.data.world.raster import sample_nearest, stream_rng
+from bevpf_core.data.world.render import Camera, GroundRenderer, single_threaded
+from bevpf_core.data.world.routes import Route, Split, plan_routes
+from bevpf_core.data.world.scene import World, make_world
+from bevpf_core.data.world.sensors import simulate_gps, simulate_odometry
+from bevpf_core.data.world.shading import Textures, make_textures
+from bevpf_core.data.world.trails import REGION_NONE, REGION_TRAIN, REGION_UNSEEN
+
+__all__ = [
+    "MANIFEST_NAME",
+    "Manifest",
+    "RouteLog",
+    "RouteSensors",
+    "WorldAssets",
+    "build_assets",
+    "canopy_share_on_trails",
+    "frame_digest",
+    "generate_world",
+    "load_manifest",
+    "prepare_world",
+    "route_sensors",
+]
+
+MANIFEST_NAME = "manifest.yaml"
+MAP_NAME = "aerial.tif"
+BAGS_DIR = "bags"
+CONTACT_SHEET_NAME = "contact_sheet.png"
+FORMAT_VERSION = 1
+START_TIME_S = 1_692_090_000.0
+"""Stamp of the first route's first frame (15 Aug 2023, 09:00 UTC); route i starts i hours later."""
+_OUTPUTS = (MANIFEST_NAME, MAP_NAME, BAGS_DIR, CONTACT_SHEET_NAME)
+
+
+# ------------------------------------------------------------------------------------------- manifest
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+
+class MapEntry(_Record):
+    """The orthophoto."""
+
+    path: str
+    """GeoTIFF, relative to the manifest's folder."""
+    epsg: int
+    """Its WGS 84 UTM zone."""
+    west_utm: float
+    """Easting of its west edge."""
+    north_utm: float
+    """Northing of its north edge."""
+    res_m_per_px: float
+    """Pixel size."""
+    width_px: int
+    height_px: int
+
+
+class CameraEntry(_Record):
+    """The onboard camera, as written to the bags."""
+
+    width_px: int
+    height_px: int
+    K: list[list[float]]
+    """3×3 intrinsics (pixel centres at integer coordinates)."""
+    T_robot_camera: list[list[float]]
+    """4×4 extrinsic, optical frame → robot frame."""
+    rate_hz: float
+    max_depth_m: float
+    """Depth beyond this range is 0 (invalid)."""
+
+
+class OdometryEntry(_Record):
+    """The odometry error parameters drawn for a route (see `sensors`)."""
+
+    scale: float
+    yaw_scale: float
+    drift_rad_per_m: float
+
+
+class RouteEntry(_Record):
+    """One route and its bag."""
+
+    name: str
+    split: Split
+    bag: str
+    """ROS 2 mcap bag directory, relative to the manifest's folder."""
+    length_m: float
+    """Length of the driven path."""
+    frames: int
+    duration_s: float
+    mean_speed_mps: float
+    start_time_s: float
+    """Stamp of the first frame."""
+    dead_reckoning_drift_frac: float
+    """Final dead-reckoning position error over the distance driven."""
+    odometry: OdometryEntry
+    canopy_frac: float
+    """Share of the route's frames taken under a tree crown (per the orthophoto)."""
+    trails: list[int]
+    """Trail indices driven, in order."""
+    frames_sha256: str
+    """SHA-256 over every frame's stamp, RGB, depth, odometry, ground truth and GPS (as rendered)."""
+
+
+class Manifest(_Record):
+    """What `generate_world` wrote, with the parameters that made it."""
+
+    format_version: int
+    name: str
+    """The world config's name (the preset)."""
+    seed: int
+    epsg: int
+    map: MapEntry
+    camera: CameraEntry
+    canopy_trail_frac: float
+    """Share of trail pixels of the orthophoto hidden under tree crowns."""
+    trail_count: int
+    trail_length_m: float
+    trails_by_region: dict[str, int]
+    """Number of trails in the train region, the unseen region and joining the two ('none')."""
+    contact_sheet: str
+    routes: list[RouteEntry]
+    config: WorldConfig
+    """The full world parameters."""
+
+    def save(self, path: Path | str) -> Path:
+        """Write the manifest as YAML (deterministic: same manifest, same bytes)."""
+        path = Path(path)
+        path.write_text(yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False, allow_unicode=True))
+        return path
+
+    def routes_in(self, split: Split) -> list[RouteEntry]:
+        return [r for r in self.routes if r.split == split]
+
+
+def load_manifest(path: Path | str) -> Manifest:
+    """Read a `manifest.yaml` (or the manifest of a world folder).
+
+    Raises:
+        FileNotFoundError: no manifest there.
+        ValueError: the file is not a valid manifest (the message names the file and the field).
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / MANIFEST_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"no world manifest at {path}")
+    try:
+        data = yaml.safe_load(path.read_text())
+        return Manifest.model_validate(data)
+    except (yaml.YAMLError, ValueError) as exc:
+        raise ValueError(f"{path}: not a valid world manifest: {exc}") from exc
+
+
+# --------------------------------------------------------------------------------------------- assets
+
+
+@dataclass(frozen=True)
+class WorldAssets:
+    """A world with what rendering its ground views needs (what a rendering process receives).
+
+    Attributes:
+        world: the world.
+        textures: its noise tiles.
+        ground_lit: (H, W) uint8 sunlit share (255 = full sun) of the ground for the ground recording's sun.
+    """
+
+    world: World
+    textures: Textures
+    ground_lit: np.ndarray
+
+    def renderer(self, camera: Camera | None = None) -> GroundRenderer:
+        return GroundRenderer(self.world, self.textures, self.ground_lit, camera)
+
+
+def prepare_world(config: WorldConfig, seed: int) -> tuple[WorldAssets, TopView]:
+    """Generate the world for (config, seed) and prepare it for rendering (seconds for `demo`).
+
+    Returns:
+        The assets and the objects seen from above (for `aerial.render_orthophoto`).
+    """
+    world = make_world(config, seed)
+    textures = make_textures(seed)
+    top = splat_objects(world, textures)
+    lit = cast_shadows(top.top_m, top.bottom_m, None, world.cover.grid, Sun.of(config.ground))
+    return WorldAssets(world, textures, np.round(lit * 255.0).astype(np.uint8)), top
+
+
+def build_assets(config: WorldConfig, seed: int) -> WorldAssets:
+    """`prepare_world` without the top view."""
+    return prepare_world(config, seed)[0]
+
+
+def canopy_share_on_trails(world: World, canopy: np.ndarray) -> float:
+    """Share of trail pixels (inside a trail's width) that a crown hides in the orthophoto."""
+    on_trail = world.cover.trail_dist < world.cover.trail_half_width
+    return float(canopy[on_trail].mean()) if on_trail.any() else 0.0
+
+
+# ------------------------------------------------------------------------------------------ route logs
+
+
+@dataclass(frozen=True)
+class RouteSensors:
+    """The simulated sensors of a route.
+
+    Attributes:
+        odom_pose: (F, 3) float64 odometry poses.
+        gps_xy_utm: (F, 2) float64 GPS fixes.
+        gps_cov_xy_m2: (2, 2) float64 covariance of every fix.
+        drift_frac: dead-reckoning drift of the odometry.
+        odometry: the drawn odometry errors.
+    """
+
+    odom_pose: np.ndarray
+    gps_xy_utm: np.ndarray
+    gps_cov_xy_m2: np.ndarray
+    drift_frac: float
+    odometry: OdometryEntry
+
+
+def route_sensors(world: World, route: Route) -> RouteSensors:
+    """Odometry and GPS of `route` (deterministic in the world's seed and the route's name)."""
+    config = world.config
+    odom, errors, drift = simulate_odometry(
+        route.pose_local, config.odometry, stream_rng(world.seed, f"{route.name}/odometry")
+    )
+    gt_utm = world.to_utm(route.pose_local)
+    fixes, cov = simulate_gps(gt_utm[:, :2], route.t_s, config.gps, stream_rng(world.seed, f"{route.name}/gps"))
+    entry = OdometryEntry(scale=errors.scale, yaw_scale=errors.yaw_scale, drift_rad_per_m=errors.drift_rad_per_m)
+    return RouteSensors(odom, fixes, cov, drift, entry)
+
+
+class RouteLog:
+    """A `Log` that renders a route's frames on demand (random access, nothing held in memory).
+
+    Frame i is the same whatever the order of access: its sensor noise draws from the stream
+    `<route>/frame/<i>`.
+
+    Args:
+        assets: the world, prepared for rendering.
+        route: the route.
+        sensors: its odometry and GPS (`route_sensors`).
+        start_time_s: stamp of frame 0.
+        metadata: the log's metadata (written to the bag's sidecar).
+        renderer: a renderer to reuse (default: a new one for the world's camera).
+    """
+
+    def __init__(
+        self,
+        assets: WorldAssets,
+        route: Route,
+        sensors: RouteSensors,
+        start_time_s: float,
+        metadata: dict[str, Any] | None = None,
+        renderer: GroundRenderer | None = None,
+    ) -> None:
+        self._assets = assets
+        self._route = route
+        self._sensors = sensors
+        self._renderer = assets.renderer() if renderer is None else renderer
+        self._gt_utm = assets.world.to_utm(route.pose_local)
+        self.timestamps_s = start_time_s + route.t_s
+        self.metadata = dict(metadata or {})
+
+    def __len__(self) -> int:
+        return len(self._route.t_s)
+
+    def __getitem__(self, index: int) -> Frame:
+        n = len(self)
+        if not -n <= index < n:
+            raise IndexError(f"{self._route.name}: frame {index} out of range (0..{n - 1})")
+        index %= n
+        world = self._assets.world
+        rng = stream_rng(world.seed, f"{self._route.name}/frame/{index}")
+        rgb, depth = self._renderer.render(self._route.pose_local[index], rng)
+        cam = self._renderer.camera
+        return Frame(
+            timestamp_s=float(self.timestamps_s[index]),
+            rgb=rgb,
+            depth_m=depth,
+            K=cam.K.copy(),
+            T_robot_camera=cam.T_robot_camera.copy(),
+            odom_pose=self._sensors.odom_pose[index].copy(),
+            gt_pose_utm=self._gt_utm[index].copy(),
+            gps=GpsFix(self._sensors.gps_xy_utm[index].copy(), self._sensors.gps_cov_xy_m2.copy(), world.config.epsg),
+            index=index,
+        )
+
+
+def frame_digest(digest: Any, frame: Frame) -> None:
+    """Feed one frame's content into a hashlib digest (stamp, images, poses, GPS)."""
+    digest.update(np.float64(frame.timestamp_s).tobytes())
+    digest.update(np.ascontiguousarray(frame.rgb).tobytes())
+    digest.update(np.ascontiguousarray(frame.depth_m).tobytes())
+    digest.update(np.asarray(frame.odom_pose, np.float64).tobytes())
+    if frame.gt_pose_utm is not None:
+        digest.update(np.asarray(frame.gt_pose_utm, np.float64).tobytes())
+    if frame.gps is not None:
+        digest.update(np.asarray(frame.gps.xy_utm, np.float64).tobytes())
+
+
+# ------------------------------------------------------------------------------------------ rendering
+
+
+@dataclass(frozen=True)
+class _RouteJob:
+    assets: WorldAssets
+    route: Route
+    sensors: RouteSensors
+    start_time_s: float
+    bag: Path
+    metadata: dict[str, Any]
+    jpeg_quality: int
+
+
+def _write_route(job: _RouteJob, report: Callable[[int], None] | None) -> str:
+    """Render a route into its bag, streaming frames; returns the frames' SHA-256."""
+    from bevpf_core.data.rosbag_writer import write_bag
+
+    log = RouteLog(job.assets, job.route, job.sensors, job.start_time_s, job.metadata)
+    digest = hashlib.sha256()
+
+    def frames() -> Iterator[Frame]:
+        pending = 0
+        for i in range(len(log)):
+            frame = log[i]
+            frame_digest(digest, frame)
+            yield frame
+            pending += 1
+            if report is not None and (pending == 8 or i == len(log) - 1):
+                report(pending)
+                pending = 0
+
+    write_bag(
+        frames(),
+        job.bag,
+        rgb_format="jpeg",
+        depth_format="compressedDepth",
+        utm_epsg=job.assets.world.config.epsg,
+        metadata=job.metadata,
+        jpeg_quality=job.jpeg_quality,
+        progress=False,
+    )
+    return digest.hexdigest()
+
+
+def _worker(job: _RouteJob, progress_queue: Any) -> str:
+    # One worker process per core: keep each single-threaded (torch's threads only contend here).
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    return _write_route(job, progress_queue.put if progress_queue is not None else None)
+
+
+def _render_all(jobs: list[_RouteJob], workers: int, progress: bool) -> list[str]:
+    total = sum(len(job.route.t_s) for job in jobs)
+    bar = tqdm(total=total, desc="rendering routes", unit="frame", disable=not progress)
+    try:
+        if workers <= 1:
+            with single_threaded():
+                return [_write_route(job, bar.update) for job in jobs]
+        ctx = multiprocessing.get_context("spawn")  # no fork after torch/OpenMP started
+        with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            progress_queue = manager.Queue()
+            # Longest routes first, so the workers finish together.
+            order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i].route.t_s))
+            futures = {i: pool.submit(_worker, jobs[i], progress_queue) for i in order}
+            while not all(f.done() for f in futures.values()):
+                try:
+                    bar.update(progress_queue.get(timeout=0.5))
+                except queue.Empty:
+                    pass
+                failed = [f for f in futures.values() if f.done() and f.exception() is not None]
+                if failed:
+                    for f in futures.values():
+                        f.cancel()
+                    raise failed[0].exception()  # type: ignore[misc]
+            while not progress_queue.empty():
+                bar.update(progress_queue.get())
+            return [futures[i].result() for i in range(len(jobs))]
+    finally:
+        bar.close()
+
+
+# ----------------------------------------------------------------------------------------- generation
+
+
+def _clean(matrix: np.ndarray) -> list[list[float]]:
+    """A matrix as YAML-friendly lists: rounded to 12 decimals, without negative zeros."""
+    return (np.round(matrix, 12) + 0.0).tolist()
+
+
+def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir} exists and is not a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    present = [name for name in _OUTPUTS if (out_dir / name).exists()]
+    if present and not overwrite:
+        raise FileExistsError(f"{out_dir} already holds a world ({', '.join(present)}); pass overwrite=True")
+    for name in present:
+        target = out_dir / name
+        shutil.rmtree(target) if target.is_dir() else target.unlink()
+
+
+def generate_world(
+    preset_or_config: str | WorldConfig,
+    seed: int,
+    out_dir: Path | str,
+    workers: int = 2,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Manifest:
+    """Generate a world and write it to `out_dir` (see the module docstring for the layout).
+
+    Args:
+        preset_or_config: a preset name (`demo`, `small`, `canopy`) or a `WorldConfig`.
+        seed: the seed; the output depends on nothing else.
+        out_dir: the folder to write (created if needed).
+        workers: processes rendering routes in parallel (1: in this process).
+        progress: show progress bars.
+        overwrite: replace a world already in `out_dir` (only the files a world consists of are
+            removed); otherwise such a folder is an error.
+
+    Returns:
+        The manifest, also written to `out_dir/manifest.yaml`.
+
+    Raises:
+        FileExistsError: `out_dir` holds a world and `overwrite` is False.
+        ValueError: the config cannot make a world (too small for its trails or routes).
+    """
+    from bevpf_core.data.world.contact_sheet import write_contact_sheet
+    from bevpf_core.geo.geotiff import save_geotiff
+
+    config = preset(preset_or_config) if isinstance(preset_or_config, str) else preset_or_config
+    out_dir = Path(out_dir)
+    _prepare_out_dir(out_dir, overwrite)
+    steps = tqdm(total=5, desc="world", unit="step", disable=not progress)
+
+    steps.set_postfix_str("terrain, trails, cover")
+    assets, top_view = prepare_world(config, seed)
+    world = assets.world
+    steps.update()
+    steps.set_postfix_str("orthophoto")
+    ortho: Orthophoto = render_orthophoto(world, assets.textures, top_view)
+    del top_view
+    save_geotiff(
+        out_dir / MAP_NAME,
+        ortho.image,
+        None,
+        config.epsg,
+        config.west_utm,
+        config.north_utm,
+        config.aerial_res_m_per_px,
+    )
+    canopy_trail = canopy_share_on_trails(world, ortho.canopy)
+    steps.update()
+
+    steps.set_postfix_str("routes")
+    routes = plan_routes(world.trails, config.drive, config.camera.rate_hz, seed)
+    sensors = [route_sensors(world, r) for r in routes]
+    (out_dir / BAGS_DIR).mkdir()
+    jobs = []
+    for i, (route, sens) in enumerate(zip(routes, sensors, strict=True)):
+        metadata = {
+            "world": config.name,
+            "seed": seed,
+            "route": route.name,
+            "split": route.split,
+            "map_path": os.path.join("..", MAP_NAME),
+            "utm_epsg": config.epsg,
+            "length_m": round(route.length_m, 3),
+        }
+        jobs.append(
+            _RouteJob(
+                assets,
+                route,
+                sens,
+                START_TIME_S + 3600.0 * i,
+                out_dir / BAGS_DIR / route.name,
+                metadata,
+                config.camera.jpeg_quality,
+            )
+        )
+    steps.update()
+    steps.set_postfix_str("ground frames")
+    digests = _render_all(jobs, workers, progress)
+    steps.update()
+
+    steps.set_postfix_str("contact sheet")
+    write_contact_sheet(out_dir / CONTACT_SHEET_NAME, assets, ortho, routes)
+    steps.update()
+    steps.close()
+
+    camera = Camera.of(config.camera)
+    grid = world.cover.grid
+    region_names = {REGION_TRAIN: "train", REGION_UNSEEN: "unseen", REGION_NONE: "none"}
+    entries = []
+    for job, route, sens, digest in zip(jobs, routes, sensors, digests, strict=True):
+        under = sample_nearest(ortho.canopy, grid, route.pose_local[:, 0], route.pose_local[:, 1])
+        entries.append(
+            RouteEntry(
+                name=route.name,
+                split=route.split,
+                bag=f"{BAGS_DIR}/{route.name}",
+                length_m=round(route.length_m, 3),
+                frames=len(route.t_s),
+                duration_s=round(route.duration_s, 3),
+                mean_speed_mps=round(route.length_m / route.duration_s, 3),
+                start_time_s=job.start_time_s,
+                dead_reckoning_drift_frac=round(sens.drift_frac, 5),
+                odometry=sens.odometry,
+                canopy_frac=round(float(under.mean()), 4),
+                trails=list(route.trails),
+                frames_sha256=digest,
+            )
+        )
+    manifest = Manifest(
+        format_version=FORMAT_VERSION,
+        name=config.name,
+        seed=seed,
+        epsg=config.epsg,
+        map=MapEntry(
+            path=MAP_NAME,
+            epsg=config.epsg,
+            west_utm=config.west_utm,
+            north_utm=config.north_utm,
+            res_m_per_px=config.aerial_res_m_per_px,
+            width_px=grid.width_px,
+            height_px=grid.height_px,
+        ),
+        camera=CameraEntry(
+            width_px=camera.width_px,
+            height_px=camera.height_px,
+            K=_clean(camera.K),
+            T_robot_camera=_clean(camera.T_robot_camera),
+            rate_hz=config.camera.rate_hz,
+            max_depth_m=camera.max_depth_m,
+        ),
+        canopy_trail_frac=round(canopy_trail, 4),
+        trail_count=len(world.trails.edges),
+        trail_length_m=round(float(world.trails.lengths_m.sum()), 1),
+        trails_by_region={
+            name: int(np.count_nonzero(world.trails.edge_region == region)) for region, name in region_names.items()
+        },
+        contact_sheet=CONTACT_SHEET_NAME,
+        routes=entries,
+        config=config,
+    )
+    manifest.save(out_dir / MANIFEST_NAME)
+    return manifest
