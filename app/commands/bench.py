@@ -1,0 +1,94 @@
+"""`bevpf bench`: per-module latency of the localizer (the paper's Table III) and its scaling with N."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+NAME = "bench"
+HELP = "Per-module latency (Table III), end-to-end frame time, peak memory and scaling with the particle count."
+
+EPILOG = """\
+Times the ground encoder, BEV mapper, BEV encoder, aerial encoder, patch sampler, scoring head and
+resampling on synthetic inputs of the model's sizes (random weights: latency does not depend on
+them), and a whole frame end to end (observe + filter step) with the aerial feature cache and with a
+new aerial crop every frame. Medians of --repeats runs after --warmup runs; CUDA is synchronised
+around every timed call. Run it on a quiet machine: the load average is recorded.
+
+Writes OUT/bench.json and OUT/bench.md and prints the Markdown.
+
+Examples:
+  bevpf bench --model lite --particles 128,1024 --threads 2
+  bevpf bench --model paper --device cuda --particles 128,512,2048,8192 --out runs/bench_paper
+"""
+
+
+def _counts(text: str) -> list[int]:
+    try:
+        counts = [int(p) for p in text.split(",") if p.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected particle counts such as 128,512, got {text!r}") from None
+    if not counts or any(n <= 0 for n in counts):
+        raise argparse.ArgumentTypeError(f"particle counts must be positive, got {text!r}")
+    return counts
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = EPILOG
+    parser.add_argument("--model", default="lite", metavar="lite|paper|PATH.yaml",
+                        help="registered architecture or a model config YAML (default: %(default)s)")
+    parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
+    parser.add_argument("--particles", type=_counts, default=[128, 512, 2048, 8192], metavar="N1,N2,...",
+                        help="particle counts (default: 128,512,2048,8192)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (default: %(default)s)")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed runs before (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--score-budget-mib", type=float, default=None, metavar="MIB",
+                        help="working memory of one chunk of particle scoring (default: the model config's; "
+                             "small chunks that stay in the CPU's caches are faster on CPUs)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the weights and inputs (default: 0)")
+    parser.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR",
+                        help="output folder (default: %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="print only the Markdown")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.commands.run import _device
+    from bevpf_core.config import ConfigError, ModelConfig
+    from bevpf_core.config.loader import load_section
+    from bevpf_core.localization.bench import format_markdown, run_bench, write_bench
+    from bevpf_core.networks.model import MODEL_CONFIGS, model_config
+
+    if args.model in MODEL_CONFIGS:
+        model = args.model
+    elif Path(args.model).suffix in (".yaml", ".yml"):
+        model = load_section(Path(args.model), ModelConfig)
+    else:
+        known = ", ".join(sorted(MODEL_CONFIGS))
+        raise ConfigError(f"--model {args.model!r}: not a registered model ({known}) or a YAML file")
+    if args.score_budget_mib is not None:
+        if not args.score_budget_mib > 0:
+            raise ValueError(f"--score-budget-mib must be positive, got {args.score_budget_mib}")
+        base = model_config(model) if isinstance(model, str) else model
+        model = base.model_copy(update={"score_memory_budget_mib": args.score_budget_mib})
+    if args.repeats < 1 or args.warmup < 0:
+        raise ValueError(f"--repeats must be ≥ 1 and --warmup ≥ 0, got {args.repeats} and {args.warmup}")
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be ≥ 1, got {args.threads}")
+    device = _device(args.device)
+    result = run_bench(
+        model,
+        device=device,
+        particle_counts=args.particles,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        threads=args.threads,
+        seed=args.seed,
+        progress=None if args.quiet else (lambda message: print(f"  timing {message} ...", flush=True)),
+    )
+    json_path, md_path = write_bench(result, args.out)
+    print(format_markdown(result))
+    print(f"written: {json_path}, {md_path}")
+    return 0

@@ -1,0 +1,77 @@
+"""Localization: the particle filter with the learned observation model, run over logs; baselines; benchmark.
+
+Modules: `observation` (the learned `ObservationModel`: BEV vs aerial patches), `feature_cache`
+(aerial features reused while the particle cloud stays inside the crop), `runner` (one loop over a
+`Log` for the CLI, the evaluation and the console; the trajectory CSV), `baselines` (dead reckoning,
+GPS, retrieval PF), `plots` (a run on the orthophoto), `bench` (per-module latency, Table III).
+
+Usage::
+
+    from bevpf_core.localization import RunSpec, localize
+    summary = localize(RunSpec(log_path="bags/route_02", model_path="runs/lite/weights.pt"), config, "out/")
+    print(summary.ate.rmse_m)
+
+    # or step by step (the console):
+    for result in run_localization(log, geomap, localizer, init_pose_utm, csv_path="traj.csv"):
+        print(result.timestamp_s, result.pose_utm, result.ess)
+"""
+
+from bevpf_core.localization.feature_cache import AerialFeatureCache, AerialFeatures, CacheStats
+from bevpf_core.localization.observation import (
+    BevObservation,
+    LearnedObservationModel,
+    ScoreRecord,
+    prepare_ground_input,
+    representative_pose,
+)
+from bevpf_core.localization.runner import (
+    CSV_COLUMNS,
+    METHODS,
+    Estimate,
+    FrameResult,
+    Localizer,
+    ParticleFilterLocalizer,
+    RunSpec,
+    RunSummary,
+    TrajectoryCsvWriter,
+    build_localizer,
+    localize,
+    parse_init,
+    resolve_init_pose,
+    run_localization,
+)
+from bevpf_core.localization.baselines import (  # noqa: E402  (imports the runner's Estimate)
+    DeadReckoningLocalizer,
+    GpsLocalizer,
+    RetrievalConfig,
+    RetrievalObservationModel,
+)
+
+__all__ = [
+    "CSV_COLUMNS",
+    "METHODS",
+    "AerialFeatureCache",
+    "AerialFeatures",
+    "BevObservation",
+    "CacheStats",
+    "DeadReckoningLocalizer",
+    "Estimate",
+    "FrameResult",
+    "GpsLocalizer",
+    "LearnedObservationModel",
+    "Localizer",
+    "ParticleFilterLocalizer",
+    "RetrievalConfig",
+    "RetrievalObservationModel",
+    "RunSpec",
+    "RunSummary",
+    "ScoreRecord",
+    "TrajectoryCsvWriter",
+    "build_localizer",
+    "localize",
+    "parse_init",
+    "prepare_ground_input",
+    "representative_pose",
+    "resolve_init_pose",
+    "run_localization",
+]

@@ -1,0 +1,688 @@
+"""The localization runner: one loop over a `Log` that serves the CLI, the evaluation and the console.
+
+`run_localization(log, geomap, localizer, init_pose_utm)` is a generator: per frame it reads the frame,
+forms the odometry increment `u_t = T_odom_{t-1}⁻¹ ⊕ T_odom_t`, steps the localizer (a particle filter
+with the learned or the retrieval observation model, or a baseline) and yields a `FrameResult`
+(estimate in UTM, covariance, ESS, α, σ², crop centre, timings, the particle set). With `csv_path` it
+also appends each result to the trajectory CSV and flushes it, so a run that stops early leaves a
+readable file. `localize(...)` wraps it for a whole run: it builds the parts from a config, writes the
+resolved config, the CSV, a plot on the map and a JSON summary (with the ATE when the log has
+ground truth).
+
+Convention:
+    Everything the localizers hold is in the map-local frame (UTM − `GeoMap.origin_utm`); results and
+    files carry absolute UTM float64 (easting, northing, θ counter-clockwise from east).
+
+CSV columns (`CSV_COLUMNS`): ``t`` (the log's stamps, s), ``x``, ``y`` (UTM m), ``theta`` (rad), the
+covariance entries ``cov_xx, cov_xy, cov_xtheta, cov_yy, cov_ytheta, cov_thetatheta`` (m², m·rad,
+rad²), ``ess``, ``alpha``, ``sigma2``, ``crop_x``, ``crop_y`` (UTM m of the aerial crop's centre);
+``nan`` where a method has no such value.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from bevpf_core.config.schema import BevpfConfig
+from bevpf_core.data.frame import Frame, Log
+from bevpf_core.filter.particle_filter import FilterState, ParticleFilter, StepInfo
+from bevpf_core.filter.particles import ParticleSet
+from bevpf_core.geo.geomap import GeoMap
+from bevpf_core.geometry import se2
+from bevpf_core.localization.feature_cache import CachePolicy, CacheStats
+from bevpf_core.localization.observation import ScoreRecord
+
+__all__ = [
+    "CSV_COLUMNS",
+    "METHODS",
+    "Estimate",
+    "FrameObservationModel",
+    "FrameResult",
+    "Localizer",
+    "ParticleFilterLocalizer",
+    "RunSpec",
+    "RunSummary",
+    "TrajectoryCsvWriter",
+    "build_localizer",
+    "localize",
+    "odometry_increment",
+    "parse_init",
+    "resolve_init_pose",
+    "run_localization",
+]
+
+Method = Literal["bevpf", "dead_reckoning", "retrieval", "gps"]
+METHODS: tuple[str, ...] = ("bevpf", "dead_reckoning", "retrieval", "gps")
+InitSpec = Literal["gt", "global"] | tuple[float, float, float]
+
+CSV_COLUMNS = (
+    "t",
+    "x",
+    "y",
+    "theta",
+    "cov_xx",
+    "cov_xy",
+    "cov_xtheta",
+    "cov_yy",
+    "cov_ytheta",
+    "cov_thetatheta",
+    "ess",
+    "alpha",
+    "sigma2",
+    "crop_x",
+    "crop_y",
+)
+_COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # upper triangle, in CSV order
+TIMING_KEYS = ("load", "ground", "aerial", "score", "filter", "total")
+GLOBAL_INIT_ERROR = "--init global: not implemented yet: use gt or x,y,theta"
+
+
+# ---------------------------------------------------------------------------------------- per frame
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """What a localizer reports for one frame (map-local frame).
+
+    Attributes:
+        pose_local: (3,) float64 estimate (x, y, θ).
+        covariance: (3, 3) float64 covariance (m², m·rad, rad²), NaN entries where unknown.
+        ess: effective sample size after the update (NaN without particles).
+        alpha: the likelihood attenuation α used, or None (no observation applied).
+        sigma2: the frame uncertainty σ² the observation model reported, or None.
+        crop_center_local_xy: (2,) float64 centre of the aerial crop scored on, or None.
+        aerial_computed: a new aerial crop was encoded this frame (None without an aerial model).
+        timings_s: seconds spent per stage (`TIMING_KEYS` except "load" and "total").
+        step_info: the filter's `StepInfo`, or None for non-filter methods.
+        particles: the particle set after the step (map-local), or None.
+    """
+
+    pose_local: np.ndarray
+    covariance: np.ndarray
+    ess: float = math.nan
+    alpha: float | None = None
+    sigma2: float | None = None
+    crop_center_local_xy: np.ndarray | None = None
+    aerial_computed: bool | None = None
+    timings_s: Mapping[str, float] = field(default_factory=dict)
+    step_info: StepInfo | None = None
+    particles: ParticleSet | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """One frame of a run (absolute UTM, host float64).
+
+    Attributes:
+        index: frame index in the log.
+        timestamp_s: the frame's stamp (the log's clock).
+        pose_utm: (3,) estimate (easting, northing, θ).
+        covariance: (3, 3) covariance of the estimate (NaN where unknown).
+        ess, alpha, sigma2: as in `Estimate`.
+        crop_center_utm: (2,) UTM centre of the aerial crop, or None.
+        aerial_computed: a new aerial crop was encoded this frame (None without an aerial model).
+        gt_pose_utm: (3,) ground truth at the frame, or None.
+        odom_pose: (3,) the frame's odometry pose (odometry frame).
+        timings_s: seconds per stage (`TIMING_KEYS`; "total" is the whole frame, reading included).
+        step_info: the filter's `StepInfo`, or None.
+        particles: the particle set after the step (map-local), or None.
+    """
+
+    index: int
+    timestamp_s: float
+    pose_utm: np.ndarray
+    covariance: np.ndarray
+    ess: float
+    alpha: float | None
+    sigma2: float | None
+    crop_center_utm: np.ndarray | None
+    aerial_computed: bool | None
+    gt_pose_utm: np.ndarray | None
+    odom_pose: np.ndarray
+    timings_s: Mapping[str, float]
+    step_info: StepInfo | None = None
+    particles: ParticleSet | None = None
+
+    def csv_row(self) -> list[float]:
+        """The row of this result in `CSV_COLUMNS` order (NaN for missing values)."""
+        crop = self.crop_center_utm if self.crop_center_utm is not None else (math.nan, math.nan)
+        return [
+            float(self.timestamp_s),
+            *(float(v) for v in self.pose_utm),
+            *(float(self.covariance[i, j]) for i, j in _COV_INDEX),
+            float(self.ess),
+            math.nan if self.alpha is None else float(self.alpha),
+            math.nan if self.sigma2 is None else float(self.sigma2),
+            float(crop[0]),
+            float(crop[1]),
+        ]
+
+
+class Localizer(Protocol):
+    """A localization method, stepped frame by frame (map-local frame)."""
+
+    def start(self, frame: Frame, pose_local: np.ndarray) -> Estimate | None:
+        """Initialise at a known pose (3,) at the first frame and process that frame.
+
+        Returns the estimate at the first frame, or None when the method has none for it.
+        """
+        ...
+
+    def step(self, frame: Frame, increment: np.ndarray) -> Estimate | None:
+        """Process the next frame, given the odometry increment (3,) since the previous one.
+
+        Returns the estimate, or None when the method has none for this frame (e.g. no GPS fix).
+        """
+        ...
+
+
+class FrameObservationModel(Protocol):
+    """An observation model that turns a `Frame` into its observation (the learned and retrieval models)."""
+
+    last: ScoreRecord | None
+
+    def observe(self, frame: Frame, prior_log_weights: Tensor | None = None) -> Any: ...
+
+    def uncertainty(self, observation: Any) -> float | None: ...
+
+    def log_likelihood(self, poses: Tensor, observation: Any) -> Tensor: ...
+
+
+class ParticleFilterLocalizer:
+    """`ParticleFilter` + a frame observation model: BEV-Patch-PF (learned model) or the retrieval PF.
+
+    The first frame initialises the particles around the start pose and updates them with that frame's
+    observation (no prediction); every later frame predicts with its odometry increment, then updates.
+
+    Args:
+        pf: the filter (its `observation_model` must be `model`).
+        model: the frame observation model.
+        generator: all the filter's randomness (on the CPU, so runs reproduce across devices).
+    """
+
+    def __init__(self, pf: ParticleFilter, model: FrameObservationModel, generator: torch.Generator) -> None:
+        if pf.observation_model is not model:
+            raise ValueError("ParticleFilterLocalizer: pf.observation_model must be the given model")
+        self.pf = pf
+        self.model = model
+        self.generator = generator
+        self.state: FilterState | None = None
+
+    def start(self, frame: Frame, pose_local: np.ndarray) -> Estimate:
+        self.state = self.pf.init(
+            torch.as_tensor(np.asarray(pose_local, dtype=np.float64)), self.generator, timestamp_s=frame.timestamp_s
+        )
+        return self._update(frame, None)
+
+    def step(self, frame: Frame, increment: np.ndarray) -> Estimate:
+        if self.state is None:
+            raise RuntimeError("ParticleFilterLocalizer.step before start")
+        return self._update(frame, increment)
+
+    def _update(self, frame: Frame, increment: np.ndarray | None) -> Estimate:
+        assert self.state is not None
+        start = time.perf_counter()
+        observation = self.model.observe(frame, prior_log_weights=self.state.particles.log_weights)
+        ground_s = time.perf_counter() - start
+        self.model.last = None
+        start = time.perf_counter()
+        u = None if increment is None else torch.as_tensor(np.asarray(increment, dtype=np.float64))
+        self.state, info = self.pf.step(self.state, u, observation, self.generator, timestamp_s=frame.timestamp_s)
+        step_s = time.perf_counter() - start
+        record = self.model.last
+        aerial_s = record.aerial_s if record else 0.0
+        score_s = record.score_s if record else 0.0
+        return Estimate(
+            pose_local=info.estimate.numpy().astype(np.float64),
+            covariance=info.covariance.numpy().astype(np.float64),
+            ess=info.ess,
+            alpha=info.alpha,
+            sigma2=info.sigma2,
+            crop_center_local_xy=None if record is None else record.crop_center_local_xy,
+            aerial_computed=None if record is None else record.aerial_computed,
+            timings_s={"ground": ground_s, "aerial": aerial_s, "score": score_s,
+                       "filter": max(step_s - aerial_s - score_s, 0.0)},
+            step_info=info,
+            particles=self.state.particles,
+        )
+
+
+def odometry_increment(odom_prev: np.ndarray, odom_curr: np.ndarray) -> np.ndarray:
+    """`u_t = T_odom_{t-1}⁻¹ ⊕ T_odom_t` of two (3,) odometry poses, float64 (3,)."""
+    a = torch.as_tensor(np.asarray(odom_prev, dtype=np.float64))
+    b = torch.as_tensor(np.asarray(odom_curr, dtype=np.float64))
+    return se2.relative(a, b).numpy()
+
+
+def _check_pose_in_map(pose_utm: np.ndarray, geomap: GeoMap, what: str) -> None:
+    west, south, east, north = geomap.bounds_utm
+    x, y = float(pose_utm[0]), float(pose_utm[1])
+    if not (west <= x <= east and south <= y <= north):
+        raise ValueError(
+            f"{what} ({x:.2f}, {y:.2f}) is outside the map's bounds (west {west:.1f}, south {south:.1f}, "
+            f"east {east:.1f}, north {north:.1f}, UTM {geomap.zone})"
+        )
+
+
+def run_localization(
+    log: Log,
+    geomap: GeoMap,
+    localizer: Localizer,
+    init_pose_utm: np.ndarray,
+    *,
+    csv_path: Path | str | None = None,
+    start: int = 0,
+    stop: int | None = None,
+) -> Iterator[FrameResult]:
+    """Run a localizer over a log, one `FrameResult` per frame it has an estimate for.
+
+    Args:
+        log: the recording (random access; frames are read once each, in order).
+        geomap: the orthophoto (its `origin_utm` defines the map-local frame).
+        localizer: the method, fresh (its `start` is called on the first frame).
+        init_pose_utm: (3,) float64 pose (easting, northing, θ) at frame `start`.
+        csv_path: when given, the trajectory CSV to write (created or overwritten; one flushed row
+            per yielded result).
+        start, stop: the frame range (Python slice semantics, `stop=None`: to the end).
+
+    Yields:
+        `FrameResult`s in frame order.
+
+    Raises:
+        ValueError: the range is empty or the initial pose is outside the map.
+    """
+    indices = range(len(log))[start:stop]
+    if len(indices) == 0:
+        raise ValueError(f"frame range [{start}:{stop}] of a log of {len(log)} frames is empty")
+    init = np.asarray(init_pose_utm, dtype=np.float64)
+    if init.shape != (3,) or not np.isfinite(init).all():
+        raise ValueError(f"the initial pose must be a finite (x, y, theta), got {init.tolist()}")
+    _check_pose_in_map(init, geomap, "the initial pose")
+    init_local = np.array([*geomap.utm_to_local(init[:2]), float(se2.wrap_angle(torch.tensor(init[2])))])
+    writer = TrajectoryCsvWriter(csv_path) if csv_path is not None else None
+    try:
+        previous_odom: np.ndarray | None = None
+        for i in indices:
+            t0 = time.perf_counter()
+            frame = log[i]
+            load_s = time.perf_counter() - t0
+            if previous_odom is None:
+                estimate = localizer.start(frame, init_local)
+            else:
+                estimate = localizer.step(frame, odometry_increment(previous_odom, frame.odom_pose))
+            previous_odom = np.asarray(frame.odom_pose, dtype=np.float64)
+            if estimate is None:
+                continue
+            timings = {key: 0.0 for key in TIMING_KEYS}
+            timings.update(estimate.timings_s)
+            timings["load"] = load_s
+            timings["total"] = time.perf_counter() - t0
+            crop = estimate.crop_center_local_xy
+            result = FrameResult(
+                index=i,
+                timestamp_s=float(frame.timestamp_s),
+                pose_utm=np.array([*geomap.local_to_utm(estimate.pose_local[:2]), estimate.pose_local[2]]),
+                covariance=np.asarray(estimate.covariance, dtype=np.float64),
+                ess=float(estimate.ess),
+                alpha=estimate.alpha,
+                sigma2=estimate.sigma2,
+                crop_center_utm=None if crop is None else geomap.local_to_utm(crop),
+                aerial_computed=estimate.aerial_computed,
+                gt_pose_utm=None if frame.gt_pose_utm is None else np.asarray(frame.gt_pose_utm, dtype=np.float64),
+                odom_pose=previous_odom,
+                timings_s=timings,
+                step_info=estimate.step_info,
+                particles=estimate.particles,
+            )
+            if writer is not None:
+                writer.write(result)
+            yield result
+    finally:
+        if writer is not None:
+            writer.close()
+
+
+class TrajectoryCsvWriter:
+    """Writes `FrameResult`s to the trajectory CSV (`CSV_COLUMNS`) as they come, flushing every row.
+
+    Floats are written with `repr`, which reads back exactly (`bevpf_core.evaluation.read_csv`).
+    """
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("w", encoding="utf-8")
+        self._file.write(",".join(CSV_COLUMNS) + "\n")
+        self._file.flush()
+        self.rows = 0
+
+    def write(self, result: FrameResult) -> None:
+        self._file.write(",".join(repr(v) for v in result.csv_row()) + "\n")
+        self._file.flush()
+        self.rows += 1
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self) -> TrajectoryCsvWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------- init
+
+
+def parse_init(text: str) -> InitSpec:
+    """`--init` text → "gt", "global" or an (x, y, θ) tuple (UTM metres, radians).
+
+    Raises:
+        ValueError: anything else, naming the argument.
+    """
+    value = text.strip()
+    if value in ("gt", "global"):
+        return value  # type: ignore[return-value]
+    parts = value.split(",")
+    try:
+        numbers = tuple(float(p) for p in parts)
+    except ValueError:
+        numbers = ()
+    if len(numbers) != 3 or not all(math.isfinite(v) for v in numbers):
+        raise ValueError(
+            f"--init {text!r}: expected 'gt', 'global' or 'x,y,theta' (UTM easting and northing in metres, "
+            "heading in radians counter-clockwise from east), e.g. --init 603061.1,4478917.6,-2.12"
+        )
+    return numbers  # type: ignore[return-value]
+
+
+def resolve_init_pose(init: InitSpec, first_frame: Frame) -> np.ndarray:
+    """The initial pose (3,) float64 in UTM for an `InitSpec`.
+
+    Raises:
+        ValueError: "gt" without ground truth at the first frame; "global" (not implemented yet).
+    """
+    if init == "global":
+        raise ValueError(GLOBAL_INIT_ERROR)
+    if init == "gt":
+        if first_frame.gt_pose_utm is None:
+            raise ValueError(
+                f"--init gt: the log has no ground truth at its first frame (t = {first_frame.timestamp_s:.3f} s); "
+                "give the start pose as --init x,y,theta"
+            )
+        return np.asarray(first_frame.gt_pose_utm, dtype=np.float64).copy()
+    return np.asarray(init, dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------- a whole run
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a run needs besides the `BevpfConfig` (saved as `run.yaml` beside the resolved config).
+
+    Attributes:
+        log_path: the recording.
+        model_path: the network checkpoint (`bevpf_core.training.checkpoint` format); required for the
+            "bevpf" and "retrieval" methods.
+        method: "bevpf", "dead_reckoning", "retrieval" or "gps".
+        init: "gt" (the first frame's ground truth), "global" (not implemented yet) or (x, y, θ) in
+            UTM metres / radians.
+        device: where the network and the particles live ("cpu", "cuda", "cuda:1", …).
+        seed: seed of the filter's generator.
+        aerial_cache: "reuse" (features reused while the cloud stays inside the crop) or "per_frame".
+        start, stop: frame range (slice semantics).
+    """
+
+    log_path: Path
+    model_path: Path | None = None
+    method: Method = "bevpf"
+    init: InitSpec = "gt"
+    device: str = "cpu"
+    seed: int = 0
+    aerial_cache: CachePolicy = "reuse"
+    start: int = 0
+    stop: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["log_path"] = str(self.log_path)
+        data["model_path"] = None if self.model_path is None else str(self.model_path)
+        data["init"] = self.init if isinstance(self.init, str) else [float(v) for v in self.init]
+        return data
+
+
+@dataclass(frozen=True, eq=False)
+class RunSummary:
+    """The outcome of `localize`.
+
+    Attributes:
+        out_dir: the run folder.
+        csv_path, plot_path, config_path, summary_path: the files written (plot None without matplotlib output).
+        frames: frames processed; rows: CSV rows written.
+        ate: ATE of the estimate against the log's ground truth (`AteResult`), or None without it.
+        ate_dead_reckoning: the same for dead reckoning from the same start pose, or None.
+        timings_median_ms: median milliseconds per stage over the frames.
+        cache: the aerial feature cache's counters, or None without an aerial model.
+    """
+
+    out_dir: Path
+    csv_path: Path
+    plot_path: Path | None
+    config_path: Path
+    summary_path: Path
+    frames: int
+    rows: int
+    ate: Any
+    ate_dead_reckoning: Any
+    timings_median_ms: dict[str, float]
+    cache: CacheStats | None
+
+
+def _open_map(config: BevpfConfig, log: Log) -> GeoMap:
+    geomap = GeoMap.from_config(config.map)
+    epsg = log.metadata.get("utm_epsg")
+    if epsg is not None and int(epsg) != geomap.epsg:
+        raise ValueError(
+            f"the log is in EPSG:{epsg} (its sidecar / GPS) but the map {config.map.path} is in EPSG:{geomap.epsg}"
+        )
+    return geomap
+
+
+def build_localizer(spec: RunSpec, config: BevpfConfig, geomap: GeoMap, net: Any | None) -> tuple[Localizer, Any]:
+    """The localizer of a run and its observation model (None for the non-filter methods).
+
+    Args:
+        spec: the run (method, device, seed, cache policy).
+        config: the filter section is used.
+        geomap: the map.
+        net: the network for "bevpf" / "retrieval" (ignored otherwise).
+    """
+    from bevpf_core.localization.baselines import DeadReckoningLocalizer, GpsLocalizer, RetrievalObservationModel
+    from bevpf_core.localization.observation import LearnedObservationModel
+
+    if spec.method == "dead_reckoning":
+        return DeadReckoningLocalizer(), None
+    if spec.method == "gps":
+        return GpsLocalizer(geomap), None
+    if spec.method not in ("bevpf", "retrieval"):
+        raise ValueError(f"--method {spec.method!r}: expected one of {', '.join(METHODS)}")
+    if net is None:
+        raise ValueError(f"--method {spec.method} needs a trained network: give --model CKPT")
+    if spec.method == "bevpf":
+        model = LearnedObservationModel(net, geomap, device=spec.device, cache_policy=spec.aerial_cache)
+    else:
+        model = RetrievalObservationModel(net, geomap, device=spec.device, cache_policy=spec.aerial_cache)
+    pf = ParticleFilter(config.filter, spec.device, observation_model=model)
+    generator = torch.Generator().manual_seed(int(spec.seed))
+    return ParticleFilterLocalizer(pf, model, generator), model
+
+
+def localize(
+    spec: RunSpec,
+    config: BevpfConfig,
+    out_dir: Path | str,
+    *,
+    progress: bool = True,
+    plot: bool = True,
+) -> RunSummary:
+    """Run one method on one log and write the run folder.
+
+    Writes to `out_dir`: ``trajectory.csv`` (incrementally, `CSV_COLUMNS`), ``config.yaml`` (the
+    resolved `BevpfConfig`, with the checkpoint's model section), ``run.yaml`` (the `RunSpec`),
+    ``trajectory.png`` (estimate, ground truth and dead reckoning on the orthophoto) and
+    ``summary.json`` (frames, ATE, median timings, cache counters).
+
+    Args:
+        spec: the run.
+        config: the resolved config (`map.path` must be set; `source` says how to read the log).
+        out_dir: the run folder (created).
+        progress: show a tqdm progress bar.
+        plot: write the PNG.
+
+    Returns:
+        The `RunSummary`.
+
+    Raises:
+        FileNotFoundError: missing log, map or checkpoint.
+        ValueError: a bad init, method or config (the message names the argument).
+    """
+    import yaml
+    from tqdm import tqdm
+
+    from bevpf_core.config.loader import save_config
+    from bevpf_core.data.loginfo import open_log
+    from bevpf_core.evaluation.metrics import ate
+    from bevpf_core.evaluation.trajectory import Trajectory
+    from bevpf_core.filter.dead_reckoning import dead_reckoning
+
+    log_path = Path(spec.log_path)
+    if not log_path.exists():
+        raise FileNotFoundError(f"--log {log_path}: no such recording")
+    if spec.init == "global":
+        raise ValueError(GLOBAL_INIT_ERROR)
+    net = None
+    if spec.method in ("bevpf", "retrieval"):
+        if spec.model_path is None:
+            raise ValueError(f"--method {spec.method} needs a trained network: give --model CKPT")
+        if not Path(spec.model_path).is_file():
+            raise FileNotFoundError(f"--model {spec.model_path}: no such checkpoint")
+        from bevpf_core.training.checkpoint import load_checkpoint
+
+        net, info = load_checkpoint(spec.model_path, spec.device)
+        # Inference-only settings of the config's model section apply; the architecture is the checkpoint's.
+        net.config = net.config.model_copy(
+            update={
+                "score_normalization": config.model.score_normalization,
+                "score_memory_budget_mib": config.model.score_memory_budget_mib,
+            }
+        )
+        config = config.model_copy(update={"model": net.config})
+
+    # Odometry- and GPS-only methods read no images: logs without a depth stream are fine for them.
+    log = open_log(log_path, config.source, require_depth=spec.method in ("bevpf", "retrieval"))
+    geomap = _open_map(config, log)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config_path = save_config(config, out_dir / "config.yaml")
+    (out_dir / "run.yaml").write_text(yaml.safe_dump(spec.to_dict(), sort_keys=False))
+
+    first = range(len(log))[spec.start : spec.stop]
+    if len(first) == 0:
+        raise ValueError(f"frame range [{spec.start}:{spec.stop}] of {log_path} ({len(log)} frames) is empty")
+    first_frame = log[first[0]]
+    init_pose = resolve_init_pose(spec.init, first_frame)
+    init_text = spec.init if isinstance(spec.init, str) else ",".join(f"{v:g}" for v in spec.init)
+    _check_pose_in_map(init_pose, geomap, f"--init {init_text}: the initial pose")
+    localizer, model = build_localizer(spec, config, geomap, net)
+    csv_path = out_dir / "trajectory.csv"
+    results: list[FrameResult] = []
+    bar = tqdm(total=len(first), desc=f"{spec.method} {log_path.name}", unit="frame", disable=not progress)
+    try:
+        for result in run_localization(
+            log, geomap, localizer, init_pose, csv_path=csv_path, start=spec.start, stop=spec.stop
+        ):
+            results.append(result)
+            bar.update(result.index - first[0] + 1 - bar.n)
+            if result.step_info is not None:
+                bar.set_postfix_str(f"ESS {result.ess:.0f}, {1e3 * result.timings_s['total']:.0f} ms")
+    finally:
+        bar.close()
+        if hasattr(log, "close"):
+            log.close()
+    if not results:
+        raise ValueError(f"--method {spec.method}: no estimate for any frame of {log_path} (no GPS fix?)")
+
+    def trajectory(rows: list[FrameResult], poses: np.ndarray) -> Trajectory:
+        return Trajectory(np.array([r.timestamp_s for r in rows]), poses[:, :2], poses[:, 2])
+
+    estimate = trajectory(results, np.stack([r.pose_utm for r in results]))
+    frames_gt = [r for r in results if r.gt_pose_utm is not None]
+    ground_truth = trajectory(frames_gt, np.stack([r.gt_pose_utm for r in frames_gt])) if frames_gt else None
+    # Dead reckoning from the start pose at the first frame, at the frames that have an estimate
+    # (a method may skip frames: GPS without a fix). Rotation about the start, then the UTM offset in float64.
+    odom = torch.as_tensor(np.stack([first_frame.odom_pose, *(r.odom_pose for r in results)]))
+    dr_utm = dead_reckoning(odom, torch.as_tensor(np.array([0.0, 0.0, init_pose[2]]))).numpy()[1:]
+    dr_utm[:, :2] += init_pose[:2]
+    dead = trajectory(results, dr_utm)
+    ate_est = ate(estimate, ground_truth) if ground_truth is not None and len(ground_truth) >= 2 else None
+    ate_dr = ate(dead, ground_truth) if ate_est is not None else None
+
+    plot_path = None
+    if plot:
+        from bevpf_core.localization.plots import plot_run_on_map
+
+        layers = {f"estimate ({spec.method})": estimate}
+        if ground_truth is not None:
+            layers["ground truth"] = ground_truth
+        if spec.method != "dead_reckoning":
+            layers["dead reckoning"] = dead
+        plot_path = plot_run_on_map(geomap, layers, out_dir / "trajectory.png", title=f"{log_path.name}: {spec.method}")
+
+    timings = {
+        key: 1e3 * statistics.median(r.timings_s[key] for r in results) for key in TIMING_KEYS
+    }
+    cache = getattr(getattr(model, "cache", None), "stats", None)
+    summary = {
+        "log": str(log_path),
+        "method": spec.method,
+        "frames": len(first),
+        "rows": len(results),
+        "init_pose_utm": init_pose.tolist(),
+        "ate": None if ate_est is None else ate_est.to_dict(),
+        "ate_dead_reckoning": None if ate_dr is None else ate_dr.to_dict(),
+        "timings_median_ms": timings,
+        "aerial_cache": None
+        if cache is None
+        else {"policy": spec.aerial_cache, "requests": cache.requests, "computed": cache.computed,
+              "reuse_rate": cache.reuse_rate},
+        "threads": torch.get_num_threads(),
+        "device": spec.device,
+    }
+    summary_path = out_dir / "summary.json"
+    summary_path.write_text(json.dumps(summary, indent=2))
+    return RunSummary(
+        out_dir=out_dir,
+        csv_path=csv_path,
+        plot_path=plot_path,
+        config_path=config_path,
+        summary_path=summary_path,
+        frames=len(first),
+        rows=len(results),
+        ate=ate_est,
+        ate_dead_reckoning=ate_dr,
+        timings_median_ms=timings,
+        cache=cache,
+    )

@@ -1,0 +1,608 @@
+"""Training loop of BEV-Patch-Net: `train(...)` is the library entry point of `bevpf train`.
+
+One optimiser step: encode B frames and their aerial crops, score 1 + N candidates per frame, add
+the other frames' positives as cross-batch negatives, and minimise `BevPatchCriterion` with AdamW
+(gradient clipping; autocast + gradient scaling on CUDA). Validation scores the same number of
+candidates on held-out routes with fixed negatives and reports Recall@1/5/10, z-separation and the
+AUROC of σ for top-1 failures (`metrics.RetrievalMetrics`).
+
+Files written to the run folder:
+    config.yaml       the resolved config (model, training, data, device)
+    last.pt           training checkpoint after the latest epoch (and every `checkpoint_every_steps`)
+    best.pt           the training checkpoint with the best `validation.best_metric` (when one is set)
+    weights.pt        weights-only export of best.pt (else last.pt), float16 when `export_half`
+    history.jsonl     one JSON object per epoch: train and validation metrics, timings
+    steps.csv         per step: loss terms, temperature, learning rate, seconds in data / compute
+
+Randomness: the initial weights, dropout and shuffling come from `training.seed` (the global torch
+generator is seeded inside `torch.random.fork_rng`, so the caller's state is restored afterwards);
+samples draw from per-sample generators (see `samples`). Resuming restores the random state too.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+import time
+import warnings
+from collections import deque
+from collections.abc import Iterator
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import torch
+import yaml
+from torch.utils.data import DataLoader, Sampler
+from tqdm import tqdm
+
+from bevpf_core.config.model import ModelConfig
+from bevpf_core.config.training import TrainingConfig
+from bevpf_core.networks.model import BevPatchNet, build_model
+from bevpf_core.networks.patch_sampler import feature_transform
+from bevpf_core.training.checkpoint import (
+    CheckpointError,
+    export_weights,
+    git_revision,
+    read_checkpoint,
+    save_training_checkpoint,
+)
+from bevpf_core.training.losses import BevPatchCriterion, LossTerms
+from bevpf_core.training.metrics import RetrievalMetrics
+from bevpf_core.training.negatives import cross_batch_negative_mask
+from bevpf_core.training.samples import PoseSampleDataset, SampleBatch, WorldData, collate_samples
+
+__all__ = [
+    "AmpSettings",
+    "TrainResult",
+    "amp_settings",
+    "build_optimizer",
+    "build_scheduler",
+    "evaluate",
+    "forward_loss",
+    "resolve_device",
+    "train",
+    "train_step",
+]
+
+
+# ------------------------------------------------------------------------------------------ pieces
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """`"cpu"`, `"cuda"`, `"cuda:N"` or `"auto"` (CUDA when available) as a device; a clear error
+    when CUDA is asked for but absent."""
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: CUDA is not available on this machine (use --device cpu)")
+    return dev
+
+
+@dataclass(frozen=True)
+class AmpSettings:
+    """Mixed precision of a run: autocast on/off, its dtype, and whether gradients are scaled."""
+
+    enabled: bool
+    dtype: torch.dtype
+    scaler: bool
+
+    def autocast(self, device: torch.device):
+        return torch.autocast(device.type, dtype=self.dtype) if self.enabled else nullcontext()
+
+
+def amp_settings(mode: str, device: torch.device) -> AmpSettings:
+    """Resolve `TrainingConfig.amp` for a device (see its description)."""
+    if mode == "off" or (mode == "auto" and device.type != "cuda"):
+        return AmpSettings(False, torch.float32, False)
+    if mode == "auto":
+        mode = "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    if mode == "bf16":
+        return AmpSettings(True, torch.bfloat16, False)
+    if device.type != "cuda":
+        raise ValueError("amp 'fp16' needs a CUDA device (float16 autocast with gradient scaling)")
+    return AmpSettings(True, torch.float16, True)
+
+
+def build_optimizer(model: BevPatchNet, criterion: BevPatchCriterion, config: TrainingConfig) -> torch.optim.AdamW:
+    """AdamW with three parameter groups: trainable backbone weights (lr × `backbone_lr_scale`), the rest
+    of the network (lr), and the temperature (lr × `temperature_lr_scale`, no weight decay)."""
+    backbone, other = [], []
+    for name, param in model.named_parameters():
+        if param.requires_grad:
+            (backbone if ".backbone." in f".{name}" else other).append(param)
+    groups = [{"params": other, "lr": config.lr, "name": "network"}]
+    if backbone:
+        groups.append({"params": backbone, "lr": config.lr * config.backbone_lr_scale, "name": "backbone"})
+    groups.append(
+        {"params": list(criterion.parameters()), "lr": config.lr * config.temperature_lr_scale, "weight_decay": 0.0,
+         "name": "temperature"}
+    )
+    # The fused kernel is several times faster than the per-tensor loop on the CPU as well.
+    return torch.optim.AdamW(groups, lr=config.lr, weight_decay=config.weight_decay, fused=True)
+
+
+def build_scheduler(
+    optimizer: torch.optim.Optimizer, config: TrainingConfig, total_steps: int
+) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warm-up over `warmup_steps`, then cosine decay to 0 at `total_steps` (or constant).
+
+    The factor is a plain function of the step, so a resumed run follows the schedule of its current
+    config (e.g. more epochs) from the step it stopped at.
+    """
+    warmup = config.warmup_steps
+    cosine = config.schedule == "cosine"
+    total = max(int(total_steps), 1)
+
+    def factor(step: int) -> float:
+        if warmup and step < warmup:
+            return (step + 1) / warmup
+        if not cosine:
+            return 1.0
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def forward_loss(
+    model: BevPatchNet,
+    criterion: BevPatchCriterion,
+    batch: SampleBatch,
+    *,
+    config: TrainingConfig,
+    amp: AmpSettings,
+    cross_batch: bool | None = None,
+) -> tuple[LossTerms, torch.Tensor]:
+    """Forward pass and loss of a batch already on its device.
+
+    Args:
+        model, criterion: the network and the objective.
+        batch: the samples.
+        config: negatives settings (cross-batch).
+        amp: mixed precision.
+        cross_batch: override `config.negatives.cross_batch`.
+
+    Returns:
+        The loss terms and the frames' log σ² (B,), detached.
+    """
+    device = batch.rgb.device
+    use_cross = config.negatives.cross_batch if cross_batch is None else cross_batch
+    with amp.autocast(device):
+        bev = model.encode_ground(batch.ground_image(), batch.depth_m, batch.K, batch.T_robot_camera, batch.res_m_per_px)
+        F_aerial = model.encode_aerial(batch.aerial_image())
+    T_local_feat = feature_transform(batch.T_local_crop, 4)
+    cross_mask = None
+    if use_cross and len(batch) > 1:
+        cross_mask = cross_batch_negative_mask(
+            batch.poses_local[:, 0], batch.map_index, config.negatives.cross_batch_min_dist_m
+        )
+    terms = criterion(model, bev, F_aerial, batch.poses_local, T_local_feat, cross_mask)
+    return terms, bev.log_sigma2.detach().float()
+
+
+def train_step(
+    model: BevPatchNet,
+    criterion: BevPatchCriterion,
+    optimizer: torch.optim.Optimizer,
+    batch: SampleBatch,
+    *,
+    config: TrainingConfig,
+    amp: AmpSettings,
+    scaler: torch.amp.GradScaler | None = None,
+) -> tuple[LossTerms, torch.Tensor]:
+    """One optimiser step on a batch already on its device (model in train mode).
+
+    Returns:
+        The loss terms before the step and the frames' log σ².
+    """
+    optimizer.zero_grad(set_to_none=True)
+    terms, log_sigma2 = forward_loss(model, criterion, batch, config=config, amp=amp)
+    if not torch.isfinite(terms.loss):
+        raise FloatingPointError(f"non-finite training loss {float(terms.loss)}; lower training.lr or check the data")
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if scaler is not None:
+        scaler.scale(terms.loss).backward()
+        scaler.unscale_(optimizer)
+    else:
+        terms.loss.backward()
+    if config.grad_clip_norm is not None:
+        torch.nn.utils.clip_grad_norm_(params, config.grad_clip_norm)
+    if scaler is not None:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        optimizer.step()
+    return terms, log_sigma2
+
+
+@torch.no_grad()
+def evaluate(
+    model: BevPatchNet,
+    criterion: BevPatchCriterion,
+    loader: DataLoader,
+    *,
+    config: TrainingConfig,
+    device: torch.device,
+    amp: AmpSettings,
+    desc: str = "validation",
+    progress: bool = True,
+) -> dict[str, float]:
+    """Retrieval metrics of the model on a loader of (unaugmented) samples, and the mean InfoNCE over the
+    in-crop candidates (no cross-batch negatives, so the value does not depend on the batch size).
+
+    Returns:
+        `RetrievalMetrics.compute()` plus `nce`.
+    """
+    was_training = model.training
+    model.eval()
+    metrics = RetrievalMetrics()
+    nce_sum, count = 0.0, 0
+    try:
+        for batch in tqdm(loader, desc=desc, leave=False, disable=not progress, dynamic_ncols=True):
+            batch = batch.to(device)
+            terms, log_sigma2 = forward_loss(model, criterion, batch, config=config, amp=amp, cross_batch=False)
+            metrics.update(terms.scores.cpu().numpy(), log_sigma2.cpu().numpy())
+            nce_sum += float(terms.nce.sum())
+            count += len(batch)
+    finally:
+        model.train(was_training)
+    out = metrics.compute()
+    out["nce"] = nce_sum / max(count, 1)
+    return out
+
+
+class _EpochSampler(Sampler[int]):
+    """A seeded permutation of `range(n)` per epoch, starting at position `start` (to resume mid-epoch)."""
+
+    def __init__(self, n: int, seed: int, epoch: int, start: int = 0) -> None:
+        self.n, self.seed, self.epoch, self.start = n, seed, epoch, start
+
+    def __iter__(self) -> Iterator[int]:
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=gen)[self.start :].tolist())
+
+    def __len__(self) -> int:
+        return self.n - self.start
+
+
+def _loader(
+    dataset: PoseSampleDataset, batch_size: int, *, sampler=None, drop_last: bool, num_workers: int, pin: bool, seed: int
+) -> DataLoader:
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        shuffle=False,
+        drop_last=drop_last,
+        num_workers=num_workers,
+        collate_fn=collate_samples,
+        pin_memory=pin,
+        generator=torch.Generator().manual_seed(seed),  # worker seeds: do not draw from the global generator
+        prefetch_factor=2 if num_workers else None,
+    )
+
+
+# -------------------------------------------------------------------------------------------- train
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What `train` produced.
+
+    Attributes:
+        out_dir: the run folder.
+        last_checkpoint: `last.pt`.
+        best_checkpoint: `best.pt`, or None when no validation metric selected one.
+        weights: the weights-only export.
+        history: per-epoch metrics.
+        steps: optimiser steps taken in total.
+    """
+
+    out_dir: Path
+    last_checkpoint: Path
+    best_checkpoint: Path | None
+    weights: Path
+    history: list[dict[str, Any]]
+    steps: int
+
+
+_STEP_FIELDS = [
+    "step", "epoch", "loss", "match", "nce", "distinct", "temperature", "lr", "recall@1", "data_s", "compute_s"
+]
+
+
+def _write_resolved_config(
+    out_dir: Path, model_config: ModelConfig, config: TrainingConfig, data: Path, device: torch.device, resume: Path | None
+) -> Path:
+    """Write `config.yaml`: everything that defines the run."""
+    path = out_dir / "config.yaml"
+    resolved = {
+        "model": model_config.model_dump(mode="json"),
+        "training": config.model_dump(mode="json"),
+        "data": str(data),
+        "device": str(device),
+        "resume": str(resume) if resume else None,
+        "git_revision": git_revision(),
+    }
+    path.write_text(yaml.safe_dump(resolved, sort_keys=False, allow_unicode=True))
+    return path
+
+
+class _Run:
+    """The mutable state of one training run (network, optimiser, counters, files); `train` drives it."""
+
+    def __init__(
+        self,
+        model_config: ModelConfig,
+        config: TrainingConfig,
+        out_dir: Path,
+        dev: torch.device,
+        amp: AmpSettings,
+        total_steps: int,
+        state: dict[str, Any] | None,
+        progress: bool,
+    ) -> None:
+        self.config = config
+        self.dev = dev
+        self.amp = amp
+        self.progress = progress
+        self.model = build_model(model_config).to(dev)
+        self.criterion = BevPatchCriterion(config.loss).to(dev)
+        self.optimizer = build_optimizer(self.model, self.criterion, config)
+        self.scheduler = build_scheduler(self.optimizer, config, total_steps)
+        self.scaler = torch.amp.GradScaler(dev.type) if amp.scaler else None
+        self.step, self.history = 0, []
+        if state is not None:
+            self.model.load_state_dict(state["model"])
+            self.criterion.load_state_dict(state["criterion"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            if self.scaler is not None and state.get("scaler"):
+                self.scaler.load_state_dict(state["scaler"])
+            torch.set_rng_state(state["torch_rng"])
+            if dev.type == "cuda" and state.get("cuda_rng"):
+                torch.cuda.set_rng_state_all(state["cuda_rng"])
+            self.step, self.history = int(state["step"]), list(state["history"])
+        self.revision = git_revision()
+        self.last_path, self.best_path = out_dir / "last.pt", out_dir / "best.pt"
+        self.history_file = out_dir / "history.jsonl"
+        if state is None:
+            self.history_file.unlink(missing_ok=True)  # a fresh run in an old folder starts a fresh history
+        key = config.validation.best_metric
+        self.best_value = max((h[key] for h in self.history if key and _finite(h.get(key))), default=-math.inf)
+
+    def save(self, epochs_done: int) -> None:
+        save_training_checkpoint(
+            self.last_path, model=self.model, criterion=self.criterion, optimizer=self.optimizer,
+            scheduler=self.scheduler, scaler=self.scaler, training_config=self.config, epoch=epochs_done,
+            step=self.step, history=self.history, revision=self.revision,
+        )
+
+    def train_epoch(
+        self, epoch: int, loader: DataLoader, steps: range, writer: csv.DictWriter, fh: IO[str], stop_at: int | None
+    ) -> dict[str, Any]:
+        """Run the steps `steps` of epoch `epoch`, logging each to `writer`; returns the epoch's train
+        summary and `stopped` (True when `stop_at` steps were reached)."""
+        config, model = self.config, self.model
+        model.train()
+        metrics = RetrievalMetrics()
+        recent: deque[float] = deque(maxlen=25 * config.batch_size)
+        sums = dict.fromkeys(("loss", "match", "distinct", "nce", "data_s", "compute_s"), 0.0)
+        n_steps, stopped = 0, False
+        start = time.perf_counter()
+        bar = tqdm(total=steps.stop, initial=steps.start, desc=f"epoch {epoch + 1}/{config.epochs}",
+                   disable=not self.progress, dynamic_ncols=True, unit="step")
+        batches = iter(loader)
+        tick = time.perf_counter()
+        try:
+            for _ in steps:
+                batch = next(batches).to(self.dev)
+                fetched = time.perf_counter()
+                lr = self.optimizer.param_groups[0]["lr"]
+                terms, log_sigma2 = train_step(model, self.criterion, self.optimizer, batch, config=config,
+                                               amp=self.amp, scaler=self.scaler)
+                self.scheduler.step()
+                self.step += 1
+                done = time.perf_counter()
+                first = (terms.scores[:, 1:] < terms.scores[:, :1]).all(dim=1).float().cpu().tolist()
+                recent.extend(first)
+                metrics.update(terms.scores.cpu().numpy(), log_sigma2.cpu().numpy())
+                row = {
+                    "step": self.step, "epoch": epoch, "loss": float(terms.loss.detach()), "match": float(terms.match),
+                    "nce": float(terms.nce.mean()), "distinct": float(terms.distinct), "temperature": terms.temperature,
+                    "lr": lr, "recall@1": sum(first) / len(first), "data_s": fetched - tick, "compute_s": done - fetched,
+                }
+                writer.writerow(row)
+                for k in sums:
+                    sums[k] += row[k]
+                n_steps += 1
+                if n_steps % config.log_every_steps == 0 or n_steps == 1:
+                    fh.flush()
+                    bar.set_postfix(
+                        loss=f"{row['loss']:.3f}", nce=f"{row['nce']:.2f}", bce=f"{row['distinct']:.3f}",
+                        tau=f"{terms.temperature:.3f}", R1=f"{sum(recent) / len(recent):.2f}", lr=f"{lr:.1e}",
+                        data=f"{row['data_s']:.2f}s", step=f"{row['compute_s']:.2f}s",
+                    )
+                bar.update()
+                if config.checkpoint_every_steps and self.step % config.checkpoint_every_steps == 0:
+                    self.save(epoch)
+                if stop_at is not None and self.step >= stop_at:
+                    stopped = True
+                    break
+                tick = time.perf_counter()
+        except KeyboardInterrupt:
+            bar.close()
+            self.save(epoch)  # resume continues at the next step
+            tqdm.write(f"interrupted at step {self.step}; saved {self.last_path} (continue with --resume)")
+            raise
+        finally:
+            bar.close()
+            del batches
+        elapsed = time.perf_counter() - start
+        summary = metrics.compute()
+        out = {f"train/{k}": v / max(n_steps, 1) for k, v in sums.items()}
+        out.update({f"train/{k}": summary[k] for k in ("recall@1", "recall@5", "z_sep") if k in summary})
+        out["train/samples_per_s"] = n_steps * config.batch_size / max(elapsed, 1e-9)
+        out["stopped"] = stopped
+        return out
+
+    def validate(self, val_sets: dict[str, PoseSampleDataset], pin: bool) -> dict[str, float]:
+        config = self.config
+        out: dict[str, float] = {}
+        start = time.perf_counter()
+        for split, dataset in val_sets.items():
+            loader = _loader(dataset, config.validation.batch_size, drop_last=False,
+                             num_workers=config.num_workers, pin=pin, seed=config.validation.seed)
+            result = evaluate(self.model, self.criterion, loader, config=config, device=self.dev, amp=self.amp,
+                              desc=f"validate {split}", progress=self.progress)
+            out.update({f"{split}/{k}": v for k, v in result.items()})
+        out["val_s"] = time.perf_counter() - start
+        return out
+
+    def finish_epoch(self, entry: dict[str, Any], splits: list[str]) -> None:
+        """Record an epoch: history, `last.pt`, and `best.pt` when the best metric improved."""
+        self.history.append(entry)
+        with self.history_file.open("a") as fh:
+            fh.write(json.dumps(entry) + "\n")
+        if self.progress:
+            tqdm.write(_summary_line(entry, splits))
+        self.save(entry["epoch"])
+        key = self.config.validation.best_metric
+        value = entry.get(key) if key else None
+        if _finite(value) and value > self.best_value:
+            self.best_value = value
+            shutil.copyfile(self.last_path, self.best_path)
+
+
+def train(
+    model_config: ModelConfig,
+    config: TrainingConfig,
+    data: Path | str,
+    out_dir: Path | str,
+    *,
+    device: str | torch.device = "cpu",
+    resume: Path | str | None = None,
+    progress: bool = True,
+    stop_after_steps: int | None = None,
+) -> TrainResult:
+    """Train BEV-Patch-Net on a world's training routes, validating on its held-out splits.
+
+    Args:
+        model_config: the architecture (must equal the checkpoint's when resuming).
+        config: the resolved training config.
+        data: a world manifest (`manifest.yaml` or its folder) with `train` routes and the splits
+            named in `config.validation.splits`.
+        out_dir: the run folder (created; see the module docstring for its files).
+        device: "cpu", "cuda[:N]" or "auto".
+        resume: a `last.pt` / `best.pt` training checkpoint to continue from: weights, optimizer,
+            scheduler, step counter, random state and history are restored, and training goes on at
+            the next step under `config` (which may, e.g., add epochs).
+        progress: show progress bars.
+        stop_after_steps: stop once this many optimiser steps are done in total (a time box: the
+            schedule still follows `config.epochs`, and `last.pt` lets `resume` carry on).
+
+    Returns:
+        A `TrainResult`. On Ctrl-C, `last.pt` is written before the KeyboardInterrupt propagates.
+
+    Raises:
+        FileNotFoundError, ValueError: bad data; `CheckpointError`: a bad resume checkpoint.
+    """
+    data = Path(data)
+    out_dir = Path(out_dir)
+    dev = resolve_device(device)
+    amp = amp_settings(config.amp, dev)
+    resume = Path(resume) if resume is not None else None
+    state = None
+    if resume is not None:
+        state = read_checkpoint(resume)
+        if state["kind"] != "training":
+            raise CheckpointError(f"{resume}: a weights-only export cannot be resumed; give last.pt or best.pt")
+        stored = ModelConfig.model_validate(state["model_config"])
+        if stored.model_dump() != model_config.model_dump():
+            raise CheckpointError(
+                f"{resume}: the checkpoint's model config ('{stored.name}') differs from the requested "
+                f"('{model_config.name}'); resume with the same --model"
+            )
+    world = WorldData.open(data)
+    train_items = world.frames("train", stride=config.frame_stride)
+    if len(train_items) < config.batch_size:
+        raise ValueError(
+            f"{data}: {len(train_items)} training frames (split 'train', stride {config.frame_stride}) are fewer "
+            f"than one batch of {config.batch_size}"
+        )
+    train_set = PoseSampleDataset(world, train_items, model=model_config, config=config, augment=True, seed=config.seed)
+    val_sets = {}
+    for split in config.validation.splits:
+        items = world.evenly_spaced(split, config.validation.max_frames_per_split)
+        if not items:
+            warnings.warn(f"{data}: no frames in validation split '{split}'; skipping it", stacklevel=2)
+            continue
+        val_sets[split] = PoseSampleDataset(
+            world, items, model=model_config, config=config, augment=False, seed=config.validation.seed
+        )
+    steps_per_epoch = len(train_items) // config.batch_size
+    if config.max_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
+    pin = dev.type == "cuda"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_resolved_config(out_dir, model_config, config, data, dev, resume)
+
+    rng_devices = [dev.index or 0] if dev.type == "cuda" else []
+    with torch.random.fork_rng(devices=rng_devices):
+        torch.manual_seed(config.seed)
+        run = _Run(model_config, config, out_dir, dev, amp, steps_per_epoch * config.epochs, state, progress)
+        steps_file = out_dir / "steps.csv"
+        append = state is not None and steps_file.exists()
+        with steps_file.open("a" if append else "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=_STEP_FIELDS)
+            if not append:
+                writer.writeheader()
+            for epoch in range(run.step // steps_per_epoch, config.epochs):
+                skip = run.step - epoch * steps_per_epoch
+                train_set.set_epoch(epoch)
+                sampler = _EpochSampler(len(train_set), config.seed, epoch, start=skip * config.batch_size)
+                loader = _loader(train_set, config.batch_size, sampler=sampler, drop_last=True,
+                                 num_workers=config.num_workers, pin=pin, seed=config.seed * 7919 + epoch)
+                epoch_start = time.perf_counter()
+                summary = run.train_epoch(epoch, loader, range(skip, steps_per_epoch), writer, fh, stop_after_steps)
+                del loader
+                if summary.pop("stopped") and run.step < (epoch + 1) * steps_per_epoch:
+                    run.save(epoch)  # stopped mid-epoch: no epoch entry, resume finishes the epoch
+                    break
+                entry: dict[str, Any] = {"epoch": epoch + 1, "step": run.step, "lr": run.optimizer.param_groups[0]["lr"],
+                                         "temperature": run.criterion.temperature.temperature, **summary}
+                if val_sets and ((epoch + 1) % config.validation.every_epochs == 0 or epoch + 1 == config.epochs):
+                    entry.update(run.validate(val_sets, pin))
+                entry["epoch_s"] = time.perf_counter() - epoch_start
+                run.finish_epoch(entry, list(val_sets))
+                if stop_after_steps is not None and run.step >= stop_after_steps:
+                    break
+        if not run.last_path.exists():  # resumed from a finished run into a new folder: still leave a checkpoint
+            run.save(config.epochs)
+    best = run.best_path if run.best_path.exists() else None
+    weights = export_weights(best or run.last_path, out_dir / "weights.pt", half=config.export_half)
+    world.close()
+    return TrainResult(out_dir, run.last_path, best, weights, run.history, run.step)
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _summary_line(entry: dict[str, Any], splits: list[str]) -> str:
+    parts = [f"epoch {entry['epoch']} (step {entry['step']}): loss {entry['train/loss']:.3f}",
+             f"train R@1 {entry.get('train/recall@1', math.nan):.2f}", f"τ {entry['temperature']:.3f}"]
+    for split in splits:
+        if f"{split}/recall@1" in entry:
+            parts.append(
+                f"{split} R@1/5/10 {entry[f'{split}/recall@1']:.2f}/{entry[f'{split}/recall@5']:.2f}/"
+                f"{entry[f'{split}/recall@10']:.2f} z {entry[f'{split}/z_sep']:.2f} "
+                f"AUROC(σ) {entry[f'{split}/auroc_sigma_fail']:.2f}"
+            )
+    parts.append(f"{entry['train/samples_per_s']:.2f} samples/s")
+    return " | ".join(parts)
