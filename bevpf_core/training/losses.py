@@ -164,6 +164,8 @@ class LossTerms:
         match: the (uncertainty-weighted) InfoNCE term, detached.
         nce: (B,) per-sample InfoNCE, detached.
         distinct: the distinctiveness BCE, detached.
+        distinct_floor: the entropy of the BCE's soft target over the same cells, the least the BCE can be;
+            `distinct − distinct_floor` is the KL divergence of sigmoid(C) from the target (0 = learned).
         scores: (B, 1 + N) in-crop candidate scores (positive first), detached: the input of the metrics.
         cross_negatives: how many cross-batch negatives took part (over the batch).
         temperature: τ.
@@ -173,6 +175,7 @@ class LossTerms:
     match: Tensor
     nce: Tensor
     distinct: Tensor
+    distinct_floor: Tensor
     scores: Tensor
     cross_negatives: int
     temperature: float
@@ -241,7 +244,7 @@ class BevPatchCriterion(nn.Module):
             nce = info_nce(logits, scale, valid)
             match = uncertainty_weighted(nce, bev.log_sigma2) if cfg.uncertainty_weighting else nce.mean()
 
-            distinct = torch.zeros((), device=F_aerial.device)
+            distinct = floor = torch.zeros((), device=F_aerial.device)
             if cfg.distinct_weight > 0:
                 with torch.no_grad():
                     hard = scores[:, 1:].argmax(dim=1) + 1  # the highest-scoring in-crop negative
@@ -249,6 +252,7 @@ class BevPatchCriterion(nn.Module):
                     hard_patches = sample_patches(F_aerial, hard_pose, T_local_feat, bev_hw, bev.res_m_per_px)
                     phi = cell_cosine(bev.G, torch.cat([positive_patches[:, None], hard_patches], dim=1))
                     target = distinctiveness_target(phi[:, 0], phi[:, 1], cfg.distinct_pos_coeff, cfg.distinct_margin_coeff)
+                    floor = distinctiveness_loss(torch.logit(target.clamp(1e-6, 1 - 1e-6))[:, None], target, bev.valid)
                 distinct = distinctiveness_loss(bev.C_logits, target, bev.valid)
             loss = match + cfg.distinct_weight * distinct
         return LossTerms(
@@ -256,6 +260,7 @@ class BevPatchCriterion(nn.Module):
             match=match.detach(),
             nce=nce.detach(),
             distinct=distinct.detach(),
+            distinct_floor=floor,
             scores=scores.detach(),
             cross_negatives=cross_count,
             temperature=float(1.0 / scale.detach()),

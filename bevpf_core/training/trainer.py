@@ -236,23 +236,26 @@ def evaluate(
     in-crop candidates (no cross-batch negatives, so the value does not depend on the batch size).
 
     Returns:
-        `RetrievalMetrics.compute()` plus `nce`.
+        `RetrievalMetrics.compute()` plus `nce` and `distinct_kl` (how far sigmoid(C) is from its
+        self-supervised target, in nats per cell; 0 = learned).
     """
     was_training = model.training
     model.eval()
     metrics = RetrievalMetrics()
-    nce_sum, count = 0.0, 0
+    nce_sum, kl_sum, count = 0.0, 0.0, 0
     try:
         for batch in tqdm(loader, desc=desc, leave=False, disable=not progress, dynamic_ncols=True):
             batch = batch.to(device)
             terms, log_sigma2 = forward_loss(model, criterion, batch, config=config, amp=amp, cross_batch=False)
             metrics.update(terms.scores.cpu().numpy(), log_sigma2.cpu().numpy())
             nce_sum += float(terms.nce.sum())
+            kl_sum += float(terms.distinct - terms.distinct_floor) * len(batch)
             count += len(batch)
     finally:
         model.train(was_training)
     out = metrics.compute()
     out["nce"] = nce_sum / max(count, 1)
+    out["distinct_kl"] = kl_sum / max(count, 1)
     return out
 
 
@@ -312,7 +315,8 @@ class TrainResult:
 
 
 _STEP_FIELDS = [
-    "step", "epoch", "loss", "match", "nce", "distinct", "temperature", "lr", "recall@1", "data_s", "compute_s"
+    "step", "epoch", "loss", "match", "nce", "distinct", "distinct_kl", "temperature", "lr", "recall@1", "data_s",
+    "compute_s",
 ]
 
 
@@ -392,7 +396,7 @@ class _Run:
         model.train()
         metrics = RetrievalMetrics()
         recent: deque[float] = deque(maxlen=25 * config.batch_size)
-        sums = dict.fromkeys(("loss", "match", "distinct", "nce", "data_s", "compute_s"), 0.0)
+        sums = dict.fromkeys(("loss", "match", "distinct", "distinct_kl", "nce", "data_s", "compute_s"), 0.0)
         n_steps, stopped = 0, False
         start = time.perf_counter()
         bar = tqdm(total=steps.stop, initial=steps.start, desc=f"epoch {epoch + 1}/{config.epochs}",
@@ -414,7 +418,8 @@ class _Run:
                 metrics.update(terms.scores.cpu().numpy(), log_sigma2.cpu().numpy())
                 row = {
                     "step": self.step, "epoch": epoch, "loss": float(terms.loss.detach()), "match": float(terms.match),
-                    "nce": float(terms.nce.mean()), "distinct": float(terms.distinct), "temperature": terms.temperature,
+                    "nce": float(terms.nce.mean()), "distinct": float(terms.distinct),
+                    "distinct_kl": float(terms.distinct - terms.distinct_floor), "temperature": terms.temperature,
                     "lr": lr, "recall@1": sum(first) / len(first), "data_s": fetched - tick, "compute_s": done - fetched,
                 }
                 writer.writerow(row)

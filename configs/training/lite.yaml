@@ -1,7 +1,7 @@
 # Training of the `lite` network (configs/model/lite.yaml) from scratch on a synthetic demo world, on CPUs.
 # Schema: bevpf_core.config.training.TrainingConfig. Differences from default.yaml (the published
 # recipe) are marked "lite:"; the rest is the paper / authors' code.
-epochs: 20
+epochs: 6                     # lite: R@1 among 64 saturates within ~400 steps on the demo world; 6 × 772 steps ≈ 1.5 h on 2 idle cores
 max_steps_per_epoch: null
 batch_size: 4
 frame_stride: 1

@@ -79,6 +79,12 @@ def test_distinctiveness_loss_averages_over_valid_cells_only():
     expected = (bce(0.0, 0.25) + bce(2.0, 1.0)) / 2
     assert distinctiveness_loss(logits, target, valid).item() == pytest.approx(expected, rel=1e-6)
     assert distinctiveness_loss(logits, target, torch.zeros_like(valid)).item() == 0.0
+    # Its minimum over C is the target's entropy, reached at C = target.
+    t = torch.full((1, 1, 1), 0.25)
+    entropy = -(0.25 * math.log(0.25) + 0.75 * math.log(0.75))
+    ones = torch.ones(1, 1, 1, 1, dtype=torch.bool)
+    assert distinctiveness_loss(torch.logit(t)[:, None], t, ones).item() == pytest.approx(entropy, rel=1e-5)
+    assert distinctiveness_loss(torch.logit(t)[:, None] + 0.3, t, ones).item() > entropy
 
 
 def test_temperature_starts_at_init_and_is_clamped_at_the_minimum():
@@ -160,7 +166,9 @@ def test_matching_loss_passes_no_gradient_into_the_distinctiveness_map(tiny_mode
     c_grad = 0.0 if bev.C_logits.grad is None else bev.C_logits.grad.abs().sum().item()
     if distinct_weight == 0:
         assert c_grad == 0.0
+        assert terms.distinct.item() == terms.distinct_floor.item() == 0.0
     else:
         assert c_grad > 0.0
+        assert terms.distinct.item() > terms.distinct_floor.item() > 0.0
     assert terms.scores.shape == (B, N)
     assert criterion.temperature.log_scale.grad is not None
