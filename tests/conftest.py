@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from bevpf_core.config.model import ModelConfig
+
 REAL_DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 
 
@@ -26,3 +28,33 @@ def cuda_devices() -> list[str]:
 def device(request) -> torch.device:
     """Each test using this fixture runs on the CPU and, where present, on CUDA."""
     return torch.device(request.param)
+
+
+def _tiny_model_config(**changes) -> ModelConfig:
+    """A network small enough to train in tests: timm's `test_convnext` backbones, 64² ground image,
+    32² BEV (9.6 m at 0.3 m/px), 128² aerial crop (38 m), D = 8."""
+    values = dict(
+        name="tiny",
+        ground_backbone="test_convnext",
+        freeze_ground_backbone=False,
+        ground_image_px=64,
+        ground_hidden_dim=16,
+        lift_upsample=1,
+        bev_cells=32,
+        bev_hidden_dim=16,
+        bev_residual_blocks=2,
+        aerial_backbone="test_convnext",
+        freeze_aerial_backbone=False,
+        aerial_crop_px=128,
+        aerial_proj_dims=(8, 8, 8),
+        feature_dim=8,
+        dropout=0.0,
+    )
+    values.update(changes)
+    return ModelConfig(**values)
+
+
+@pytest.fixture(scope="session")
+def tiny_model_config():
+    """A factory of the tiny network config (keyword arguments override fields)."""
+    return _tiny_model_config

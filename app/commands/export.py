@@ -51,8 +51,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 def load_model(spec: str, seed: int):
     """`(model, source)` of --model: a checkpoint, a registered architecture or a YAML config (seeded weights)."""
     from bevpf_core.config import ConfigError, ModelConfig, load_section
-    from bevpf_core.networks.export import seeded_model
-    from bevpf_core.networks.model import MODEL_CONFIGS
+    from bevpf_core.networks.model import MODEL_CONFIGS, seeded_model
     from bevpf_core.training.checkpoint import load_checkpoint
 
     path = Path(spec)

@@ -59,7 +59,7 @@ from bevpf_core.config.model import ModelConfig
 from bevpf_core.networks.aerial_encoder import AERIAL_FEATURE_STRIDE
 from bevpf_core.networks.bev_grid import bev_index_to_robot, robot_to_bev_index
 from bevpf_core.networks.bev_mapper import lift_feature_pixels
-from bevpf_core.networks.model import BevPatchNet, build_model
+from bevpf_core.networks.model import BevPatchNet
 from bevpf_core.networks.patch_sampler import feature_transform
 from bevpf_core.networks.scoring import ScoreNormalization
 
@@ -78,7 +78,6 @@ __all__ = [
     "onnx_graph_modules",
     "onnxruntime_parity",
     "reference_values",
-    "seeded_model",
     "splat_softmax_scatter",
 ]
 
@@ -156,22 +155,6 @@ class ExportResult:
     graphs: dict[str, GraphExport]
     manifest_path: Path
     manifest: dict[str, Any]
-
-
-def seeded_model(config: ModelConfig | str, seed: int = 0) -> BevPatchNet:
-    """A network with reproducible random weights, in eval mode.
-
-    Module constructors (torch, timm) draw from the global generator and take none of their own, so the
-    construction runs on a forked global state seeded with `seed`; the caller's random stream is untouched.
-
-    Args:
-        config: a `ModelConfig` or a key of `bevpf_core.networks.MODEL_CONFIGS` ("lite", "paper").
-        seed: the weights' seed.
-    """
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        model = build_model(config)
-    return model.eval()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from bevpf_core.networks.bev_mapper import BevMapper
 from bevpf_core.networks.ground_encoder import GroundEncoder
 from bevpf_core.networks.scoring import score_poses
 
-__all__ = ["MODEL_CONFIGS", "BevOutput", "BevPatchNet", "build_model", "lite_config", "model_config", "paper_config"]
+__all__ = ["MODEL_CONFIGS", "BevOutput", "BevPatchNet", "build_model", "lite_config", "model_config", "paper_config", "seeded_model"]
 
 
 @dataclass(frozen=True)
@@ -225,3 +225,19 @@ def model_config(name: str) -> ModelConfig:
 def build_model(config: ModelConfig | str) -> BevPatchNet:
     """A `BevPatchNet` from a config or a registered name."""
     return BevPatchNet(model_config(config) if isinstance(config, str) else config)
+
+
+def seeded_model(config: ModelConfig | str, seed: int = 0) -> BevPatchNet:
+    """A network with reproducible random weights, in eval mode.
+
+    Module constructors (torch, timm) draw from the global generator and take none of their own, so the
+    construction runs on a forked global state seeded with `seed`; the caller's random stream is untouched.
+
+    Args:
+        config: a `ModelConfig` or a key of `bevpf_core.networks.MODEL_CONFIGS` ("lite", "paper").
+        seed: the weights' seed.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = build_model(config)
+    return model.eval()

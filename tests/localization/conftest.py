@@ -8,10 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from bevpf_core.config.model import ModelConfig
 from bevpf_core.data.rosbag_reader import BagLog
 from bevpf_core.geo.geomap import GeoMap
-from bevpf_core.networks.model import BevPatchNet, build_model
+from bevpf_core.networks.model import BevPatchNet, seeded_model
 
 
 def one_route_world(out: Path) -> Path:
@@ -25,33 +24,6 @@ def one_route_world(out: Path) -> Path:
     values["drive"].update(num_train=1, num_seen_test=0, num_unseen_test=0, length_m=(40.0, 50.0))
     generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
     return out
-
-
-def tiny_model_config() -> ModelConfig:
-    """timm's `test_convnext` encoders, 64² ground image, 32² BEV (9.6 m at 0.3 m/px), 128² crop (38.4 m)."""
-    return ModelConfig(
-        name="tiny",
-        ground_backbone="test_convnext",
-        freeze_ground_backbone=False,
-        ground_image_px=64,
-        ground_hidden_dim=16,
-        bev_cells=32,
-        bev_hidden_dim=16,
-        bev_residual_blocks=2,
-        aerial_backbone="test_convnext",
-        freeze_aerial_backbone=False,
-        aerial_crop_px=128,
-        aerial_proj_dims=(8, 8, 8),
-        feature_dim=8,
-        dropout=0.0,
-    )
-
-
-def seeded_model(config: ModelConfig | str, seed: int = 0) -> BevPatchNet:
-    """A network with weights drawn from a seeded generator (the caller's global stream is restored)."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return build_model(config).eval()
 
 
 def save_weights_checkpoint(net: BevPatchNet, path: Path) -> Path:
@@ -90,7 +62,7 @@ def world_log(world):
 
 
 @pytest.fixture(scope="session")
-def tiny_net() -> BevPatchNet:
+def tiny_net(tiny_model_config) -> BevPatchNet:
     return seeded_model(tiny_model_config())
 
 

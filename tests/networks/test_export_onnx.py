@@ -36,9 +36,9 @@ from bevpf_core.networks.export import (
     onnx_graph_modules,
     onnxruntime_parity,
     reference_values,
-    seeded_model,
     splat_softmax_scatter,
 )
+from bevpf_core.networks.model import seeded_model
 from bevpf_core.training.checkpoint import save_training_checkpoint
 
 TOLERANCE = 1e-3  # max |ONNX − PyTorch| asked of every float output (float32 graphs, different kernels)

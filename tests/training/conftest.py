@@ -22,30 +22,6 @@ def small_world(tmp_path_factory) -> Path:
     return out
 
 
-def tiny_model_config(**changes) -> ModelConfig:
-    """A network small enough to train in tests: timm's `test_convnext` backbones, 64² ground image,
-    32² BEV (9.6 m at 0.3 m/px), 128² aerial crop (38 m), D = 8."""
-    values = dict(
-        name="tiny",
-        ground_backbone="test_convnext",
-        freeze_ground_backbone=False,
-        ground_image_px=64,
-        ground_hidden_dim=16,
-        lift_upsample=1,
-        bev_cells=32,
-        bev_hidden_dim=16,
-        bev_residual_blocks=2,
-        aerial_backbone="test_convnext",
-        freeze_aerial_backbone=False,
-        aerial_crop_px=128,
-        aerial_proj_dims=(8, 8, 8),
-        feature_dim=8,
-        dropout=0.0,
-    )
-    values.update(changes)
-    return ModelConfig(**values)
-
-
 def tiny_training_config(**changes) -> TrainingConfig:
     """Training settings that fit the tiny network's 128-px crop and keep runs short."""
     values = dict(
@@ -72,7 +48,7 @@ def seeded():
 
 
 @pytest.fixture
-def tiny_model() -> ModelConfig:
+def tiny_model(tiny_model_config) -> ModelConfig:
     return tiny_model_config()
 
 
