@@ -11,9 +11,15 @@ Usage::
     summary = localize(RunSpec(log_path="bags/route_02", model_path="runs/lite/weights.pt"), config, "out/")
     print(summary.ate.rmse_m)
 
-    # or step by step (the console):
+    # or frame by frame:
     for result in run_localization(log, geomap, localizer, init_pose_utm, csv_path="traj.csv"):
         print(result.timestamp_s, result.pose_utm, result.ess)
+
+    # or stepping back and forth (the console):
+    stepper = RunStepper(log, geomap, localizer)
+    stepper.start(0, init_pose_utm)
+    mark = stepper.checkpoint()
+    stepper.step(); stepper.restore(mark)
 """
 
 from bevpf_core.localization.feature_cache import AerialFeatureCache, AerialFeatures, CacheStats
@@ -31,8 +37,11 @@ from bevpf_core.localization.runner import (
     FrameResult,
     Localizer,
     ParticleFilterLocalizer,
+    ParticleFilterState,
     RunSpec,
+    RunStepper,
     RunSummary,
+    StepperCheckpoint,
     TrajectoryCsvWriter,
     build_localizer,
     localize,
@@ -61,11 +70,14 @@ __all__ = [
     "LearnedObservationModel",
     "Localizer",
     "ParticleFilterLocalizer",
+    "ParticleFilterState",
     "RetrievalConfig",
     "RetrievalObservationModel",
     "RunSpec",
+    "RunStepper",
     "RunSummary",
     "ScoreRecord",
+    "StepperCheckpoint",
     "TrajectoryCsvWriter",
     "build_localizer",
     "localize",

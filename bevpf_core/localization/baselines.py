@@ -68,6 +68,13 @@ class DeadReckoningLocalizer:
     def step(self, frame: Frame, increment: np.ndarray) -> Estimate:
         return self._estimate(frame)
 
+    def save_state(self) -> tuple[Tensor | None, np.ndarray | None]:
+        """The start pose and odometry (all this method carries)."""
+        return self._T_map_robot_0, self._odom_0
+
+    def restore_state(self, state: tuple[Tensor | None, np.ndarray | None]) -> None:
+        self._T_map_robot_0, self._odom_0 = state
+
     def pose_local(self, frame: Frame) -> np.ndarray:
         """(3,) float64 dead-reckoning pose of a frame (after `start`)."""
         if self._T_map_robot_0 is None or self._odom_0 is None:
@@ -100,6 +107,13 @@ class GpsLocalizer:
 
     def step(self, frame: Frame, increment: np.ndarray) -> Estimate | None:
         return self._estimate(frame)
+
+    def save_state(self) -> tuple[Tensor | None, np.ndarray | None]:
+        """The heading's dead-reckoning state (fixes need no state)."""
+        return self._dead_reckoning.save_state()
+
+    def restore_state(self, state: tuple[Tensor | None, np.ndarray | None]) -> None:
+        self._dead_reckoning.restore_state(state)
 
     def _estimate(self, frame: Frame) -> Estimate | None:
         fix = frame.gps

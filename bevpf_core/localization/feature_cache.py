@@ -217,6 +217,7 @@ class AerialFeatureCache:
         self.phase_px = int(phase_px)
         self.stats = CacheStats()
         self._current: AerialFeatures | None = None
+        self._versions = 0  # crops computed so far: every new crop gets a new version
 
     @property
     def crop_side_m(self) -> float:
@@ -231,6 +232,10 @@ class AerialFeatureCache:
     def invalidate(self) -> None:
         """Forget the current crop (e.g. after a relocalisation); the next request computes a new one."""
         self._current = None
+
+    def restore(self, features: AerialFeatures | None) -> None:
+        """Make earlier features the current crop again (stepping back: the next request decides as then)."""
+        self._current = features
 
     def snap_center(self, center_local_xy: np.ndarray) -> np.ndarray:
         """The crop centre nearest to a point whose crop starts on the `phase_px` pixel grid.
@@ -273,8 +278,8 @@ class AerialFeatureCache:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         seconds = time.perf_counter() - start
-        version = 1 if self._current is None else self._current.version + 1
-        self._current = AerialFeatures(F_aerial, T_local_feat, crop, version, seconds)
+        self._versions += 1
+        self._current = AerialFeatures(F_aerial, T_local_feat, crop, self._versions, seconds)
         self.stats.computed += 1
         self.stats.compute_s += seconds
         return self._current

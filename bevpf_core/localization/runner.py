@@ -26,7 +26,7 @@ import math
 import statistics
 import time
 from collections.abc import Iterator, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -34,10 +34,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bevpf_core.config.schema import BevpfConfig
+from bevpf_core.config.schema import BevpfConfig, FilterConfig
 from bevpf_core.data.frame import Frame, Log
 from bevpf_core.filter.particle_filter import FilterState, ParticleFilter, StepInfo
 from bevpf_core.filter.particles import ParticleSet
+from bevpf_core.filter.resampling import systematic_resample
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.geometry import se2
 from bevpf_core.localization.feature_cache import CachePolicy, CacheStats
@@ -51,8 +52,11 @@ __all__ = [
     "FrameResult",
     "Localizer",
     "ParticleFilterLocalizer",
+    "ParticleFilterState",
     "RunSpec",
+    "RunStepper",
     "RunSummary",
+    "StepperCheckpoint",
     "TrajectoryCsvWriter",
     "build_localizer",
     "localize",
@@ -106,6 +110,8 @@ class Estimate:
         timings_s: seconds spent per stage (`TIMING_KEYS` except "load" and "total").
         step_info: the filter's `StepInfo`, or None for non-filter methods.
         particles: the particle set after the step (map-local), or None.
+        observation: the frame's observation (`BevObservation` for BEV-Patch-PF, `RetrievalObservation`
+            for the retrieval PF), or None.
     """
 
     pose_local: np.ndarray
@@ -118,6 +124,7 @@ class Estimate:
     timings_s: Mapping[str, float] = field(default_factory=dict)
     step_info: StepInfo | None = None
     particles: ParticleSet | None = None
+    observation: Any = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,6 +144,7 @@ class FrameResult:
         timings_s: seconds per stage (`TIMING_KEYS`; "total" is the whole frame, reading included).
         step_info: the filter's `StepInfo`, or None.
         particles: the particle set after the step (map-local), or None.
+        observation: the frame's observation (see `Estimate.observation`), or None.
     """
 
     index: int
@@ -153,6 +161,7 @@ class FrameResult:
     timings_s: Mapping[str, float]
     step_info: StepInfo | None = None
     particles: ParticleSet | None = None
+    observation: Any = None
 
     def csv_row(self) -> list[float]:
         """The row of this result in `CSV_COLUMNS` order (NaN for missing values)."""
@@ -186,6 +195,14 @@ class Localizer(Protocol):
         """
         ...
 
+    def save_state(self) -> Any:
+        """An immutable snapshot of everything the method carries between frames."""
+        ...
+
+    def restore_state(self, state: Any) -> None:
+        """Return to a `save_state` snapshot: the next `step` behaves exactly as it did after it."""
+        ...
+
 
 class FrameObservationModel(Protocol):
     """An observation model that turns a `Frame` into its observation (the learned and retrieval models)."""
@@ -199,11 +216,27 @@ class FrameObservationModel(Protocol):
     def log_likelihood(self, poses: Tensor, observation: Any) -> Tensor: ...
 
 
+@dataclass(frozen=True, eq=False)
+class ParticleFilterState:
+    """A `ParticleFilterLocalizer` between two frames (references, no copies: everything is immutable).
+
+    Attributes:
+        filter_state: the filter's state (None before `start`).
+        generator_state: the filter generator's state (`torch.Generator.get_state()`).
+        aerial: the observation model's current aerial crop (`AerialFeatureCache.current`), or None.
+    """
+
+    filter_state: FilterState | None
+    generator_state: Tensor
+    aerial: Any
+
+
 class ParticleFilterLocalizer:
     """`ParticleFilter` + a frame observation model: BEV-Patch-PF (learned model) or the retrieval PF.
 
-    The first frame initialises the particles around the start pose and updates them with that frame's
-    observation (no prediction); every later frame predicts with its odometry increment, then updates.
+    The first frame initialises the particles around the start pose (or takes given particles) and
+    updates them with that frame's observation (no prediction); every later frame predicts with its
+    odometry increment, then updates.
 
     Args:
         pf: the filter (its `observation_model` must be `model`).
@@ -219,16 +252,83 @@ class ParticleFilterLocalizer:
         self.generator = generator
         self.state: FilterState | None = None
 
-    def start(self, frame: Frame, pose_local: np.ndarray) -> Estimate:
-        self.state = self.pf.init(
-            torch.as_tensor(np.asarray(pose_local, dtype=np.float64)), self.generator, timestamp_s=frame.timestamp_s
+    def start(
+        self,
+        frame: Frame,
+        pose_local: np.ndarray,
+        *,
+        sigma_xy_m: float | None = None,
+        sigma_yaw_rad: float | None = None,
+    ) -> Estimate:
+        """Draw the particles around a pose (3,) and update them with the frame.
+
+        Args:
+            frame: the first frame.
+            pose_local: (3,) map-local pose.
+            sigma_xy_m, sigma_yaw_rad: the spread; default the config's `init_sigma_xy_m` / `init_sigma_yaw_rad`.
+        """
+        cfg = self.pf.config
+        sigma = (
+            cfg.init_sigma_xy_m if sigma_xy_m is None else float(sigma_xy_m),
+            cfg.init_sigma_xy_m if sigma_xy_m is None else float(sigma_xy_m),
+            cfg.init_sigma_yaw_rad if sigma_yaw_rad is None else float(sigma_yaw_rad),
         )
+        if not all(math.isfinite(v) and v >= 0 for v in sigma):
+            raise ValueError(f"the initial spread must be finite and non-negative, got {sigma}")
+        self._invalidate_aerial()
+        self.state = self.pf.init(
+            torch.as_tensor(np.asarray(pose_local, dtype=np.float64)),
+            self.generator,
+            timestamp_s=frame.timestamp_s,
+            sigma=sigma,
+        )
+        return self._update(frame, None)
+
+    def start_from_particles(self, frame: Frame, particles: ParticleSet) -> Estimate:
+        """Take a given particle set (e.g. from global initialisation) and update it with the frame."""
+        self._invalidate_aerial()
+        self.state = self.pf.state_from_particles(particles)
         return self._update(frame, None)
 
     def step(self, frame: Frame, increment: np.ndarray) -> Estimate:
         if self.state is None:
             raise RuntimeError("ParticleFilterLocalizer.step before start")
         return self._update(frame, increment)
+
+    def save_state(self) -> ParticleFilterState:
+        cache = getattr(self.model, "cache", None)
+        return ParticleFilterState(
+            filter_state=self.state,
+            generator_state=self.generator.get_state(),
+            aerial=None if cache is None else cache.current,
+        )
+
+    def restore_state(self, state: ParticleFilterState) -> None:
+        self.state = state.filter_state
+        self.generator.set_state(state.generator_state)
+        cache = getattr(self.model, "cache", None)
+        if cache is not None:
+            cache.restore(state.aerial)
+
+    def set_filter_config(self, config: FilterConfig) -> None:
+        """Use new filter parameters from the next step on.
+
+        A new `num_particles` resamples the current set to that count (systematic, equal weights), so
+        the cloud's distribution is kept.
+        """
+        self.pf = ParticleFilter(config, self.pf.device, observation_model=self.model, dtype=self.pf.dtype)
+        state = self.state
+        if state is not None and state.particles.num_particles != config.num_particles:
+            particles = state.particles
+            idx = systematic_resample(particles.log_weights, self.generator, config.num_particles)
+            n = config.num_particles
+            log_w = torch.full((n,), -math.log(n), dtype=particles.log_weights.dtype, device=particles.device)
+            self.state = replace(state, particles=replace(particles, poses=particles.poses[idx], log_weights=log_w))
+
+    def _invalidate_aerial(self) -> None:
+        cache = getattr(self.model, "cache", None)
+        if cache is not None:
+            cache.invalidate()
 
     def _update(self, frame: Frame, increment: np.ndarray | None) -> Estimate:
         assert self.state is not None
@@ -255,6 +355,7 @@ class ParticleFilterLocalizer:
                        "filter": max(step_s - aerial_s - score_s, 0.0)},
             step_info=info,
             particles=self.state.particles,
+            observation=observation,
         )
 
 
@@ -273,6 +374,171 @@ def _check_pose_in_map(pose_utm: np.ndarray, geomap: GeoMap, what: str) -> None:
             f"{what} ({x:.2f}, {y:.2f}) is outside the map's bounds (west {west:.1f}, south {south:.1f}, "
             f"east {east:.1f}, north {north:.1f}, UTM {geomap.zone})"
         )
+
+
+@dataclass(frozen=True, eq=False)
+class StepperCheckpoint:
+    """A `RunStepper` between two frames: restoring it makes the next `step` exactly as it was then.
+
+    Attributes:
+        index: the last frame processed.
+        previous_odom: (3,) odometry pose of that frame.
+        localizer_state: the localizer's `save_state()` (immutable).
+        result: the `FrameResult` of that frame (None when the method had no estimate for it).
+    """
+
+    index: int
+    previous_odom: np.ndarray
+    localizer_state: Any
+    result: FrameResult | None
+
+
+class RunStepper:
+    """Steps a localizer through a log one frame at a time; restartable at any checkpoint.
+
+    The engine of `run_localization` (the CLI and the evaluation) and of the console, which steps,
+    steps back (`checkpoint` / `restore`), re-initialises and seeks.
+
+    Args:
+        log: the recording (random access).
+        geomap: the orthophoto (its `origin_utm` defines the map-local frame).
+        localizer: the method (fresh, or one this stepper started before).
+
+    Attributes:
+        index: the last frame processed (None before `start`).
+        last: the result of that frame (None before `start`, or when the method had no estimate).
+
+    Usage::
+
+        stepper = RunStepper(log, geomap, localizer)
+        first = stepper.start(0, init_pose_utm)
+        mark = stepper.checkpoint()
+        while not stepper.at_end:
+            result = stepper.step()
+        stepper.restore(mark)  # back to frame 0, exactly
+    """
+
+    def __init__(self, log: Log, geomap: GeoMap, localizer: Localizer) -> None:
+        self.log = log
+        self.geomap = geomap
+        self.localizer = localizer
+        self.index: int | None = None
+        self.last: FrameResult | None = None
+        self._previous_odom: np.ndarray | None = None
+
+    @property
+    def at_end(self) -> bool:
+        """The last frame of the log has been processed."""
+        return self.index is not None and self.index >= len(self.log) - 1
+
+    def start(
+        self,
+        index: int,
+        init_pose_utm: np.ndarray,
+        *,
+        sigma_xy_m: float | None = None,
+        sigma_yaw_rad: float | None = None,
+    ) -> FrameResult | None:
+        """(Re)initialise the localizer at frame `index` at a pose and process that frame.
+
+        Args:
+            index: the frame.
+            init_pose_utm: (3,) float64 (easting, northing, θ).
+            sigma_xy_m, sigma_yaw_rad: the initial spread of a particle filter (default: its config's).
+
+        Raises:
+            IndexError: no such frame. ValueError: the pose is not finite or outside the map.
+        """
+        t0 = time.perf_counter()
+        frame = self._frame(index)
+        load_s = time.perf_counter() - t0
+        init = np.asarray(init_pose_utm, dtype=np.float64)
+        if init.shape != (3,) or not np.isfinite(init).all():
+            raise ValueError(f"the initial pose must be a finite (x, y, theta), got {init.tolist()}")
+        _check_pose_in_map(init, self.geomap, "the initial pose")
+        pose_local = np.array([*self.geomap.utm_to_local(init[:2]), float(se2.wrap_angle(torch.tensor(init[2])))])
+        if sigma_xy_m is None and sigma_yaw_rad is None:
+            estimate = self.localizer.start(frame, pose_local)
+        else:
+            if not isinstance(self.localizer, ParticleFilterLocalizer):
+                raise ValueError("an initial spread applies to the particle-filter methods only")
+            estimate = self.localizer.start(frame, pose_local, sigma_xy_m=sigma_xy_m, sigma_yaw_rad=sigma_yaw_rad)
+        return self._record(index, frame, estimate, t0, load_s)
+
+    def start_from_particles(self, index: int, particles: ParticleSet) -> FrameResult | None:
+        """(Re)initialise a particle-filter localizer with given particles (map-local) at frame `index`."""
+        if not isinstance(self.localizer, ParticleFilterLocalizer):
+            raise ValueError("start_from_particles needs a particle-filter method")
+        t0 = time.perf_counter()
+        frame = self._frame(index)
+        load_s = time.perf_counter() - t0
+        return self._record(index, frame, self.localizer.start_from_particles(frame, particles), t0, load_s)
+
+    def step(self) -> FrameResult | None:
+        """Process the next frame (predict with its odometry increment, then update).
+
+        Raises:
+            RuntimeError: before `start`, or after the last frame.
+        """
+        if self.index is None or self._previous_odom is None:
+            raise RuntimeError("RunStepper.step before start")
+        if self.at_end:
+            raise RuntimeError(f"RunStepper.step: frame {self.index} is the last of {len(self.log)}")
+        t0 = time.perf_counter()
+        frame = self.log[self.index + 1]
+        load_s = time.perf_counter() - t0
+        estimate = self.localizer.step(frame, odometry_increment(self._previous_odom, frame.odom_pose))
+        return self._record(self.index + 1, frame, estimate, t0, load_s)
+
+    def checkpoint(self) -> StepperCheckpoint:
+        """The stepper's state now (cheap: references to immutable state)."""
+        if self.index is None or self._previous_odom is None:
+            raise RuntimeError("RunStepper.checkpoint before start")
+        return StepperCheckpoint(self.index, self._previous_odom, self.localizer.save_state(), self.last)
+
+    def restore(self, checkpoint: StepperCheckpoint) -> None:
+        """Return to a checkpoint of this stepper (its localizer's state, frame and result)."""
+        self.localizer.restore_state(checkpoint.localizer_state)
+        self.index = checkpoint.index
+        self._previous_odom = checkpoint.previous_odom
+        self.last = checkpoint.result
+
+    def _frame(self, index: int) -> Frame:
+        if not 0 <= int(index) < len(self.log):
+            raise IndexError(f"frame {index} is outside the log's {len(self.log)} frames")
+        return self.log[int(index)]
+
+    def _record(
+        self, index: int, frame: Frame, estimate: Estimate | None, t0: float, load_s: float = 0.0
+    ) -> FrameResult | None:
+        self.index = int(index)
+        self._previous_odom = np.asarray(frame.odom_pose, dtype=np.float64)
+        if estimate is None:
+            self.last = None
+            return None
+        timings = {key: 0.0 for key in TIMING_KEYS}
+        timings.update(estimate.timings_s)
+        timings["load"] = load_s
+        timings["total"] = time.perf_counter() - t0
+        crop = estimate.crop_center_local_xy
+        self.last = FrameResult(
+            index=self.index,
+            timestamp_s=float(frame.timestamp_s),
+            pose_utm=np.array([*self.geomap.local_to_utm(estimate.pose_local[:2]), estimate.pose_local[2]]),
+            covariance=np.asarray(estimate.covariance, dtype=np.float64),
+            ess=float(estimate.ess),
+            alpha=estimate.alpha,
+            sigma2=estimate.sigma2,
+            crop_center_utm=None if crop is None else self.geomap.local_to_utm(crop),
+            aerial_computed=estimate.aerial_computed,
+            gt_pose_utm=None if frame.gt_pose_utm is None else np.asarray(frame.gt_pose_utm, dtype=np.float64),
+            odom_pose=self._previous_odom,
+            timings_s=timings,
+            step_info=estimate.step_info,
+            particles=estimate.particles,
+            observation=estimate.observation,
+        )
+        return self.last
 
 
 def run_localization(
@@ -305,46 +571,13 @@ def run_localization(
     indices = range(len(log))[start:stop]
     if len(indices) == 0:
         raise ValueError(f"frame range [{start}:{stop}] of a log of {len(log)} frames is empty")
-    init = np.asarray(init_pose_utm, dtype=np.float64)
-    if init.shape != (3,) or not np.isfinite(init).all():
-        raise ValueError(f"the initial pose must be a finite (x, y, theta), got {init.tolist()}")
-    _check_pose_in_map(init, geomap, "the initial pose")
-    init_local = np.array([*geomap.utm_to_local(init[:2]), float(se2.wrap_angle(torch.tensor(init[2])))])
+    stepper = RunStepper(log, geomap, localizer)
     writer = TrajectoryCsvWriter(csv_path) if csv_path is not None else None
     try:
-        previous_odom: np.ndarray | None = None
         for i in indices:
-            t0 = time.perf_counter()
-            frame = log[i]
-            load_s = time.perf_counter() - t0
-            if previous_odom is None:
-                estimate = localizer.start(frame, init_local)
-            else:
-                estimate = localizer.step(frame, odometry_increment(previous_odom, frame.odom_pose))
-            previous_odom = np.asarray(frame.odom_pose, dtype=np.float64)
-            if estimate is None:
+            result = stepper.start(i, init_pose_utm) if i == indices[0] else stepper.step()
+            if result is None:
                 continue
-            timings = {key: 0.0 for key in TIMING_KEYS}
-            timings.update(estimate.timings_s)
-            timings["load"] = load_s
-            timings["total"] = time.perf_counter() - t0
-            crop = estimate.crop_center_local_xy
-            result = FrameResult(
-                index=i,
-                timestamp_s=float(frame.timestamp_s),
-                pose_utm=np.array([*geomap.local_to_utm(estimate.pose_local[:2]), estimate.pose_local[2]]),
-                covariance=np.asarray(estimate.covariance, dtype=np.float64),
-                ess=float(estimate.ess),
-                alpha=estimate.alpha,
-                sigma2=estimate.sigma2,
-                crop_center_utm=None if crop is None else geomap.local_to_utm(crop),
-                aerial_computed=estimate.aerial_computed,
-                gt_pose_utm=None if frame.gt_pose_utm is None else np.asarray(frame.gt_pose_utm, dtype=np.float64),
-                odom_pose=previous_odom,
-                timings_s=timings,
-                step_info=estimate.step_info,
-                particles=estimate.particles,
-            )
             if writer is not None:
                 writer.write(result)
             yield result

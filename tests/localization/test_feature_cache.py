@@ -115,8 +115,11 @@ def test_a_cloud_leaving_the_crop_triggers_a_new_one_and_invalidate_forgets(tiny
     second = cache.get(np.array([25.0, 0.0, 0.0]), moved)
     assert second is not first and second.version == first.version + 1
     cache.invalidate()
-    assert cache.get(np.array([25.0, 0.0, 0.0]), moved).version == 1
+    third = cache.get(np.array([25.0, 0.0, 0.0]), moved)
+    assert third is not second and third.version == second.version + 1  # recomputed; versions never repeat
     assert cache.stats.computed == 3 and cache.stats.requests == 4
+    cache.restore(first)  # stepping back: the earlier crop is current again and reused as then
+    assert cache.current is first and cache.get(np.zeros(3), poses) is first
 
 
 @pytest.mark.parametrize("kwargs, match", [
