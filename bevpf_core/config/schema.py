@@ -49,12 +49,11 @@ class FilterConfig(Schema):
 
 
 class MapConfig(Schema):
-    """The geo-referenced orthophoto."""
+    """The geo-referenced orthophoto (the aerial crop's size is the model's `aerial_crop_px`)."""
 
     path: Path | None = Field(None, description="GeoTIFF of the orthophoto (any CRS; reprojected to UTM).")
     res_m_per_px: float = Field(0.3, gt=0, description="Resolution after reprojection to UTM.")
     cache_dir: Path | None = Field(None, description="Where reprojected maps are cached; None: beside the input.")
-    crop_size_px: int = Field(768, gt=0, description="Side of the aerial crop around the predicted pose.")
 
 
 class TopicsConfig(Schema):

@@ -2,4 +2,3 @@
 path: null              # set per run (--map or --set map.path=...)
 res_m_per_px: 0.3       # paper: 0.3 m/px orthophotos
 cache_dir: null         # null: a ".bevpf-cache" folder beside the GeoTIFF
-crop_size_px: 768       # paper and code: 768 × 768 px aerial crop (230 m at 0.3 m/px)
