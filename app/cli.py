@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.commands import ate, bench, export, log, run, train, world
+from app.commands import ate, bench, export, log, replay, run, train, world
 
-COMMANDS = [ate, log, train, world, run, bench, export]
+COMMANDS = [ate, log, train, world, run, bench, export, replay]
 
 
 def build_parser() -> argparse.ArgumentParser:

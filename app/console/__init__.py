@@ -1,0 +1,12 @@
+"""The localization console: a session runtime that owns the filter, a FastAPI app, a viser map view.
+
+- `app.console.session`: `ConsoleSession` (one worker thread owns the `RunStepper`, the filter and its
+  tensors; everything else sends it commands and reads immutable `SessionSnapshot`s).
+- `app.console.api`: `create_app(session, ...)`, the REST API, the state websocket, the static page
+  and the proxy to the viser server.
+- `app.console.server`: `serve(...)` / `start_console(...)`, which wire viser, the map scene, the
+  session and uvicorn together.
+- `app.console.demo`: the built-in demo (world generated once into a cache, shipped checkpoint).
+
+Nothing is imported here: `bevpf --help` stays fast and the console's dependencies load on use.
+"""

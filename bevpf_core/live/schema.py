@@ -1,0 +1,360 @@
+"""The live-ingest wire format: versioned message headers (pydantic) and the binary framing.
+
+A robot (or `bevpf replay`, or the ROS 2 bridge) streams its sensors to the console over one
+websocket. Every websocket message carries one sensor message:
+
+* **binary**: a 4-byte big-endian unsigned header length `n`, then `n` bytes of UTF-8 JSON (the
+  header), then the payload (the rest of the message: an encoded image, or nothing);
+* **text**: the JSON header alone (for the payload-free types: odometry, camera info, GPS, status).
+
+The header is a JSON object with `"v"` (the schema version, `SCHEMA_VERSION`), `"type"` and the
+fields of that type below. Unknown fields are errors, numbers must be finite, and stamps are integer
+nanoseconds of the robot's clock (the one its odometry uses).
+
+Types and fields (`?`: optional); only `rgb` and `depth` have a payload:
+
+* `rgb`: `stamp_ns`, `encoding` ("jpeg" | "png"), `frame_id`?. Payload: the JPEG / PNG file (8-bit
+  colour or grey).
+* `depth`: `stamp_ns`, `encoding` ("png16" | "float32"), `width`?, `height`? (required for float32),
+  `scale_m_per_unit`? (png16; default: the source config's, 0.001 = mm), `frame_id`?. Payload: a
+  single-channel 16-bit PNG, or `width · height` little-endian float32 metres, row-major.
+* `odometry`: `stamp_ns`, `x`, `y` (m), `yaw` (rad, CCW), `frame_id`?.
+* `camera_info`: `stamp_ns`, `width`, `height`, `K` (3×3, rows), `distortion`?, `T_robot_camera`?
+  (4×4, rows, camera optical → robot), `frame_id`?.
+* `gps`: `stamp_ns`, `latitude_deg`, `longitude_deg`, `altitude_m`?, `cov_en_m2`? (2×2 east/north m²;
+  absent: unknown), `has_fix` (default true), `frame_id`?.
+* `status_request`: the server answers with a `status` message.
+
+Every client message may carry `seq` (an integer the server echoes in its answers). The server sends
+JSON text messages back: `welcome` on connect (its schema version and limits) and `status` (the
+connection's counters and the last rejection), on `status_request` and at most once per status
+interval after a rejection.
+
+Convention:
+    Stamps: int nanoseconds (no float rounding). Odometry poses are planar `(x, y, yaw)` in the
+    odometry frame (x forward, y left, yaw counter-clockwise, radians). `T_robot_camera` maps
+    camera-optical coordinates (z forward, x right, y down) into the robot frame. Depth is metres
+    after scaling; 0, NaN, ±inf (float32) and 65535 (png16) are invalid pixels.
+
+Rejection reasons (`MessageRejected.reason`) are "<where>.<what>" strings: "message.too_large",
+"message.truncated", "message.header_too_large", "message.header_not_json",
+"message.unsupported_version", "message.unknown_type", "<type>.invalid" (a field is missing or
+wrong: the detail names it), "<type>.missing_payload", "<type>.unexpected_payload".
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+
+__all__ = [
+    "AnyHeader",
+    "CameraInfoHeader",
+    "DepthHeader",
+    "GpsHeader",
+    "IngestLimits",
+    "IngestMessage",
+    "MESSAGE_TYPES",
+    "MessageRejected",
+    "OdometryHeader",
+    "RgbHeader",
+    "SCHEMA_VERSION",
+    "StatusReply",
+    "StatusRequest",
+    "Welcome",
+    "decode_message",
+    "decode_server_message",
+    "encode_message",
+]
+
+#: The version of this wire format; a message with another `"v"` is rejected.
+SCHEMA_VERSION = 1
+_HEADER_LENGTH = struct.Struct(">I")
+_MAX_STAMP_NS = 2**63 - 1
+
+
+class MessageRejected(ValueError):
+    """A message (or its payload) was refused; `reason` is a stable "<where>.<what>" name.
+
+    Attributes:
+        reason: e.g. "message.truncated", "rgb.corrupt", "odometry.jump".
+        detail: what was wrong, in words, naming the field.
+    """
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+class IngestLimits(BaseModel):
+    """Size limits of the ingest endpoint and its decoders (every one is checked before allocating)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    max_message_bytes: int = Field(16 * 2**20, gt=0, description="Largest websocket message accepted.")
+    max_header_bytes: int = Field(64 * 2**10, gt=0, description="Largest JSON header.")
+    max_width_px: int = Field(4096, gt=0, description="Widest image decoded.")
+    max_height_px: int = Field(4096, gt=0, description="Tallest image decoded.")
+    max_pixels: int = Field(4096 * 3072, gt=0, description="Most pixels of an image decoded.")
+
+
+# ------------------------------------------------------------------------------------- headers
+
+_Stamp = Annotated[int, Field(ge=0, le=_MAX_STAMP_NS, description="Robot-clock stamp, integer nanoseconds.")]
+_FrameId = Annotated[str | None, Field(None, max_length=256, description="The sender's frame name.")]
+_Matrix3 = Annotated[list[Annotated[list[float], Field(min_length=3, max_length=3)]], Field(min_length=3, max_length=3)]
+_Matrix4 = Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]], Field(min_length=4, max_length=4)]
+_Matrix2 = Annotated[list[Annotated[list[float], Field(min_length=2, max_length=2)]], Field(min_length=2, max_length=2)]
+
+
+class _Header(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
+
+    v: Literal[1] = SCHEMA_VERSION
+    seq: int | None = Field(None, ge=0, le=_MAX_STAMP_NS, description="Client sequence number, echoed back.")
+
+
+class RgbHeader(_Header):
+    """A colour image; the payload is the encoded file."""
+
+    type: Literal["rgb"] = "rgb"
+    stamp_ns: _Stamp
+    encoding: Literal["jpeg", "png"]
+    frame_id: _FrameId = None
+
+
+class DepthHeader(_Header):
+    """A depth image registered to the colour camera; the payload is a 16-bit PNG or raw float32."""
+
+    type: Literal["depth"] = "depth"
+    stamp_ns: _Stamp
+    encoding: Literal["png16", "float32"]
+    width: int | None = Field(None, gt=0, le=65535, description="Pixels per row (required for float32).")
+    height: int | None = Field(None, gt=0, le=65535, description="Rows (required for float32).")
+    scale_m_per_unit: float | None = Field(
+        None, gt=0, le=1.0, description="Metres per png16 unit; None: the source config's (0.001 = mm by default)."
+    )
+    frame_id: _FrameId = None
+
+    @model_validator(mode="after")
+    def _size_for_float(self) -> DepthHeader:
+        if self.encoding == "float32" and (self.width is None or self.height is None):
+            raise ValueError("float32 depth needs width and height")
+        return self
+
+
+class OdometryHeader(_Header):
+    """A planar odometry pose of the robot in the odometry frame."""
+
+    type: Literal["odometry"] = "odometry"
+    stamp_ns: _Stamp
+    x: float = Field(description="Metres, odometry frame.")
+    y: float = Field(description="Metres, odometry frame.")
+    yaw: float = Field(description="Radians, counter-clockwise.")
+    frame_id: _FrameId = None
+
+
+class CameraInfoHeader(_Header):
+    """Intrinsics (and optionally the extrinsic) of the colour camera."""
+
+    type: Literal["camera_info"] = "camera_info"
+    stamp_ns: _Stamp
+    width: int = Field(gt=0, le=65535)
+    height: int = Field(gt=0, le=65535)
+    K: _Matrix3 = Field(description="3×3 pinhole intrinsics, rows.")
+    distortion: list[float] | None = Field(None, max_length=16, description="Distortion coefficients (unused).")
+    T_robot_camera: _Matrix4 | None = Field(None, description="4×4 rigid camera-optical → robot transform, rows.")
+    frame_id: _FrameId = None
+
+
+class GpsHeader(_Header):
+    """A GNSS fix (WGS 84)."""
+
+    type: Literal["gps"] = "gps"
+    stamp_ns: _Stamp
+    latitude_deg: float = Field(ge=-90, le=90)
+    longitude_deg: float = Field(ge=-180, le=180)
+    altitude_m: float | None = None
+    cov_en_m2: _Matrix2 | None = Field(None, description="2×2 east/north covariance (m²); None: unknown.")
+    has_fix: bool = True
+    frame_id: _FrameId = None
+
+
+class StatusRequest(_Header):
+    """Ask the server for a `status` answer (it comes after every earlier message was handled)."""
+
+    type: Literal["status_request"] = "status_request"
+
+
+class Welcome(_Header):
+    """Server → client on connect."""
+
+    type: Literal["welcome"] = "welcome"
+    schema_version: int = SCHEMA_VERSION
+    max_message_bytes: int
+    max_header_bytes: int
+
+
+class StatusReply(_Header):
+    """Server → client: the connection's counters (and the assembler's, where it feeds one).
+
+    Attributes:
+        received: messages received on this connection.
+        rejected: reason → messages refused on this connection (parsing, decoding and assembling).
+        last_rejection: {"reason", "detail", "seq"} of the last refusal, or None.
+        assembler: `AssemblerStats.to_dict()` of the sink, or None when the sink is not an assembler.
+    """
+
+    type: Literal["status"] = "status"
+    received: int
+    rejected: dict[str, int]
+    last_rejection: dict[str, Any] | None = None
+    assembler: dict[str, Any] | None = None
+
+
+#: Any client → server header.
+AnyHeader = RgbHeader | DepthHeader | OdometryHeader | CameraInfoHeader | GpsHeader | StatusRequest
+#: The client → server message types.
+MESSAGE_TYPES: dict[str, type[_Header]] = {
+    "rgb": RgbHeader,
+    "depth": DepthHeader,
+    "odometry": OdometryHeader,
+    "camera_info": CameraInfoHeader,
+    "gps": GpsHeader,
+    "status_request": StatusRequest,
+}
+_WITH_PAYLOAD = ("rgb", "depth")
+_SERVER_TYPES: TypeAdapter[Welcome | StatusReply] = TypeAdapter(
+    Annotated[Welcome | StatusReply, Field(discriminator="type")]
+)
+
+
+@dataclass(frozen=True, eq=False)
+class IngestMessage:
+    """One parsed client message.
+
+    Attributes:
+        header: the validated header (`RgbHeader`, `DepthHeader`, `OdometryHeader`,
+            `CameraInfoHeader`, `GpsHeader` or `StatusRequest`).
+        payload: the bytes after the header (empty for the payload-free types).
+    """
+
+    header: AnyHeader
+    payload: bytes = b""
+
+    @property
+    def type(self) -> str:
+        return self.header.type
+
+    def encode(self) -> bytes:
+        """The binary websocket message (`encode_message`)."""
+        return encode_message(self.header, self.payload)
+
+
+# ------------------------------------------------------------------------------------- framing
+
+
+def encode_message(header: BaseModel, payload: bytes = b"") -> bytes:
+    """Frame a header and its payload as one binary websocket message.
+
+    Args:
+        header: any header model of this module.
+        payload: the encoded image (rgb, depth), else empty.
+
+    Returns:
+        `uint32 big-endian len(json) · json · payload`.
+    """
+    body = header.model_dump_json(exclude_none=True).encode("utf-8")
+    return _HEADER_LENGTH.pack(len(body)) + body + bytes(payload)
+
+
+def _split(data: bytes | str, limits: IngestLimits) -> tuple[bytes, bytes]:
+    if isinstance(data, str):
+        raw = data.encode("utf-8")
+        if len(raw) > limits.max_header_bytes:
+            raise MessageRejected(
+                "message.header_too_large", f"text message of {len(raw)} B exceeds {limits.max_header_bytes} B"
+            )
+        return raw, b""
+    if len(data) > limits.max_message_bytes:
+        raise MessageRejected(
+            "message.too_large", f"message of {len(data)} B exceeds max_message_bytes = {limits.max_message_bytes}"
+        )
+    if len(data) < _HEADER_LENGTH.size:
+        raise MessageRejected("message.truncated", f"binary message of {len(data)} B has no 4-byte header length")
+    (n,) = _HEADER_LENGTH.unpack_from(data)
+    if n > limits.max_header_bytes:
+        raise MessageRejected(
+            "message.header_too_large", f"header length {n} B exceeds max_header_bytes = {limits.max_header_bytes}"
+        )
+    if _HEADER_LENGTH.size + n > len(data):
+        raise MessageRejected(
+            "message.truncated", f"header length {n} B but only {len(data) - _HEADER_LENGTH.size} B follow"
+        )
+    end = _HEADER_LENGTH.size + n
+    return bytes(data[_HEADER_LENGTH.size : end]), bytes(data[end:])
+
+
+def _field_errors(err: ValidationError) -> str:
+    parts = []
+    for e in err.errors(include_url=False)[:5]:
+        loc = ".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and p in MESSAGE_TYPES)) or "(header)"
+        parts.append(f"field '{loc}': {e['msg']}")
+    return "; ".join(parts)
+
+
+def decode_message(data: bytes | str, limits: IngestLimits | None = None) -> IngestMessage:
+    """Parse one websocket message (binary framed, or a text JSON header).
+
+    Args:
+        data: the message as received.
+        limits: size limits (defaults: `IngestLimits()`).
+
+    Returns:
+        The `IngestMessage`.
+
+    Raises:
+        MessageRejected: with one of the reasons in the module docstring; the detail names the field.
+    """
+    limits = limits or IngestLimits()
+    raw_header, payload = _split(data, limits)
+    try:
+        obj = json.loads(raw_header)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MessageRejected("message.header_not_json", f"the header is not UTF-8 JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageRejected("message.header_not_json", f"the header is a JSON {type(obj).__name__}, not an object")
+    version = obj.get("v")
+    if version != SCHEMA_VERSION:
+        raise MessageRejected(
+            "message.unsupported_version", f"field 'v' is {version!r}; this server speaks schema {SCHEMA_VERSION}"
+        )
+    kind = obj.get("type")
+    schema = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if schema is None:
+        raise MessageRejected(
+            "message.unknown_type", f"field 'type' is {kind!r}; expected one of {', '.join(MESSAGE_TYPES)}"
+        )
+    try:
+        header = schema.model_validate(obj)
+    except ValidationError as err:
+        raise MessageRejected(f"{kind}.invalid", _field_errors(err)) from None
+    if kind in _WITH_PAYLOAD and not payload:
+        raise MessageRejected(f"{kind}.missing_payload", f"a {kind} message needs the encoded image after the header")
+    if kind not in _WITH_PAYLOAD and payload:
+        raise MessageRejected(f"{kind}.unexpected_payload", f"a {kind} message has no payload, got {len(payload)} B")
+    return IngestMessage(header, payload)
+
+
+def decode_server_message(data: bytes | str) -> Welcome | StatusReply:
+    """Parse a server → client message (`welcome` or `status`).
+
+    Raises:
+        ValueError: not one of them (the pydantic error names the field).
+    """
+    return _SERVER_TYPES.validate_json(data)
