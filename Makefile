@@ -15,8 +15,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The web console on the built-in demo (the world is generated on the first start); Ctrl+C stops it.
 demo: setup
-	$(BIN)/python -m app.sim_demo
+	$(BIN)/bevpf console
 
 # pytest exits 5 when it collects no test; that is reported, not hidden.
 test: setup

@@ -19,7 +19,7 @@ import multiprocessing
 import os
 import queue
 import shutil
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -448,6 +448,7 @@ def generate_world(
     workers: int = 2,
     progress: bool = True,
     overwrite: bool = False,
+    routes: Sequence[str] | None = None,
 ) -> Manifest:
     """Generate a world and write it to `out_dir` (see the module docstring for the layout).
 
@@ -459,25 +460,45 @@ def generate_world(
         progress: show progress bars.
         overwrite: replace a world already in `out_dir` (only the files a world consists of are
             removed); otherwise such a folder is an error.
+        routes: names of the routes to render (e.g. ``["route_06"]``); None: all of them. Every route
+            is still planned, so a route written alone is the same (name, stamps, frames and
+            `frames_sha256`) as in the whole world; the manifest and the contact sheet list only the
+            routes written.
 
     Returns:
         The manifest, also written to `out_dir/manifest.yaml`.
 
     Raises:
         FileExistsError: `out_dir` holds a world and `overwrite` is False.
-        ValueError: the config cannot make a world (too small for its trails or routes).
+        ValueError: the config cannot make a world (too small for its trails or routes), or `routes`
+            names a route the world does not have (checked before any file is written).
     """
     from bevpf_core.data.world.contact_sheet import write_contact_sheet
     from bevpf_core.geo.geotiff import save_geotiff
 
     config = preset(preset_or_config) if isinstance(preset_or_config, str) else preset_or_config
     out_dir = Path(out_dir)
+    if routes is not None and (isinstance(routes, str) or not routes):
+        raise ValueError(f"routes: expected a non-empty list of route names (e.g. ['route_06']), got {routes!r}")
     _prepare_out_dir(out_dir, overwrite)
     steps = tqdm(total=5, desc="world", unit="step", disable=not progress)
 
     steps.set_postfix_str("terrain, trails, cover")
     assets, top_view = prepare_world(config, seed)
     world = assets.world
+    # Plan every route (each draws from its own stream), so a route keeps its name, stamps and
+    # frames whichever subset is written; check the names before anything is written.
+    planned = plan_routes(world.trails, config.drive, config.camera.rate_hz, seed)
+    selected = list(range(len(planned)))
+    if routes is not None:
+        by_name = {r.name: i for i, r in enumerate(planned)}
+        unknown = [name for name in routes if name not in by_name]
+        if unknown:
+            raise ValueError(
+                f"routes: {', '.join(map(repr, unknown))} not in the {config.name!r} world "
+                f"(its routes: {', '.join(by_name)})"
+            )
+        selected = sorted({by_name[name] for name in routes})
     steps.update()
     steps.set_postfix_str("orthophoto")
     ortho: Orthophoto = render_orthophoto(world, assets.textures, top_view)
@@ -495,11 +516,11 @@ def generate_world(
     steps.update()
 
     steps.set_postfix_str("routes")
-    routes = plan_routes(world.trails, config.drive, config.camera.rate_hz, seed)
-    sensors = [route_sensors(world, r) for r in routes]
+    route_list = [planned[i] for i in selected]
+    sensors = [route_sensors(world, r) for r in route_list]
     (out_dir / BAGS_DIR).mkdir()
     jobs = []
-    for i, (route, sens) in enumerate(zip(routes, sensors, strict=True)):
+    for i, route, sens in zip(selected, route_list, sensors, strict=True):
         metadata = {
             "world": config.name,
             "seed": seed,
@@ -526,7 +547,7 @@ def generate_world(
     steps.update()
 
     steps.set_postfix_str("contact sheet")
-    write_contact_sheet(out_dir / CONTACT_SHEET_NAME, assets, ortho, routes)
+    write_contact_sheet(out_dir / CONTACT_SHEET_NAME, assets, ortho, route_list)
     steps.update()
     steps.close()
 
@@ -534,7 +555,7 @@ def generate_world(
     grid = world.cover.grid
     region_names = {REGION_TRAIN: "train", REGION_UNSEEN: "unseen", REGION_NONE: "none"}
     entries = []
-    for job, route, sens, digest in zip(jobs, routes, sensors, digests, strict=True):
+    for job, route, sens, digest in zip(jobs, route_list, sensors, digests, strict=True):
         under = sample_nearest(ortho.canopy, grid, route.pose_local[:, 0], route.pose_local[:, 1])
         entries.append(
             RouteEntry(

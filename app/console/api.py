@@ -1,0 +1,740 @@
+"""The console's web app: REST API, state websocket, the operator page, and a proxy to viser.
+
+`create_app(session, viser_url=..., web_assets_dir=...)` returns a FastAPI app that serves, on one
+origin:
+
+- ``/`` — the operator page (`web_assets/index.html`) and ``/assets/*`` (the rest of `web_assets/`);
+- ``/api/...`` — the REST API (OpenAPI at ``/docs``); every command route sends one command to the
+  `ConsoleSession` and answers with the state after it (the small JSON of ``GET /api/state``);
+- ``/api/stream`` — a websocket pushing that state JSON whenever the snapshot version changes (any
+  number of browsers can watch one session);
+- ``/viser/`` — the viser client and its websocket, proxied to a viser server that listens on
+  loopback only.
+
+Why a proxy and how it works under the prefix: viser (1.1.1) cannot be mounted into FastAPI (it runs
+its own `websockets` server, which also serves its single-file client, `client/build/index.html`).
+The client connects its websocket to its own page URL with ``http`` → ``ws`` and the trailing slash
+stripped (`getDefaultServerFromUrl` in viser's `client/src/App.tsx`), so a page loaded from
+``/viser/`` connects to ``ws://<host>/viser``: that route (and ``/viser/``) is proxied to the viser
+server with the ``viser-v1.1.1`` subprotocol passed through; HTTP requests under ``/viser/`` are
+forwarded with httpx. One origin means one port to open and one place for authentication, and viser
+itself is never reachable from outside.
+
+Errors of a command come back as 4xx with ``{"detail": "<what was wrong>"}``: 400 bad arguments
+(a pose off the map, an unknown parameter), 404 no such log / panel, 409 not possible now (stepping
+before initialising, a seek interrupted), 501 not available (global localisation without its module).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib.util
+import json
+import logging
+import math
+import time
+from collections import OrderedDict
+from collections.abc import AsyncIterator
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from fastapi import Body, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+
+from app.console.session import (
+    CommandError,
+    ConsoleSession,
+    GlobalLocalise,
+    Initialise,
+    Interrupted,
+    LoadLog,
+    NotAvailable,
+    NotReady,
+    Pause,
+    Play,
+    Rerun,
+    Reset,
+    ResetParams,
+    Seek,
+    SessionSnapshot,
+    SetParams,
+    SetSpeed,
+    StepBack,
+    StepForward,
+)
+from bevpf_core.config.schema import FilterConfig
+from bevpf_core.localization.runner import CSV_COLUMNS
+
+__all__ = ["PANEL_NAMES", "create_app", "state_dict"]
+
+logger = logging.getLogger("bevpf.console")
+
+PANEL_NAMES = ("rgb", "depth", "bev_c", "bev_g", "aerial_f", "likelihood")
+COMMAND_WAIT_S = 30.0
+"""How long a command route waits for the session before answering 202 with the state so far."""
+_PANEL_CACHE_ENTRIES = 24
+_STREAM_MIN_INTERVAL_S = 0.03  # at most ~30 state messages per second per client
+_VISER_WS_MAX_BYTES = 64 * 2**20  # viser's own limit is 50 MB (get_render)
+
+
+# ------------------------------------------------------------------------------------------- models
+
+
+class PoseModel(BaseModel):
+    """A pose in UTM: easting x and northing y in metres, heading theta in radians counter-clockwise from east."""
+
+    x: float
+    y: float
+    theta: float
+
+
+class EstimateModel(PoseModel):
+    """The filter's estimate at the current frame."""
+
+    cov: list[list[float | None]] = Field(description="3×3 covariance of (x, y, theta): m², m·rad, rad².")
+    lat: float = Field(description="WGS 84 latitude of (x, y), degrees.")
+    lon: float = Field(description="WGS 84 longitude of (x, y), degrees.")
+
+
+class MapInfoModel(BaseModel):
+    """The orthophoto's extent (UTM metres) and its map-local frame (local = UTM − origin)."""
+
+    west: float
+    south: float
+    east: float
+    north: float
+    epsg: int
+    origin: list[float]
+    res_m_per_px: float
+
+
+class ProgressModel(BaseModel):
+    done: int
+    total: int
+
+
+class StateModel(BaseModel):
+    """The session's state (also what ``/api/stream`` pushes). Missing values are null."""
+
+    version: int = Field(description="Increases with every change.")
+    log_name: str
+    log_path: str
+    num_frames: int
+    frame_index: int | None = Field(description="The last processed frame; null before initialisation.")
+    cursor_frame: int = Field(description="The frame shown (where an initialisation starts before the first step).")
+    timestamp_s: float | None = Field(description="Stamp of the frame shown (the log's clock), s.")
+    time_from_start_s: float | None = Field(description="Seconds since the log's first frame.")
+    playing: bool
+    speed: float
+    status: Literal["idle", "ready", "playing", "at_end", "error"]
+    message: str | None
+    events: list[str]
+    progress: ProgressModel | None = Field(description="Frames done / total of a running forward seek.")
+    achieved_rate_hz: float | None = Field(description="Frames per second during playback.")
+    log_rate_hz: float | None
+    init_frame: int | None
+    earliest_frame: int | None = Field(description="The earliest frame step back / seek back can reach.")
+    estimate: EstimateModel | None
+    gt: PoseModel | None = Field(description="Ground truth at the frame shown, if the log has it.")
+    error_m: float | None = Field(description="Planar distance of the estimate from the ground truth, m.")
+    ess: float | None
+    alpha: float | None
+    sigma2: float | None
+    num_particles: int
+    params: FilterConfig
+    crop_center: list[float] | None = Field(description="UTM centre of the aerial crop scored on.")
+    map: MapInfoModel
+    global_localise_available: bool
+
+
+class HealthModel(BaseModel):
+    status: Literal["ok"]
+    version: int
+    log_name: str
+    worker_alive: bool
+    uptime_s: float
+
+
+class EstimateResponse(BaseModel):
+    frame_index: int | None
+    timestamp_s: float | None
+    estimate: EstimateModel | None
+    gt: PoseModel | None
+    error_m: float | None
+
+
+class TrajectoryModel(BaseModel):
+    """The trajectory up to the current frame; rows in the order of `columns` (`runner.CSV_COLUMNS`)."""
+
+    columns: list[str]
+    frames: list[int]
+    rows: list[list[float | None]]
+
+
+class HistoryModel(BaseModel):
+    """Per-frame series for the time plots (UTM poses as [x, y, theta]); null where unknown."""
+
+    frame: list[int]
+    t: list[float]
+    est_utm: list[list[float | None]]
+    gt_utm: list[list[float | None]]
+    odom_utm: list[list[float | None]]
+    gps_utm: list[list[float | None]]
+    ess: list[float | None]
+    alpha: list[float | None]
+    sigma2: list[float | None]
+    error_m: list[float | None]
+
+
+class ParamsModel(BaseModel):
+    params: FilterConfig = Field(description="The live filter parameters.")
+    config: FilterConfig = Field(description="The parameters of the config files (what reset returns to).")
+    changed: list[str] = Field(description="Keys whose live value differs from the config.")
+
+
+class InitRequest(BaseModel):
+    """Initialise the filter at the current frame around a pose."""
+
+    x: float = Field(description="UTM easting (m) for frame=utm; longitude (deg) for frame=latlon.")
+    y: float = Field(description="UTM northing (m) for frame=utm; latitude (deg) for frame=latlon.")
+    theta: float = Field(description="Heading, radians counter-clockwise from (grid) east.")
+    frame: Literal["utm", "latlon"] = "utm"
+    sigma_xy_m: float | None = Field(None, ge=0, description="Position spread (std, m); default the parameters'.")
+    sigma_yaw_rad: float | None = Field(None, ge=0, description="Heading spread (std, rad); default the parameters'.")
+
+
+class SeekRequest(BaseModel):
+    """Exactly one of `frame` and `time_s`."""
+
+    frame: int | None = Field(None, description="Frame index.")
+    time_s: float | None = Field(None, description="Seconds since the log's first frame.")
+
+
+class SpeedRequest(BaseModel):
+    factor: float = Field(description="Playback speed, 1 = the log's own rate (0 < factor ≤ 100).")
+
+
+class LogRequest(BaseModel):
+    path: str = Field(description="A log under the data root (relative to it, or absolute).")
+
+
+class LogEntryModel(BaseModel):
+    path: str
+    name: str
+    kind: str
+    size_bytes: int
+    split: str | None = None
+    route: str | None = None
+
+
+class LogsModel(BaseModel):
+    data_root: str | None
+    current: str
+    logs: list[LogEntryModel]
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe: NaN / ±inf → None, numpy → Python, recursively."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _clean(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _pose(pose: np.ndarray | None) -> dict[str, float] | None:
+    if pose is None or not np.isfinite(pose).all():
+        return None
+    return {"x": float(pose[0]), "y": float(pose[1]), "theta": float(pose[2])}
+
+
+def _estimate(snapshot: SessionSnapshot, session: ConsoleSession) -> dict[str, Any] | None:
+    result = snapshot.result
+    if result is None:
+        return None
+    geomap = session.geomap
+    lat, lon = geomap.local_to_latlon(geomap.utm_to_local(result.pose_utm[:2]))
+    return {**_pose(result.pose_utm), "cov": result.covariance.tolist(), "lat": float(lat), "lon": float(lon)}
+
+
+def state_dict(snapshot: SessionSnapshot, session: ConsoleSession) -> dict[str, Any]:
+    """The small state JSON of a snapshot (`StateModel`; NaN → null)."""
+    result, frame = snapshot.result, snapshot.frame
+    geomap = session.geomap
+    west, south, east, north = geomap.bounds_utm
+    gt = result.gt_pose_utm if result is not None else (frame.gt_pose_utm if frame is not None else None)
+    error = None
+    if result is not None and gt is not None:
+        error = float(np.hypot(*(result.pose_utm[:2] - gt[:2])))
+    particles = None if result is None else result.particles
+    data = {
+        "version": snapshot.version,
+        "log_name": snapshot.log_name,
+        "log_path": snapshot.log_path,
+        "num_frames": snapshot.num_frames,
+        "frame_index": snapshot.frame_index,
+        "cursor_frame": snapshot.cursor_frame,
+        "timestamp_s": snapshot.timestamp_s,
+        "time_from_start_s": None if snapshot.timestamp_s is None else snapshot.timestamp_s - snapshot.log_start_s,
+        "playing": snapshot.playing,
+        "speed": snapshot.speed,
+        "status": snapshot.status,
+        "message": snapshot.message,
+        "events": list(snapshot.events),
+        "progress": None if snapshot.progress is None
+        else {"done": snapshot.progress[0], "total": snapshot.progress[1]},
+        "achieved_rate_hz": snapshot.achieved_rate_hz,
+        "log_rate_hz": snapshot.log_rate_hz,
+        "init_frame": snapshot.init_frame,
+        "earliest_frame": snapshot.earliest_frame,
+        "estimate": _estimate(snapshot, session),
+        "gt": _pose(gt),
+        "error_m": error,
+        "ess": None if result is None else result.ess,
+        "alpha": None if result is None else result.alpha,
+        "sigma2": None if result is None else result.sigma2,
+        "num_particles": particles.num_particles if particles is not None else snapshot.params.num_particles,
+        "params": snapshot.params.model_dump(mode="json"),
+        "crop_center": None if result is None or result.crop_center_utm is None else result.crop_center_utm.tolist(),
+        "map": {"west": west, "south": south, "east": east, "north": north, "epsg": geomap.epsg,
+                "origin": geomap.origin_utm.tolist(), "res_m_per_px": geomap.res_m_per_px},
+        "global_localise_available": session.global_localise_available,
+    }
+    return _clean(data)
+
+
+def _status_code(exc: BaseException) -> int:
+    if isinstance(exc, NotAvailable):
+        return 501
+    if isinstance(exc, NotReady | Interrupted):
+        return 409
+    if isinstance(exc, FileNotFoundError):
+        return 404
+    if isinstance(exc, ValueError | IndexError | TypeError | CommandError):
+        return 400
+    return 500
+
+
+class _StateHub:
+    """Wakes every `/api/stream` client when the session publishes a snapshot (thread → event loop)."""
+
+    def __init__(self) -> None:
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.events: set[asyncio.Event] = set()
+
+    def notify_threadsafe(self, snapshot: SessionSnapshot) -> None:
+        loop = self.loop
+        if loop is None or loop.is_closed():
+            return
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+            loop.call_soon_threadsafe(self._wake)
+
+    def _wake(self) -> None:
+        for event in self.events:
+            event.set()
+
+
+class _PanelCache:
+    """PNG bytes per (panel, snapshot version): each panel is rendered once per state."""
+
+    def __init__(self, entries: int = _PANEL_CACHE_ENTRIES) -> None:
+        self.entries = entries
+        self._items: OrderedDict[tuple[str, int], bytes] = OrderedDict()
+
+    def get(self, key: tuple[str, int]) -> bytes | None:
+        return self._items.get(key)
+
+    def put(self, key: tuple[str, int], value: bytes) -> None:
+        self._items[key] = value
+        while len(self._items) > self.entries:
+            self._items.popitem(last=False)
+
+
+# ---------------------------------------------------------------------------------------------- app
+
+
+def create_app(
+    session: ConsoleSession,
+    *,
+    viser_url: str | None,
+    web_assets_dir: Path | str,
+    command_wait_s: float = COMMAND_WAIT_S,
+) -> FastAPI:
+    """The console's FastAPI app (see the module docstring for the routes).
+
+    Args:
+        session: the session it drives (owned by the caller: the app does not close it).
+        viser_url: ``http://127.0.0.1:<port>`` of the viser server to proxy under ``/viser/``, or None
+            (then ``/viser/`` answers 503).
+        web_assets_dir: the folder of the operator page (`index.html`, scripts, styles).
+        command_wait_s: how long a command route waits for the session before answering 202 with the
+            state so far (a long forward seek).
+    """
+    web_assets_dir = Path(web_assets_dir)
+    hub = _StateHub()
+    panels = _PanelCache()
+    started = time.monotonic()
+    http: dict[str, Any] = {}
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        import httpx
+
+        hub.loop = asyncio.get_running_loop()
+        unsubscribe = session.subscribe(hub.notify_threadsafe)
+        http["client"] = httpx.AsyncClient(timeout=httpx.Timeout(30.0, connect=5.0))
+        try:
+            yield
+        finally:
+            unsubscribe()
+            hub.loop = None
+            await http["client"].aclose()
+
+    app = FastAPI(
+        title="bevpf console",
+        version="1",
+        description="The operator console of BEV-Patch-PF: drive the particle filter through a log, "
+        "tune it live, download the trajectory and a report. Poses are UTM (easting, northing in metres; "
+        "heading in radians counter-clockwise from east).",
+        lifespan=lifespan,
+    )
+
+    async def command(cmd: Any) -> JSONResponse | dict[str, Any]:
+        future: Future = session.submit(cmd)
+        try:
+            snapshot = await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(future)), command_wait_s)
+        except TimeoutError:
+            return JSONResponse(status_code=202, content=state_dict(session.snapshot(), session))
+        except Exception as exc:  # the command's own error: its message says what was wrong
+            code = _status_code(exc)
+            if code == 500:
+                logger.exception("console: %s failed", type(cmd).__name__)
+            raise HTTPException(status_code=code, detail=str(exc)) from None
+        return state_dict(snapshot, session)
+
+    # -- reading -----------------------------------------------------------------------------------
+
+    @app.get("/api/health", response_model=HealthModel, tags=["state"])
+    def health() -> dict[str, Any]:
+        """Liveness: answers as soon as the server runs."""
+        snap = session.snapshot()
+        return {"status": "ok", "version": snap.version, "log_name": snap.log_name,
+                "worker_alive": session.worker_alive, "uptime_s": time.monotonic() - started}
+
+    @app.get("/api/state", response_model=StateModel, tags=["state"])
+    def state() -> dict[str, Any]:
+        """The session's state (the same JSON `/api/stream` pushes)."""
+        return state_dict(session.snapshot(), session)
+
+    @app.get("/api/estimate", response_model=EstimateResponse, tags=["state"])
+    def estimate() -> dict[str, Any]:
+        """The current estimate (UTM and lat/lon) with its covariance, and the ground truth if known."""
+        snap = session.snapshot()
+        data = state_dict(snap, session)
+        return {k: data[k] for k in ("frame_index", "timestamp_s", "estimate", "gt", "error_m")}
+
+    @app.get(
+        "/api/trajectory",
+        response_model=TrajectoryModel,
+        tags=["state"],
+        responses={200: {"content": {"text/csv": {}}, "description": "JSON, or CSV with ?format=csv"}},
+    )
+    def trajectory(format: Literal["json", "csv"] = Query("json", description="json or csv")) -> Any:
+        """The trajectory up to the current frame: JSON, or the CSV `bevpf run` writes (`runner.CSV_COLUMNS`)."""
+        snap = session.snapshot()
+        if format == "csv":
+            name = Path(snap.log_name).stem or "log"
+            return PlainTextResponse(
+                session.trajectory_csv(snap),
+                media_type="text/csv",
+                headers={"Content-Disposition": f'attachment; filename="{name}_trajectory.csv"'},
+            )
+        h = snap.history
+        return _clean({"columns": list(CSV_COLUMNS), "frames": h.frame.tolist(), "rows": h.csv.tolist()})
+
+    @app.get("/api/history", response_model=HistoryModel, tags=["state"])
+    def history() -> dict[str, Any]:
+        """Per-frame series up to the current frame (estimate, ground truth, dead reckoning, GPS, ESS, α, σ², error)."""
+        h = session.snapshot().history
+        return _clean({name: getattr(h, name).tolist() for name in HistoryModel.model_fields})
+
+    @app.get("/api/report", response_class=PlainTextResponse, tags=["state"],
+             responses={200: {"content": {"text/markdown": {}}}})
+    def report() -> PlainTextResponse:
+        """The session report (Markdown): log, frames, ATE so far vs ground truth and dead reckoning, parameters, events."""
+        snap = session.snapshot()
+        name = Path(snap.log_name).stem or "log"
+        return PlainTextResponse(
+            session.report_markdown(snap),
+            media_type="text/markdown",
+            headers={"Content-Disposition": f'attachment; filename="{name}_report.md"'},
+        )
+
+    @app.get("/api/panels/{name}.png", tags=["state"], responses={200: {"content": {"image/png": {}}}})
+    def panel(name: str) -> Response:
+        """A panel of the current frame as PNG: rgb, depth, bev_c, bev_g, aerial_f or likelihood."""
+        if name not in PANEL_NAMES:
+            raise HTTPException(404, detail=f"no panel {name!r}; panels: {', '.join(PANEL_NAMES)}")
+        if importlib.util.find_spec("app.console.panels") is None:
+            raise HTTPException(503, detail="panels are not available: app/console/panels.py is not installed")
+        from app.console.panels import render_panel
+
+        snap = session.snapshot()
+        key = (name, snap.version)
+        png = panels.get(key)
+        if png is None:
+            try:
+                png = render_panel(name, snap, session)
+            except (LookupError, ValueError) as exc:
+                raise HTTPException(404, detail=f"panel {name}: {exc}") from None
+            panels.put(key, png)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    # -- parameters ----------------------------------------------------------------------------------
+
+    def params_dict(snap: SessionSnapshot) -> dict[str, Any]:
+        changed = [k for k in FilterConfig.model_fields if getattr(snap.params, k) != getattr(snap.config_params, k)]
+        return {"params": snap.params.model_dump(mode="json"), "config": snap.config_params.model_dump(mode="json"),
+                "changed": changed}
+
+    @app.get("/api/params", response_model=ParamsModel, tags=["parameters"])
+    def get_params() -> dict[str, Any]:
+        """The live filter parameters and those of the config files."""
+        return params_dict(session.snapshot())
+
+    @app.put("/api/params", response_model=ParamsModel, tags=["parameters"])
+    async def put_params(
+        values: dict[str, Any] = Body(..., examples=[{"tau_s": 0.05, "num_particles": 256}]),
+    ) -> dict[str, Any]:
+        """Change parameters (any keys of the filter config); applied from the next step. 400 names a bad key."""
+        await command(SetParams(values))
+        return params_dict(session.snapshot())
+
+    @app.post("/api/params/reset", response_model=ParamsModel, tags=["parameters"])
+    async def reset_params() -> dict[str, Any]:
+        """Return to the parameters of the config files (from the next step)."""
+        await command(ResetParams())
+        return params_dict(session.snapshot())
+
+    @app.get("/api/params/export", response_class=PlainTextResponse, tags=["parameters"],
+             responses={200: {"content": {"application/x-yaml": {}}}})
+    def export_params() -> PlainTextResponse:
+        """The live parameters as a filter config YAML (usable as configs/filter/<name>.yaml)."""
+        return PlainTextResponse(
+            session.params_yaml(), media_type="application/x-yaml",
+            headers={"Content-Disposition": 'attachment; filename="filter.yaml"'},
+        )
+
+    # -- commands ------------------------------------------------------------------------------------
+
+    @app.post("/api/init", response_model=StateModel, tags=["commands"])
+    async def init(body: InitRequest) -> Any:
+        """Initialise the filter around a pose (UTM, or lon/lat) at the current frame."""
+        if body.frame == "latlon":
+            if not (-90 <= body.y <= 90 and -180 <= body.x <= 180):
+                raise HTTPException(400, detail=f"lat/lon out of range: latitude y={body.y}, longitude x={body.x}")
+            xy = session.geomap.local_to_utm(session.geomap.latlon_to_local(body.y, body.x))
+            pose = (float(xy[0]), float(xy[1]), body.theta)
+        else:
+            pose = (body.x, body.y, body.theta)
+        return await command(Initialise(pose, body.sigma_xy_m, body.sigma_yaw_rad))
+
+    @app.post("/api/global_localise", response_model=StateModel, tags=["commands"])
+    async def global_localise() -> Any:
+        """Initialise without a pose (global localisation); 501 while it is not available."""
+        return await command(GlobalLocalise())
+
+    @app.post("/api/reset", response_model=StateModel, tags=["commands"])
+    async def reset() -> Any:
+        """Forget the filter state (uninitialised at the current frame)."""
+        return await command(Reset())
+
+    @app.post("/api/step", response_model=StateModel, tags=["commands"])
+    async def step() -> Any:
+        """Process the next frame."""
+        return await command(StepForward())
+
+    @app.post("/api/step_back", response_model=StateModel, tags=["commands"])
+    async def step_back() -> Any:
+        """Return to the exact filter state at the previous frame."""
+        return await command(StepBack())
+
+    @app.post("/api/seek", response_model=StateModel, tags=["commands"],
+              responses={202: {"description": "still seeking; the state so far (see progress)"}})
+    async def seek(body: SeekRequest) -> Any:
+        """Go to a frame (index or seconds since the first frame); 202 while a long forward seek runs."""
+        return await command(Seek(frame=body.frame, time_s=body.time_s))
+
+    @app.post("/api/play", response_model=StateModel, tags=["commands"])
+    async def play() -> Any:
+        """Play from the current frame at the log's rate × speed."""
+        return await command(Play())
+
+    @app.post("/api/pause", response_model=StateModel, tags=["commands"])
+    async def pause() -> Any:
+        """Stop playing (or seeking)."""
+        return await command(Pause())
+
+    @app.post("/api/speed", response_model=StateModel, tags=["commands"])
+    async def speed(body: SpeedRequest) -> Any:
+        """Set the playback speed factor."""
+        return await command(SetSpeed(body.factor))
+
+    @app.post("/api/rerun", response_model=StateModel, tags=["commands"])
+    async def rerun() -> Any:
+        """Process the current frame again from the state before it, with the current parameters."""
+        return await command(Rerun())
+
+    @app.get("/api/logs", response_model=LogsModel, tags=["logs"])
+    def logs() -> dict[str, Any]:
+        """The recordings under the data root."""
+        root = session.data_root
+        return {"data_root": None if root is None else str(root), "current": session.snapshot().log_path,
+                "logs": session.list_logs()}
+
+    @app.post("/api/log", response_model=StateModel, tags=["logs"])
+    async def load_log(body: LogRequest) -> Any:
+        """Open another log of the same map (under the data root); the filter starts uninitialised."""
+        return await command(LoadLog(body.path))
+
+    # -- the state stream ------------------------------------------------------------------------------
+
+    @app.websocket("/api/stream")
+    async def stream(websocket: WebSocket) -> None:
+        await websocket.accept()
+        wake = asyncio.Event()
+        hub.events.add(wake)
+
+        async def drain() -> None:  # notice the client leaving even when nothing changes
+            with contextlib.suppress(WebSocketDisconnect):
+                while True:
+                    message = await websocket.receive()
+                    if message["type"] == "websocket.disconnect":
+                        return
+
+        async def push() -> None:
+            sent = -1
+            while True:
+                snap = session.snapshot()
+                if snap.version != sent:
+                    await websocket.send_text(json.dumps(state_dict(snap, session)))
+                    sent = snap.version
+                    await asyncio.sleep(_STREAM_MIN_INTERVAL_S)
+                    if session.snapshot().version != sent:
+                        continue
+                await wake.wait()
+                wake.clear()
+
+        tasks = [asyncio.create_task(drain()), asyncio.create_task(push())]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            hub.events.discard(wake)
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
+                    await task
+
+    # -- viser, proxied ------------------------------------------------------------------------------
+
+    @app.get("/viser", include_in_schema=False)
+    def viser_redirect() -> RedirectResponse:
+        return RedirectResponse("/viser/")
+
+    @app.get("/viser/{path:path}", include_in_schema=False)
+    async def viser_http(path: str, request: Request) -> Response:
+        if viser_url is None:
+            raise HTTPException(503, detail="the map view (viser) is not running")
+        import httpx
+
+        headers = {"accept-encoding": request.headers.get("accept-encoding", "identity")}
+        try:
+            async with http["client"].stream(
+                "GET", f"{viser_url}/{path}", params=request.query_params, headers=headers
+            ) as upstream:
+                body = b"".join([chunk async for chunk in upstream.aiter_raw()])
+        except httpx.HTTPError as exc:
+            raise HTTPException(502, detail=f"the map view (viser at {viser_url}) did not answer: {exc}") from None
+        keep = ("content-type", "content-encoding", "cache-control")
+        return Response(body, status_code=upstream.status_code,
+                        headers={k: upstream.headers[k] for k in keep if k in upstream.headers})
+
+    async def viser_ws(websocket: WebSocket) -> None:
+        if viser_url is None:
+            await websocket.close(code=1011, reason="the map view (viser) is not running")
+            return
+        from websockets.asyncio.client import connect
+        from websockets.exceptions import ConnectionClosed
+        from websockets.typing import Subprotocol
+
+        offered = [Subprotocol(p) for p in websocket.scope.get("subprotocols", []) if p.startswith("viser-v")]
+        target = "ws" + viser_url.removeprefix("http")
+        try:
+            upstream = await connect(target, subprotocols=offered or None, max_size=_VISER_WS_MAX_BYTES,
+                                     compression=None, open_timeout=10)
+        except (OSError, TimeoutError) as exc:
+            logger.warning("console: viser at %s refused the websocket: %s", target, exc)
+            await websocket.close(code=1011, reason="the map view (viser) is not reachable")
+            return
+        await websocket.accept(subprotocol=upstream.subprotocol)
+
+        async def to_viser() -> None:
+            while True:
+                message = await websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
+                data = message.get("bytes")
+                await upstream.send(data if data is not None else message.get("text", ""))
+
+        async def to_browser() -> None:
+            with contextlib.suppress(ConnectionClosed):
+                async for data in upstream:
+                    if isinstance(data, bytes):
+                        await websocket.send_bytes(data)
+                    else:
+                        await websocket.send_text(data)
+
+        tasks = [asyncio.create_task(to_viser()), asyncio.create_task(to_browser())]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, ConnectionClosed, RuntimeError):
+                    await task
+            code, reason = upstream.close_code, upstream.close_reason
+            await upstream.close()
+            with contextlib.suppress(RuntimeError, WebSocketDisconnect):  # the browser may be gone already
+                await websocket.close(code=code if code and code != 1006 else 1000, reason=reason or "")
+
+    # The client connects to its page URL without the trailing slash (`/viser`); accept both.
+    app.add_api_websocket_route("/viser", viser_ws)
+    app.add_api_websocket_route("/viser/", viser_ws)
+
+    # -- the page ------------------------------------------------------------------------------------
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        page = web_assets_dir / "index.html"
+        if not page.is_file():
+            raise HTTPException(404, detail=f"the operator page {page} is missing")
+        return FileResponse(page, headers={"Cache-Control": "no-cache"})
+
+    app.mount("/assets", StaticFiles(directory=web_assets_dir, check_dir=False), name="assets")
+    return app

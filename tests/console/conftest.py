@@ -1,0 +1,105 @@
+"""Fixtures of the console tests: a small two-route world, a tiny real checkpoint, sessions on it and a
+running console (viser + FastAPI on loopback).
+
+`console_server` (module scope) is shared with the browser tests: it yields a `RunningConsole` with
+`.url` (``http://127.0.0.1:<free port>``), `.session` (its `ConsoleSession`) and `.token` (None: no
+authentication yet). Tests that need a known state start with `Reset` (and `ResetParams`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from app.paths import config_file
+from bevpf_core.config import BevpfConfig, FilterConfig, MapConfig, load_section
+from bevpf_core.networks.model import seeded_model
+
+NUM_PARTICLES = 32
+
+
+def two_route_world(out: Path) -> Path:
+    """A 200 m world with two ~45 m routes (about 34 frames each at 2 Hz; ground truth, GPS); returns `out`."""
+    from bevpf_core.data.world.generate import generate_world
+    from bevpf_core.data.world.presets import WorldConfig, preset
+
+    values = preset("small").model_dump()
+    values.update(name="console_test", size_m=(200.0, 200.0))
+    values["trails"].update(node_spacing_m=40.0, max_edge_m=100.0)
+    values["drive"].update(num_train=2, num_seen_test=0, num_unseen_test=0, length_m=(40.0, 50.0))
+    generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _one_torch_thread():
+    """One torch thread for the whole console suite (the session's worker runs torch on the process's setting).
+
+    On the 2-core test machines other work often holds a core, and two OpenMP threads then wait on
+    each other (see tests/localization/conftest.py).
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def console_world(tmp_path_factory) -> Path:
+    """The world folder (manifest.yaml, aerial.tif, bags/route_00, bags/route_01)."""
+    return two_route_world(tmp_path_factory.mktemp("console") / "world")
+
+
+@pytest.fixture(scope="session")
+def console_checkpoint(tmp_path_factory, tiny_model_config) -> Path:
+    """A weights checkpoint of the tiny network (seeded random weights), in the format `load_checkpoint` reads."""
+    from bevpf_core.training.checkpoint import CHECKPOINT_FORMAT
+
+    net = seeded_model(tiny_model_config())
+    path = tmp_path_factory.mktemp("console_model") / "tiny.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "kind": "weights", "model_config": net.config.model_dump(mode="json"),
+                "model": net.state_dict()}, path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def console_config(console_world) -> BevpfConfig:
+    """The shipped filter defaults with N = 32 particles, on the world's map."""
+    filter_config = load_section(config_file("filter"), FilterConfig).model_copy(
+        update={"num_particles": NUM_PARTICLES}
+    )
+    return BevpfConfig(filter=filter_config, map=MapConfig(path=console_world / "aerial.tif"))
+
+
+@pytest.fixture
+def make_session(console_config, console_world, console_checkpoint):
+    """A factory of `ConsoleSession`s on route_00 (keyword arguments as `ConsoleSession.open`); closed after the test."""
+    from app.console.session import ConsoleSession
+
+    sessions = []
+
+    def make(**kwargs):
+        kwargs.setdefault("data_root", console_world / "bags")
+        session = ConsoleSession.open(console_config, console_world / "bags" / "route_00", console_checkpoint, **kwargs)
+        sessions.append(session)
+        return session
+
+    yield make
+    for session in sessions:
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def console_server(console_config, console_world, console_checkpoint):
+    """A running console on 127.0.0.1 (free port) for route_00 of the test world, with data root `bags/`."""
+    from app.console.server import start_console
+    from app.console.session import ConsoleSession
+
+    session = ConsoleSession.open(console_config, console_world / "bags" / "route_00", console_checkpoint,
+                                  data_root=console_world / "bags")
+    running = start_console(session, host="127.0.0.1", port=0)
+    yield running
+    running.stop()
+    session.close()

@@ -1,0 +1,334 @@
+"""The operator page in a real browser: Debian's Chromium (headless, software WebGL) driven by Playwright,
+against a real console on loopback (`console_server`).
+
+Each test saves a screenshot to `artifacts/screenshots/<test>.png`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from app.console.scene import ground_to_screen, meters_per_pixel, screen_to_ground
+
+CHROMIUM = Path("/usr/bin/chromium")
+SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+VIEWPORT = {"width": 1600, "height": 1000}
+TIMEOUT_S = 60.0
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)"),
+]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        # Headless Chromium has no GPU here: WebGL runs on SwiftShader, which recent Chromium only
+        # enables when asked to.
+        browser = playwright.chromium.launch(
+            executable_path=str(CHROMIUM), args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+        )
+        yield browser
+        browser.close()
+
+
+@dataclass
+class Console:
+    """The running console (`console_server`) and an HTTP client on its API."""
+
+    running: Any
+    http: httpx.Client
+
+    @property
+    def session(self):
+        return self.running.session
+
+    @property
+    def scene(self):
+        return self.running.scene
+
+    @property
+    def viser_server(self):
+        return self.running.viser_server
+
+
+@dataclass
+class Ui:
+    """The operator page in the browser, and the viser client of its map view."""
+
+    page: Any
+    client: Any
+
+
+@pytest.fixture
+def console(console_server):
+    """The running console, reset to a known state: not initialised, the config's parameters, frame 0."""
+    with httpx.Client(base_url=console_server.url, timeout=TIMEOUT_S) as http:
+        for path, body in (("/api/pause", None), ("/api/reset", None), ("/api/params/reset", None),
+                           ("/api/seek", {"frame": 0})):
+            http.post(path, json=body).raise_for_status()
+        yield Console(console_server, http)
+
+
+@pytest.fixture
+def ui(browser, console, request):
+    """The operator page, loaded, its map view connected; a screenshot and a check for page errors at the end."""
+    context = browser.new_context(viewport=VIEWPORT)
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    before = set(console.viser_server.get_clients())
+    page.goto(console.running.url + "/")
+    page.frame_locator("#map").locator("canvas").first.wait_for(timeout=TIMEOUT_S * 1000)
+    client = _wait(lambda: _new_client(console, before), "the map view to connect")
+    _wait(lambda: _camera_ready(client), "the map view's camera")
+    dismiss_software_rendering_notice(page)
+    yield Ui(page, client)
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SCREENSHOTS / f"{request.node.name}.png"))
+    context.close()
+    assert not errors, f"errors in the page: {errors}"
+
+
+def _wait(probe: Callable[[], object], what: str, timeout_s: float = TIMEOUT_S, interval_s: float = 0.05):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = probe()
+        if value is not None and value is not False:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(interval_s)
+
+
+def _new_client(console, before: set[int]):
+    fresh = [c for i, c in console.viser_server.get_clients().items() if i not in before]
+    return fresh[-1] if fresh else None
+
+
+def _camera_ready(client) -> bool:
+    try:
+        return client.camera.image_height > 0
+    except AssertionError:  # viser has not received this browser's camera yet
+        return False
+
+
+def dismiss_software_rendering_notice(page) -> None:
+    """viser warns about software WebGL (SwiftShader, as here) in a notice over the map panel: close it."""
+    notice = page.frame_locator("#map").locator("#webgl-software-rendering button")
+    if notice.count():
+        notice.first.click()
+
+
+def fit_and_settle(console, client) -> None:
+    """Show the whole map top-down in this browser and wait until its camera reports that view."""
+    console.scene.fit_map(client)
+
+    def settled():
+        camera = client.camera
+        first = (np.array(camera.position), np.array(camera.look_at))
+        time.sleep(0.3)
+        second = (np.array(camera.position), np.array(camera.look_at))
+        still = all(np.allclose(a, b, atol=1e-6) for a, b in zip(first, second))
+        return still and np.allclose(second[1], 0.0, atol=1e-3) and abs(second[0][0]) < 1e-3
+
+    _wait(settled, "the top-down view", timeout_s=20.0)
+
+
+def state(console) -> dict:
+    response = console.http.get("/api/state")
+    response.raise_for_status()
+    return response.json()
+
+
+def to_page(ui: Ui, xy_local: np.ndarray) -> tuple[float, float]:
+    """Page coordinates (CSS px) of a map-local ground point in the browser's current view."""
+    camera = ui.client.camera
+    uv = ground_to_screen(camera.position, camera.wxyz, camera.fov, camera.aspect, xy_local)
+    box = ui.page.frame_locator("#map").locator("canvas").first.bounding_box()
+    return box["x"] + uv[0] * box["width"], box["y"] + uv[1] * box["height"]
+
+
+# ------------------------------------------------------------------------------------------ tests
+
+
+def test_the_page_loads_and_the_map_renders_the_orthophoto_north_up(ui, console):
+    fit_and_settle(console, ui.client)
+    assert ui.page.locator("#ro-log").inner_text() == "route_00"
+    _wait(lambda: ui.page.locator("#status-pill").inner_text().lower() == "idle", "the state stream")
+
+    def view_if_textured():
+        png = ui.page.frame_locator("#map").locator("canvas").first.screenshot()
+        shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        return shot if shot.reshape(-1, 3).std(axis=0).min() > 8 else None  # not one flat colour
+
+    shot = _wait(view_if_textured, "the orthophoto in the map view", timeout_s=30.0, interval_s=0.5)
+
+    # Where each screen pixel of the view looks at on the ground, read the orthophoto; compare it with
+    # what the browser drew there, on the right part of the view (the map panel covers the top left).
+    geomap = console.session.geomap
+    camera = ui.client.camera
+    blur = lambda image: cv2.GaussianBlur(image.astype(np.float32), (0, 0), 2.0)  # noqa: E731
+    drawn, ortho = blur(shot), blur(np.asarray(geomap.image))
+    height, width = shot.shape[:2]
+    errors, flipped_errors = [], []
+    for v in np.linspace(0.15, 0.85, 25):
+        for u in np.linspace(0.55, 0.9, 15):
+            xy = screen_to_ground(camera.position, camera.wxyz, camera.fov, camera.aspect, np.array([u, v]))
+            col, row = geomap.local_to_pixel(xy)
+            if not (4 <= col < geomap.shape[1] - 4 and 4 <= row < geomap.shape[0] - 4):
+                continue
+            pixel = drawn[int(v * height), int(u * width)]
+            errors.append(np.abs(pixel - ortho[int(row), int(col)]).mean())
+            flipped_errors.append(np.abs(pixel - ortho[geomap.shape[0] - 1 - int(row), int(col)]).mean())
+    assert len(errors) > 200, "the comparison region is not on the map"
+    error, flipped = float(np.median(errors)), float(np.median(flipped_errors))
+    assert error < 14.0 and error < 0.6 * flipped, (error, flipped)  # north-up, in place, true colours
+
+
+def test_click_and_drag_on_the_map_initialise_the_pose_like_rviz(ui, console):
+    fit_and_settle(console, ui.client)
+    # The spread is set in the page (the filter's init_sigma_* parameters), small so the estimate is the pose.
+    ui.page.fill("#init-sigma-xy", "0.05")
+    ui.page.press("#init-sigma-xy", "Tab")
+    ui.page.fill("#init-sigma-yaw", "0.5")
+    ui.page.press("#init-sigma-yaw", "Tab")
+
+    def spread():
+        params = console.http.get("/api/params").json()["params"]
+        return params["init_sigma_xy_m"] == 0.05 and math.isclose(params["init_sigma_yaw_rad"], math.radians(0.5))
+
+    _wait(spread, "the spread set in the page")
+
+    geomap = console.session.geomap
+    gt = state(console)["gt"]
+    target = geomap.utm_to_local(np.array([gt["x"], gt["y"]])) + np.array([6.0, -4.0])
+    yaw = math.radians(125.0)
+    tip = target + 15.0 * np.array([math.cos(yaw), math.sin(yaw)])
+    x0, y0 = to_page(ui, target)
+    x1, y1 = to_page(ui, tip)
+
+    ui.page.frame_locator("#map").get_by_role("button", name="2D Pose Estimate").click()
+    _wait(lambda: console.scene.pose_tool_armed, "the pose tool to arm")
+    # The browser has the tool's drag bindings once it shows the armed label (sent after them).
+    ui.page.frame_locator("#map").get_by_role("button", name="Drag on the map…").wait_for(timeout=10_000)
+    ui.page.mouse.move(x0, y0)
+    ui.page.mouse.down()
+    for i in range(1, 13):
+        ui.page.mouse.move(x0 + (x1 - x0) * i / 12, y0 + (y1 - y0) * i / 12)
+        time.sleep(0.04)
+    _wait(lambda: console.scene._preview.visible, "the preview arrow", timeout_s=10.0)
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    ui.page.screenshot(path=str(SCREENSHOTS / "test_click_and_drag_preview.png"))
+    ui.page.mouse.up()
+
+    s = _wait(lambda: (lambda s: s if s["estimate"] else None)(state(console)), "the initialisation")
+    assert not console.scene.pose_tool_armed  # one gesture, like RViz
+    camera = ui.client.camera
+    m_px = meters_per_pixel(float(np.linalg.norm(camera.look_at - camera.position)), camera.fov, camera.image_height)
+    tolerance_m = 2.0 * m_px + 3 * 0.05  # two pixels of the view (pointer rounding) + 3σ of the spread
+    estimate = np.array([s["estimate"]["x"], s["estimate"]["y"]])
+    assert np.linalg.norm(estimate - geomap.local_to_utm(target)) < tolerance_m, (estimate, tolerance_m)
+    heading_error = math.remainder(s["estimate"]["theta"] - yaw, 2 * math.pi)
+    assert abs(math.degrees(heading_error)) < 10.0
+    assert s["frame_index"] == 0 and s["num_particles"] > 0
+
+    # A plain click shows its UTM and lat/lon in the map panel.
+    previous = console.scene.last_click
+    ui.page.mouse.click(x1, y1)
+    click = _wait(lambda: console.scene.last_click is not previous and console.scene.last_click, "the click")
+    assert np.linalg.norm(click.xy_utm - geomap.local_to_utm(tip)) < tolerance_m
+    readout = ui.page.frame_locator("#map").get_by_text("Last click").locator("xpath=..")
+    _wait(lambda: f"E {click.xy_utm[0]:.2f} m" in readout.inner_text(), "the click in the map panel", timeout_s=10.0)
+    assert f"{abs(click.lat_deg):.6f}°" in readout.inner_text()
+
+
+def test_step_and_seek_change_the_frame(ui, console):
+    ui.page.click("#init-from-estimate")  # before initialisation: the ground truth of the cursor frame
+    ui.page.click("#btn-init")
+    _wait(lambda: state(console)["frame_index"] == 0, "the typed initialisation")
+    gt = state(console)["gt"]
+    assert np.hypot(state(console)["estimate"]["x"] - gt["x"], state(console)["estimate"]["y"] - gt["y"]) < 10.0
+
+    ui.page.click("#btn-step")
+    _wait(lambda: state(console)["frame_index"] == 1, "a step")
+    _wait(lambda: ui.page.locator("#ro-frame").inner_text().startswith("1 /"), "the frame readout")
+    ui.page.click("#btn-step-back")
+    _wait(lambda: state(console)["frame_index"] == 0, "a step back")
+
+    ui.page.fill("#seek-frame", "6")
+    ui.page.press("#seek-frame", "Enter")
+    _wait(lambda: state(console)["frame_index"] == 6, "a seek by frame")
+    snapshot = console.session.snapshot()
+    t3 = float(snapshot.history.t[list(snapshot.history.frame).index(3)] - snapshot.log_start_s)
+    ui.page.fill("#seek-time", f"{t3:.3f}")
+    ui.page.press("#seek-time", "Enter")
+    _wait(lambda: state(console)["frame_index"] == 3, "a seek by time")
+    _wait(lambda: ui.page.locator("#seek-slider").input_value() == "3", "the page to show frame 3")
+    ui.page.focus("#seek-slider")
+    ui.page.keyboard.press("ArrowRight")
+    _wait(lambda: state(console)["frame_index"] == 4, "a seek with the slider")
+    assert ui.page.locator("#seek-slider").input_value() == "4"
+
+
+def test_a_slider_changes_tau_s_inside_the_filter(ui, console):
+    session = console.session
+    before = console.http.get("/api/params").json()["params"]["tau_s"]
+    ui.page.focus("#slider-tau_s")
+    for _ in range(40):
+        ui.page.keyboard.press("ArrowRight")
+    shown = float(ui.page.locator("#value-tau_s").input_value())
+    assert shown > before
+    _wait(lambda: console.http.get("/api/params").json()["params"]["tau_s"] == shown, "the new τ_s")
+    assert session.snapshot().params.tau_s == shown
+    assert session._localizer.pf.config.tau_s == shown  # the filter that steps uses it
+    assert "tau_s" in console.http.get("/api/params").json()["changed"]
+    _wait(lambda: ui.page.locator("#params-changed").is_visible(), "the 'changed' badge")
+
+    ui.page.fill("#value-num_particles", "48")
+    ui.page.press("#value-num_particles", "Enter")
+    _wait(lambda: session._localizer.pf.config.num_particles == 48, "the particle count")
+
+
+def test_the_panels_show_images_of_the_current_frame(ui, console):
+    gt = state(console)["gt"]
+    console.http.post("/api/init", json={"x": gt["x"], "y": gt["y"], "theta": gt["theta"]}).raise_for_status()
+    version = console.http.post("/api/step").json()["version"]
+
+    def loaded():
+        return ui.page.evaluate(
+            """(version) => [...document.querySelectorAll('img[data-panel]')].every(
+                   (img) => img.complete && img.naturalWidth > 0 && Number(img.dataset.shown) >= version)""",
+            version,
+        )
+
+    _wait(loaded, "the panels of the current frame")
+    stats = ui.page.evaluate(
+        """() => [...document.querySelectorAll('img[data-panel]')].map((img) => {
+               const canvas = document.createElement('canvas');
+               canvas.width = img.naturalWidth; canvas.height = img.naturalHeight;
+               const ctx = canvas.getContext('2d');
+               ctx.drawImage(img, 0, 0);
+               const data = ctx.getImageData(0, 0, canvas.width, canvas.height).data;
+               const seen = new Set();
+               for (let i = 0; i < data.length; i += 4 * 7) seen.add((data[i] << 16) | (data[i + 1] << 8) | data[i + 2]);
+               return [img.dataset.panel, img.naturalWidth, img.naturalHeight, seen.size];
+           })"""
+    )
+    assert sorted(name for name, *_ in stats) == sorted(["rgb", "depth", "bev_c", "bev_g", "aerial_f", "likelihood"])
+    for name, width, height, colours in stats:
+        assert width == 288 and height > 150, (name, width, height)
+        assert colours > 50, f"panel {name} is (nearly) uniform: {colours} colours"

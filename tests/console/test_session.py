@@ -1,0 +1,346 @@
+"""ConsoleSession: commands on the worker thread, exact step back, seeking, live parameters, errors."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from app.console.session import (
+    GlobalLocalise,
+    Initialise,
+    Interrupted,
+    InvalidCommand,
+    LoadLog,
+    NotAvailable,
+    NotReady,
+    Pause,
+    Play,
+    Rerun,
+    Reset,
+    ResetParams,
+    Seek,
+    SetParams,
+    SetSpeed,
+    StepBack,
+    StepForward,
+)
+from bevpf_core.config import FilterConfig
+from bevpf_core.evaluation.trajectory import read_csv
+from bevpf_core.filter.particles import ParticleSet
+from bevpf_core.localization.runner import CSV_COLUMNS
+
+TIMEOUT_S = 60.0
+NUM_PARTICLES = 32  # conftest's console_config
+
+
+def run(session, command):
+    return session.submit(command).result(TIMEOUT_S)
+
+
+def start_at_gt(session, **kwargs):
+    gt = session.snapshot().frame.gt_pose_utm
+    return run(session, Initialise(tuple(float(v) for v in gt), **kwargs))
+
+
+def steps(session, n):
+    snap = None
+    for _ in range(n):
+        snap = run(session, StepForward())
+    return snap
+
+
+def test_initialise_then_steps_give_snapshots_in_order(make_session, console_config):
+    assert console_config.filter.num_particles == NUM_PARTICLES
+    session = make_session()
+    first = session.snapshot()
+    assert first.status == "idle" and first.frame_index is None and first.result is None
+    assert first.num_frames > 20 and first.frame.index == 0 and first.cursor_frame == 0
+    snap = start_at_gt(session)
+    assert snap.status == "ready" and snap.frame_index == 0 and snap.init_frame == 0
+    assert snap.version > first.version and "initialised at frame 0" in snap.message
+    assert snap.result.particles.num_particles == NUM_PARTICLES
+    snap = steps(session, 3)
+    assert snap.frame_index == 3 and snap.frame.index == 3 and snap.timestamp_s == snap.frame.timestamp_s
+    h = snap.history
+    assert list(h.frame) == [0, 1, 2, 3] and h.est_utm.shape == (4, 3) and h.csv.shape == (4, len(CSV_COLUMNS))
+    # The tiny random network does not localise, but the filter starts on the ground truth.
+    assert np.all(h.error_m < 5.0) and np.isfinite(h.odom_utm).all() and np.isfinite(h.gps_utm).all()
+    np.testing.assert_allclose(h.odom_utm[0], h.gt_utm[0], atol=1e-6)  # dead reckoning starts at the init pose
+    assert not h.est_utm.flags.writeable and snap.aerial is not None
+    assert snap.result.observation is not None and snap.result.observation.bev.G.ndim == 4
+
+
+def test_step_back_restores_the_exact_state_and_the_next_step_repeats(make_session):
+    session = make_session(observation_keep=2)
+    start_at_gt(session)
+    states = [session.snapshot()]
+    for _ in range(6):
+        states.append(run(session, StepForward()))
+    for k in (5, 4, 3, 2):
+        snap = run(session, StepBack())
+        assert snap.frame_index == k
+        assert torch.equal(snap.result.particles.poses, states[k].result.particles.poses)
+        assert torch.equal(snap.result.particles.log_weights, states[k].result.particles.log_weights)
+        np.testing.assert_array_equal(snap.result.pose_utm, states[k].result.pose_utm)
+        assert snap.aerial is states[k].aerial  # the crop the frame was scored on
+    # Frame 2 kept no observation (only the last 2 do): it is recomputed, identically.
+    assert torch.equal(snap.result.observation.bev.G, states[2].result.observation.bev.G)
+    assert len(snap.history) == 3
+    for k in (3, 4):
+        again = run(session, StepForward())
+        assert torch.equal(again.result.particles.poses, states[k].result.particles.poses)
+        assert torch.equal(again.result.particles.log_weights, states[k].result.particles.log_weights)
+        np.testing.assert_array_equal(again.result.covariance, states[k].result.covariance)
+
+
+def test_seek_forward_steps_and_seek_back_restores(make_session):
+    session = make_session()
+    n = session.snapshot().num_frames
+    snap = run(session, Seek(frame=5))  # not initialised: only the cursor moves
+    assert snap.frame_index is None and snap.cursor_frame == 5 and snap.frame.index == 5
+    snap = start_at_gt(session)
+    assert snap.init_frame == 5 and snap.frame_index == 5
+    progress = []
+    unsubscribe = session.subscribe(lambda s: progress.append(s.progress))
+    snap = run(session, Seek(frame=12))
+    unsubscribe()
+    assert snap.frame_index == 12 and snap.progress is None and list(snap.history.frame) == list(range(5, 13))
+    assert (3, 7) in progress and (6, 7) in progress  # the seek reported how far it was
+    mark = snap.result.particles.poses
+    back = run(session, Seek(frame=7))
+    assert back.frame_index == 7 and len(back.history) == 3
+    forward = run(session, Seek(frame=12))  # restores the kept state ahead: the same tensors
+    assert forward.frame_index == 12 and forward.result.particles.poses is mark
+    stamps = forward.history.t
+    by_time = run(session, Seek(time_s=float(stamps[2] - session.snapshot().log_start_s)))
+    assert by_time.frame_index == 7
+    with pytest.raises(InvalidCommand, match="exactly one of frame and time_s"):
+        run(session, Seek(frame=3, time_s=1.0))
+    with pytest.raises(InvalidCommand, match=f"outside the log's frames 0 … {n - 1}"):
+        run(session, Seek(frame=n))
+    with pytest.raises(InvalidCommand, match="time_s"):
+        run(session, Seek(time_s=-5.0))
+    with pytest.raises(NotReady, match="before frame 5, where the filter was initialised"):
+        run(session, Seek(frame=2))
+
+
+def test_parameters_apply_from_the_next_step_inside_the_filter(make_session):
+    session = make_session()
+    run(session, SetParams({"ess_threshold_frac": 0.0}))  # never resample: the prior of step k is the result of k-1
+    start_at_gt(session)
+    before = steps(session, 2)
+    snap_a = run(session, StepForward())
+    tau_a = before.params.tau_s
+    snap = run(session, SetParams({"tau_s": 4.0 * tau_a}))
+    assert snap.params.tau_s == 4.0 * tau_a and snap.config_params.tau_s == tau_a
+    assert snap.frame_index == 3 and "tau_s" in snap.events[-1]
+    snap_b = run(session, Rerun())
+    assert snap_b.frame_index == 3 and not snap_b.result.step_info.resampled
+    # Same prediction (same generator state), likelihood scaled by 1/τ: the centred log-weight
+    # changes of the two runs are in the ratio τ_a / τ_b.
+    prior = before.result.particles.log_weights.double()
+    assert torch.equal(snap_a.result.particles.poses, snap_b.result.particles.poses)
+    d_a = snap_a.result.particles.log_weights.double() - prior
+    d_b = snap_b.result.particles.log_weights.double() - prior
+    d_a, d_b = d_a - d_a.mean(), d_b - d_b.mean()
+    assert float(d_a.abs().max()) > 1e-3
+    torch.testing.assert_close(d_b * 4.0, d_a, atol=2e-4, rtol=1e-3)
+    # A new particle count applies at once (the cloud is resampled) and steps keep it.
+    snap = run(session, SetParams({"num_particles": 48, "ess_threshold_frac": 1.0}))
+    assert snap.params.num_particles == 48
+    snap = run(session, StepForward())
+    assert snap.result.particles.num_particles == 48 and snap.result.step_info.ess_threshold == pytest.approx(48.0)
+    snap = run(session, ResetParams())
+    assert snap.params == snap.config_params
+    assert run(session, StepForward()).result.particles.num_particles == NUM_PARTICLES
+    # The export is a complete filter config with the live values.
+    run(session, SetParams({"gamma": 3.5}))
+    exported = FilterConfig.model_validate(yaml.safe_load(session.params_yaml()))
+    assert exported == session.snapshot().params and exported.gamma == 3.5
+
+
+def test_rerun_with_unchanged_parameters_repeats_the_frame_exactly(make_session):
+    session = make_session()
+    start_at_gt(session)
+    first = run(session, Rerun())  # at the initialisation frame: the initialisation again
+    assert first.frame_index == 0 and first.init_frame == 0
+    snap = steps(session, 2)
+    again = run(session, Rerun())
+    assert again.frame_index == 2
+    assert torch.equal(again.result.particles.poses, snap.result.particles.poses)
+    np.testing.assert_array_equal(again.history.csv, snap.history.csv)
+
+
+def test_a_parameter_change_drops_the_states_ahead(make_session):
+    session = make_session()
+    start_at_gt(session)
+    ahead = steps(session, 6)
+    run(session, Seek(frame=2))
+    run(session, SetParams({"tau_s": 0.25}))
+    snap = run(session, Seek(frame=6))  # recomputed with the new τ_s, not restored
+    assert snap.frame_index == 6
+    assert not torch.equal(snap.result.particles.log_weights, ahead.result.particles.log_weights)
+
+
+def test_bad_commands_fail_through_the_future_and_the_worker_keeps_running(make_session, console_world):
+    session = make_session()
+    with pytest.raises(NotReady, match="initialise the pose first"):
+        run(session, StepForward())
+    snap = session.snapshot()
+    assert snap.status == "error" and "StepForward" in snap.message
+    with pytest.raises(ValueError, match="outside the map's bounds"):
+        run(session, Initialise((0.0, 0.0, 0.0)))
+    with pytest.raises(InvalidCommand, match="finite"):
+        run(session, Initialise((math.nan, 1.0, 0.0)))
+    with pytest.raises(InvalidCommand, match="sigma_xy_m"):
+        run(session, Initialise((603100.0, 4478900.0, 0.0), sigma_xy_m=-1.0))
+    with pytest.raises(InvalidCommand, match="unknown parameter 'bogus'"):
+        run(session, SetParams({"bogus": 1}))
+    with pytest.raises(InvalidCommand, match="parameter 'num_particles'"):
+        run(session, SetParams({"num_particles": 0}))
+    with pytest.raises(InvalidCommand, match="speed factor"):
+        run(session, SetSpeed(0.0))
+    with pytest.raises(NotAvailable, match="global localisation is not available yet"):
+        run(session, GlobalLocalise())
+    with pytest.raises(NotReady, match="not initialised"):
+        run(session, Play())
+    with pytest.raises(InvalidCommand, match="outside the data root"):
+        run(session, LoadLog(console_world / "aerial.tif"))
+    with pytest.raises(FileNotFoundError, match="no such log"):
+        run(session, LoadLog("route_99"))
+    with pytest.raises(TypeError, match="not a console command"):
+        session.submit("step")
+    assert session.snapshot().params == session.snapshot().config_params
+    snap = start_at_gt(session)
+    assert snap.status == "ready" and session.worker_alive
+    with pytest.raises(NotReady, match="frame 0, where the filter was initialised"):
+        run(session, StepBack())
+    assert run(session, StepForward()).frame_index == 1
+
+
+def test_play_runs_at_the_log_rate_times_speed_and_pause_stops(make_session):
+    session = make_session()
+    start_at_gt(session)
+    log_rate = session.snapshot().log_rate_hz
+    speed = 4.0
+    run(session, SetSpeed(speed))
+    rates = []
+    session.subscribe(lambda s: rates.append(s.achieved_rate_hz) if s.playing else None)
+    t0 = time.monotonic()
+    snap = run(session, Play())
+    assert snap.playing and snap.status == "playing"
+    time.sleep(1.5)
+    snap = run(session, Pause())
+    elapsed = time.monotonic() - t0
+    assert not snap.playing and snap.status == "ready" and "paused" in snap.message
+    # Paced by the log's stamps (not as fast as possible), and moving.
+    assert 2 <= snap.frame_index <= log_rate * speed * elapsed + 2
+    measured = [r for r in rates if r is not None]
+    assert measured and measured[-1] <= log_rate * speed * 1.5
+    assert "frames/s achieved" in snap.events[-1]
+    stopped = snap.frame_index
+    time.sleep(0.3)
+    assert session.snapshot().frame_index == stopped
+
+
+def test_playing_to_the_end_and_a_seek_interrupted_by_another_command(make_session):
+    session = make_session()
+    n = session.snapshot().num_frames
+    run(session, Seek(frame=n - 4))
+    start_at_gt(session)
+    run(session, SetSpeed(100.0))
+    run(session, Play())
+    deadline = time.monotonic() + TIMEOUT_S
+    while session.snapshot().playing and time.monotonic() < deadline:
+        time.sleep(0.05)
+    snap = session.snapshot()
+    assert snap.status == "at_end" and snap.frame_index == n - 1
+    with pytest.raises(NotReady, match="last of the log"):
+        run(session, StepForward())
+    run(session, Reset())
+    run(session, Seek(frame=0))
+    start_at_gt(session)
+    seeking = session.submit(Seek(frame=n - 1))
+    reached = threading.Event()
+    unsubscribe = session.subscribe(lambda s: reached.set() if s.progress and s.progress[0] >= 2 else None)
+    assert reached.wait(TIMEOUT_S)
+    unsubscribe()
+    paused = run(session, Pause())
+    with pytest.raises(Interrupted, match=f"seek to frame {n - 1} stopped at frame"):
+        seeking.result(TIMEOUT_S)
+    assert 2 <= paused.frame_index < n - 1 and paused.progress is None
+
+
+def test_reset_and_load_log(make_session, console_world):
+    session = make_session()
+    start_at_gt(session)
+    steps(session, 3)
+    snap = run(session, Reset())
+    assert snap.status == "idle" and snap.frame_index is None and snap.cursor_frame == 3 and len(snap.history) == 0
+    again = start_at_gt(session)
+    assert again.init_frame == 3
+    logs = session.list_logs()
+    assert [entry["path"] for entry in logs] == ["route_00", "route_01"]
+    assert all(entry["kind"] == "ros2 bag" and entry["size_bytes"] > 0 for entry in logs)
+    snap = run(session, LoadLog("route_01"))
+    assert snap.log_name == "route_01" and snap.status == "idle" and snap.frame.index == 0
+    assert snap.num_frames == len(read_log_stamps(console_world / "bags" / "route_01"))
+
+
+def read_log_stamps(path):
+    from bevpf_core.data.rosbag_reader import BagLog
+
+    with BagLog.open(path) as log:
+        return log.timestamps_s
+
+
+def test_trajectory_csv_and_report(make_session, tmp_path):
+    session = make_session()
+    start_at_gt(session)
+    snap = steps(session, 4)
+    path = tmp_path / "trajectory.csv"
+    path.write_text(session.trajectory_csv(snap))
+    traj = read_csv(path)
+    np.testing.assert_array_equal(traj.t_s, snap.history.t)
+    np.testing.assert_array_equal(traj.xy, snap.history.est_utm[:, :2])
+    assert tuple(traj.extras) == CSV_COLUMNS[4:]
+    report = session.report_markdown(snap)
+    assert "# bevpf console session report" in report and "route_00" in report
+    err = snap.history.error_m
+    assert f"| estimate | 5 | {math.sqrt(float(np.mean(err**2))):.3f} |" in report
+    assert "| dead reckoning | 5 |" in report and "| tau_s |" in report and "initialised at frame 0" in report
+    assert "States kept from frame 0" in report and session.history_nbytes() > 0
+
+
+def test_history_is_bounded(make_session):
+    session = make_session(history_limit=5)
+    start_at_gt(session)
+    snap = steps(session, 8)
+    assert snap.earliest_frame == 4 and len(snap.history) == 9  # the trajectory is kept whole
+    assert run(session, Seek(frame=4)).frame_index == 4
+    with pytest.raises(NotReady, match="only the last 5 states are kept"):
+        run(session, StepBack())
+
+
+def test_global_localise_starts_from_the_given_particles(make_session):
+    def uniform(frame, params, generator):  # a plain global initialisation: uniform over a 20 m square
+        n = params.num_particles
+        xy = (torch.rand(n, 2, generator=generator, dtype=torch.float64) - 0.5) * 20.0
+        theta = (torch.rand(n, 1, generator=generator, dtype=torch.float64) - 0.5) * 2 * math.pi
+        log_w = torch.full((n,), -math.log(n), dtype=torch.float32)
+        return ParticleSet(torch.cat([xy, theta], dim=1).float(), log_w, frame.timestamp_s)
+
+    session = make_session(global_init=uniform)
+    assert session.global_localise_available
+    snap = run(session, GlobalLocalise())
+    assert snap.frame_index == 0 and snap.init_frame == 0 and "global localisation" in snap.message
+    assert snap.result.particles.num_particles == NUM_PARTICLES and not snap.result.step_info.predicted
+    # Dead reckoning is anchored at the first estimate.
+    np.testing.assert_allclose(snap.history.odom_utm[0], snap.history.est_utm[0], atol=1e-6)
+    assert run(session, StepForward()).frame_index == 1

@@ -1,0 +1,640 @@
+/* bevpf console: the operator page. Plain browser JavaScript, no dependencies, no build step.
+ *
+ * State comes from the /api/stream websocket (the JSON of GET /api/state, pushed on every change), with
+ * polling of /api/state while the websocket is down. Every control calls the REST API (OpenAPI at
+ * /docs); the server answers with the new state. Panels are <img> reloaded once per state version;
+ * the time plots are drawn on canvases from /api/history. Poses on the wire are UTM metres and radians;
+ * the page shows headings in degrees (counter-clockwise from east).
+ */
+'use strict';
+
+(() => {
+  const $ = (id) => document.getElementById(id);
+  const DEG = 180 / Math.PI;
+
+  const ui = {
+    state: null,          // the last state JSON
+    params: null,         // live parameters (GET/PUT /api/params)
+    changed: new Set(),   // keys that differ from the config files
+    t0: 0,                // stamp of the log's first frame (history t − t0 = seconds since start)
+    history: null,
+    historyVersion: -1,
+    historyBusy: false,
+    historyTimer: null,
+  };
+
+  // ------------------------------------------------------------------------------------ REST
+
+  async function api(method, path, body) {
+    const options = { method, headers: {} };
+    if (body !== undefined) {
+      options.headers['Content-Type'] = 'application/json';
+      options.body = JSON.stringify(body);
+    }
+    let response;
+    try {
+      response = await fetch(path, options);
+    } catch (err) {
+      toast(`${path}: the console does not answer (${err.message})`);
+      throw err;
+    }
+    const text = await response.text();
+    const data = text ? JSON.parse(text) : null;
+    if (!response.ok) {
+      const detail = data && data.detail ? (typeof data.detail === 'string' ? data.detail : JSON.stringify(data.detail)) : response.statusText;
+      toast(detail);
+      throw new Error(detail);
+    }
+    return data;
+  }
+
+  async function command(path, body) {
+    const state = await api('POST', path, body);
+    if (state && state.version !== undefined) onState(state);
+    return state;
+  }
+
+  let toastTimer = null;
+  function toast(text, kind = 'error') {
+    const el = $('toast');
+    el.textContent = text;
+    el.className = `toast ${kind === 'info' ? 'info' : ''}`;
+    el.hidden = false;
+    clearTimeout(toastTimer);
+    toastTimer = setTimeout(() => { el.hidden = true; }, 7000);
+  }
+
+  // ------------------------------------------------------------------------------------ state stream
+
+  let socket = null;
+  let pollTimer = null;
+
+  function connect() {
+    const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/api/stream`;
+    socket = new WebSocket(url);
+    socket.onopen = () => {
+      $('conn').className = 'conn live';
+      $('conn').title = 'state stream: live';
+      stopPolling();
+    };
+    socket.onmessage = (message) => onState(JSON.parse(message.data));
+    socket.onclose = () => {
+      $('conn').className = 'conn polling';
+      $('conn').title = 'state stream: reconnecting (polling meanwhile)';
+      startPolling();
+      setTimeout(connect, 3000);
+    };
+  }
+
+  function startPolling() {
+    if (pollTimer) return;
+    pollTimer = setInterval(async () => {
+      try {
+        const response = await fetch('/api/state');
+        if (response.ok) onState(await response.json());
+      } catch (_) { /* the server is away: keep trying */ }
+    }, 700);
+  }
+
+  function stopPolling() {
+    clearInterval(pollTimer);
+    pollTimer = null;
+  }
+
+  function onState(s) {
+    const previous = ui.state;
+    if (previous && s.version < previous.version && s.log_path === previous.log_path) return; // stale
+    ui.state = s;
+    if (s.timestamp_s !== null && s.time_from_start_s !== null) ui.t0 = s.timestamp_s - s.time_from_start_s;
+    if (!ui.params || JSON.stringify(s.params) !== JSON.stringify(ui.params)) {
+      ui.params = s.params;
+      renderParams();
+      refreshChanged();
+    }
+    renderReadouts(s);
+    renderEstimate(s);
+    renderTransport(s);
+    renderEvents(s);
+    if (!previous || previous.version !== s.version) {
+      refreshPanels(s.version);
+      scheduleHistory();
+    }
+    if (s.status === 'error' && s.message && (!previous || previous.version !== s.version)) toast(s.message);
+  }
+
+  // ------------------------------------------------------------------------------------ readouts
+
+  const fmt = (value, digits = 2, unit = '') => (value === null || value === undefined || Number.isNaN(value))
+    ? '–' : `${Number(value).toFixed(digits)}${unit}`;
+
+  function utmZone(epsg) {
+    const zone = epsg % 100;
+    return `${zone}${Math.floor(epsg / 100) === 326 ? 'N' : 'S'}`;
+  }
+
+  function renderReadouts(s) {
+    $('ro-log').textContent = s.log_name;
+    $('ro-log').title = s.log_path;
+    const shown = s.frame_index !== null ? s.frame_index : s.cursor_frame;
+    $('ro-frame').textContent = `${shown} / ${s.num_frames - 1}${s.frame_index === null ? ' (not init.)' : ''}`;
+    $('ro-time').textContent = fmt(s.time_from_start_s, 1, ' s');
+    $('ro-ess').textContent = s.ess === null ? '–' : `${s.ess.toFixed(0)} / ${s.num_particles}`;
+    $('ro-alpha').textContent = fmt(s.alpha, 3);
+    $('ro-sigma2').textContent = fmt(s.sigma2, 3);
+    const error = $('ro-error');
+    error.textContent = fmt(s.error_m, 2, ' m');
+    error.style.color = s.error_m === null ? '' : s.error_m < 2 ? 'var(--ok)' : s.error_m < 10 ? 'var(--warn)' : 'var(--error)';
+    $('ro-rate').textContent = s.playing && s.achieved_rate_hz ? `${s.achieved_rate_hz.toFixed(1)} Hz`
+      : s.log_rate_hz ? `log ${s.log_rate_hz.toFixed(1)} Hz` : '–';
+    const pill = $('status-pill');
+    pill.dataset.status = s.status;
+    pill.textContent = s.status.replace('_', ' ');
+    pill.title = s.message || '';
+  }
+
+  function renderEstimate(s) {
+    const e = s.estimate;
+    $('map-zone').textContent = `UTM ${utmZone(s.map.epsg)} (EPSG:${s.map.epsg})`;
+    if (!e) {
+      for (const id of ['est-e', 'est-n', 'est-h', 'est-ll', 'est-sd']) $(id).textContent = '–';
+      return;
+    }
+    $('est-e').textContent = `${e.x.toFixed(2)} m`;
+    $('est-n').textContent = `${e.y.toFixed(2)} m`;
+    $('est-h').textContent = `${(e.theta * DEG).toFixed(1)}°`;
+    $('est-ll').textContent = `${e.lat.toFixed(6)}, ${e.lon.toFixed(6)}`;
+    const sd = (i) => (e.cov[i][i] === null ? NaN : Math.sqrt(Math.max(e.cov[i][i], 0)));
+    $('est-sd').textContent = `${fmt(sd(0), 2)} m, ${fmt(sd(1), 2)} m, ${fmt(sd(2) * DEG, 1)}°`;
+  }
+
+  function renderEvents(s) {
+    const list = $('events');
+    const key = s.events.join('\n');
+    if (list.dataset.key === key) return;
+    list.dataset.key = key;
+    list.replaceChildren(...s.events.slice().reverse().map((text) => {
+      const li = document.createElement('li');
+      li.textContent = text;
+      if (/failed|error|stopped|outside|refused/i.test(text)) li.className = 'error';
+      return li;
+    }));
+  }
+
+  // ------------------------------------------------------------------------------------ transport
+
+  function renderTransport(s) {
+    const initialised = s.frame_index !== null;
+    const shown = initialised ? s.frame_index : s.cursor_frame;
+    const slider = $('seek-slider');
+    slider.max = String(Math.max(s.num_frames - 1, 0));
+    if (document.activeElement !== slider || !slider.dataset.dragging) slider.value = String(shown);
+    setUnlessFocused($('seek-frame'), shown);
+    setUnlessFocused($('seek-time'), s.time_from_start_s === null ? '' : s.time_from_start_s.toFixed(2));
+    $('seek-frame').max = String(s.num_frames - 1);
+    $('btn-step').disabled = !initialised || s.status === 'at_end';
+    $('btn-step-back').disabled = !initialised || s.earliest_frame === null || s.frame_index <= s.earliest_frame;
+    $('btn-play').disabled = !initialised;
+    $('icon-play').style.display = s.playing ? 'none' : '';
+    $('icon-pause').style.display = s.playing ? '' : 'none';
+    $('btn-play').setAttribute('aria-label', s.playing ? 'pause' : 'play');
+    $('btn-rerun').disabled = !initialised;
+    $('btn-global').disabled = !s.global_localise_available;
+    $('btn-global').title = s.global_localise_available ? 'Initialise without a pose' : 'Global localisation is not available in this session';
+    const speed = $('speed');
+    if (document.activeElement !== speed) {
+      const option = [...speed.options].find((o) => Math.abs(Number(o.value) - s.speed) < 1e-9);
+      if (!option) speed.add(new Option(`${s.speed}×`, String(s.speed)));
+      speed.value = option ? option.value : String(s.speed);
+    }
+    const progress = $('progress');
+    progress.hidden = !s.progress;
+    if (s.progress) progress.textContent = `seeking ${s.progress.done} / ${s.progress.total}`;
+  }
+
+  function setUnlessFocused(input, value) {
+    if (document.activeElement !== input) input.value = value;
+  }
+
+  function bindTransport() {
+    $('btn-play').onclick = () => command(ui.state && ui.state.playing ? '/api/pause' : '/api/play');
+    $('btn-step').onclick = () => command('/api/step');
+    $('btn-step-back').onclick = () => command('/api/step_back');
+    const slider = $('seek-slider');
+    slider.addEventListener('input', () => {
+      slider.dataset.dragging = '1';
+      $('seek-frame').value = slider.value;
+    });
+    slider.addEventListener('change', () => {
+      delete slider.dataset.dragging;
+      command('/api/seek', { frame: Number(slider.value) });
+    });
+    $('seek-frame').addEventListener('change', (event) => {
+      const frame = Math.round(Number(event.target.value));
+      if (Number.isFinite(frame)) command('/api/seek', { frame });
+    });
+    $('seek-time').addEventListener('change', (event) => {
+      const time = Number(event.target.value);
+      if (Number.isFinite(time)) command('/api/seek', { time_s: time });
+    });
+    $('speed').addEventListener('change', (event) => command('/api/speed', { factor: Number(event.target.value) }));
+    document.addEventListener('keydown', (event) => {
+      const tag = (event.target && event.target.tagName) || '';
+      if (['INPUT', 'SELECT', 'TEXTAREA', 'BUTTON'].includes(tag) || event.ctrlKey || event.metaKey || event.altKey) return;
+      if (event.key === ' ') { event.preventDefault(); $('btn-play').click(); }
+      if (event.key === 'ArrowRight' && !$('btn-step').disabled) { event.preventDefault(); $('btn-step').click(); }
+      if (event.key === 'ArrowLeft' && !$('btn-step-back').disabled) { event.preventDefault(); $('btn-step-back').click(); }
+    });
+  }
+
+  // ------------------------------------------------------------------------------------ initialise
+
+  function initFrame() {
+    return document.querySelector('input[name="init-frame"]:checked').value;
+  }
+
+  function bindInit() {
+    for (const radio of document.querySelectorAll('input[name="init-frame"]')) {
+      radio.addEventListener('change', () => {
+        const latlon = initFrame() === 'latlon';
+        $('init-x-label').textContent = latlon ? 'Latitude (°)' : 'Easting (m)';
+        $('init-y-label').textContent = latlon ? 'Longitude (°)' : 'Northing (m)';
+        $('init-x').step = latlon ? '0.000001' : '0.01';
+        $('init-y').step = latlon ? '0.000001' : '0.01';
+        fillFromEstimate();
+      });
+    }
+    $('init-from-estimate').onclick = fillFromEstimate;
+    $('btn-init').onclick = () => {
+      const a = Number($('init-x').value);
+      const b = Number($('init-y').value);
+      const theta = Number($('init-theta').value) / DEG;
+      if ($('init-x').value === '' || $('init-y').value === '' || ![a, b, theta].every(Number.isFinite)) {
+        toast('Initialise: enter both coordinates and the heading');
+        return;
+      }
+      const latlon = initFrame() === 'latlon';
+      command('/api/init', {
+        // The API takes x = easting or longitude, y = northing or latitude.
+        x: latlon ? b : a,
+        y: latlon ? a : b,
+        theta,
+        frame: latlon ? 'latlon' : 'utm',
+        sigma_xy_m: Number($('init-sigma-xy').value),
+        sigma_yaw_rad: Number($('init-sigma-yaw').value) / DEG,
+      });
+    };
+    $('btn-global').onclick = () => command('/api/global_localise');
+    $('btn-reset').onclick = () => command('/api/reset');
+    // The spread is the filter's init_sigma_* parameters: the map's 2D Pose Estimate uses them too.
+    $('init-sigma-xy').addEventListener('change', (event) => putParams({ init_sigma_xy_m: Number(event.target.value) }));
+    $('init-sigma-yaw').addEventListener('change', (event) => putParams({ init_sigma_yaw_rad: Number(event.target.value) / DEG }));
+  }
+
+  function fillFromEstimate() {
+    const s = ui.state;
+    const pose = s && (s.estimate || s.gt);
+    if (!pose) return;
+    const latlon = initFrame() === 'latlon';
+    if (latlon && s.estimate) {
+      $('init-x').value = s.estimate.lat.toFixed(7);
+      $('init-y').value = s.estimate.lon.toFixed(7);
+    } else if (!latlon) {
+      $('init-x').value = pose.x.toFixed(2);
+      $('init-y').value = pose.y.toFixed(2);
+    }
+    $('init-theta').value = (pose.theta * DEG).toFixed(1);
+  }
+
+  // ------------------------------------------------------------------------------------ parameters
+
+  // Sliders run over 0…1000; `log` maps that range logarithmically between min and max.
+  const PARAMS = [
+    { group: 'Likelihood' },
+    { key: 'tau_s', name: 'τ_s', unit: 'temperature', min: 0.005, max: 2, log: true },
+    { key: 'tau_alpha', name: 'τ_α', unit: 'σ² scale of α', min: 0.01, max: 5, log: true },
+    { key: 'gamma', name: 'γ', unit: 'exponent of α', min: 0.25, max: 8, log: true },
+    { group: 'Motion noise (× |u| per axis)' },
+    { key: 'motion_noise_frac', index: 0, name: 'x', unit: 'fraction', min: 0, max: 0.5 },
+    { key: 'motion_noise_frac', index: 1, name: 'y', unit: 'fraction', min: 0, max: 0.5 },
+    { key: 'motion_noise_frac', index: 2, name: 'θ', unit: 'fraction', min: 0, max: 0.5 },
+    { group: 'Particles and resampling' },
+    { key: 'num_particles', name: 'N', unit: 'particles', min: 16, max: 4096, log: true, integer: true },
+    { key: 'ess_threshold_frac', name: 'ESS threshold', unit: '× N', min: 0, max: 1 },
+    { key: 'resample_jitter', index: 0, name: 'jitter x', unit: 'm', min: 0, max: 1 },
+    { key: 'resample_jitter', index: 1, name: 'jitter y', unit: 'm', min: 0, max: 1 },
+    { key: 'resample_jitter', index: 2, name: 'jitter θ', unit: 'rad', min: 0, max: 0.5 },
+  ];
+
+  function toSlider(p, value) {
+    const v = Math.min(Math.max(value, p.min), p.max);
+    const t = p.log ? Math.log(v / p.min) / Math.log(p.max / p.min) : (v - p.min) / (p.max - p.min);
+    return Math.round(t * 1000);
+  }
+
+  function fromSlider(p, position) {
+    const t = position / 1000;
+    let v = p.log ? p.min * Math.pow(p.max / p.min, t) : p.min + t * (p.max - p.min);
+    if (p.integer) return Math.round(v);
+    const digits = Math.max(0, 2 - Math.floor(Math.log10(Math.max(Math.abs(v), 1e-9))));
+    return Number(v.toFixed(Math.min(digits, 4)));
+  }
+
+  function paramValue(p) {
+    const value = ui.params[p.key];
+    return p.index === undefined ? value : value[p.index];
+  }
+
+  function formatParam(p, value) {
+    if (p.integer) return String(Math.round(value));
+    return Number(value).toPrecision(3).replace(/(\.\d*?)0+$/, '$1').replace(/\.$/, '');
+  }
+
+  function buildParams() {
+    const box = $('params');
+    for (const p of PARAMS) {
+      if (p.group) {
+        const g = document.createElement('div');
+        g.className = 'param-group';
+        g.textContent = p.group;
+        box.append(g);
+        continue;
+      }
+      const id = p.index === undefined ? p.key : `${p.key}-${p.index}`;
+      const row = document.createElement('div');
+      row.className = 'param';
+      row.dataset.key = p.key;
+      row.innerHTML = `<label class="name" for="slider-${id}"><b>${p.name}</b>${p.unit}</label>
+        <input type="range" id="slider-${id}" min="0" max="1000" step="1" aria-label="${p.key}${p.index === undefined ? '' : `[${p.index}]`}">
+        <input type="number" id="value-${id}" step="any" aria-label="${p.key} value">`;
+      box.append(row);
+      const slider = row.querySelector('input[type="range"]');
+      const number = row.querySelector('input[type="number"]');
+      p.slider = slider;
+      p.number = number;
+      p.row = row;
+      slider.addEventListener('input', () => { number.value = formatParam(p, fromSlider(p, Number(slider.value))); });
+      slider.addEventListener('change', () => sendParam(p, fromSlider(p, Number(slider.value))));
+      number.addEventListener('change', () => {
+        const value = Number(number.value);
+        if (Number.isFinite(value)) sendParam(p, p.integer ? Math.round(value) : value);
+      });
+    }
+  }
+
+  function renderParams() {
+    if (!ui.params) return;
+    for (const p of PARAMS) {
+      if (p.group) continue;
+      const value = paramValue(p);
+      if (document.activeElement !== p.slider) p.slider.value = String(toSlider(p, value));
+      setUnlessFocused(p.number, formatParam(p, value));
+    }
+    setUnlessFocused($('init-sigma-xy'), formatParam({}, ui.params.init_sigma_xy_m));
+    setUnlessFocused($('init-sigma-yaw'), (ui.params.init_sigma_yaw_rad * DEG).toFixed(1));
+  }
+
+  function sendParam(p, value) {
+    if (p.index === undefined) {
+      putParams({ [p.key]: value });
+      return;
+    }
+    // A tuple is sent whole: start from what was last asked for, so quick edits of two of its
+    // entries do not undo each other.
+    const base = paramChanges.pending[p.key] || paramChanges.sent[p.key] || ui.params[p.key];
+    const tuple = base.slice();
+    tuple[p.index] = value;
+    putParams({ [p.key]: tuple });
+  }
+
+  // One PUT at a time: changes made while one is on its way are merged into the next, so the
+  // parameters end as the operator last set them even when requests would overtake each other.
+  const paramChanges = { pending: {}, sent: {}, busy: false };
+
+  async function putParams(values) {
+    Object.assign(paramChanges.pending, values);
+    if (paramChanges.busy) return;
+    paramChanges.busy = true;
+    while (Object.keys(paramChanges.pending).length) {
+      paramChanges.sent = paramChanges.pending;
+      paramChanges.pending = {};
+      try {
+        applyParams(await api('PUT', '/api/params', paramChanges.sent));
+      } catch (_) {
+        renderParams(); // back to the live values
+      }
+    }
+    paramChanges.sent = {};
+    paramChanges.busy = false;
+  }
+
+  function applyParams(data) {
+    ui.params = data.params;
+    ui.changed = new Set(data.changed);
+    renderParams();
+    for (const p of PARAMS) if (!p.group) p.row.classList.toggle('changed', ui.changed.has(p.key));
+    $('params-changed').hidden = ui.changed.size === 0;
+  }
+
+  async function refreshChanged() {
+    try {
+      applyParams(await api('GET', '/api/params'));
+    } catch (_) { /* shown by api() */ }
+  }
+
+  function bindParams() {
+    $('btn-params-reset').onclick = async () => applyParams(await api('POST', '/api/params/reset'));
+    $('btn-rerun').onclick = () => command('/api/rerun');
+  }
+
+  // ------------------------------------------------------------------------------------ logs
+
+  async function loadLogs() {
+    let data;
+    try {
+      data = await api('GET', '/api/logs');
+    } catch (_) {
+      return;
+    }
+    const select = $('log-select');
+    const options = data.logs.map((log) => new Option(`${log.name}${log.split ? ` · ${log.split}` : ''}`, log.path));
+    if (!options.length) options.push(new Option(data.current.split('/').pop(), ''));
+    select.replaceChildren(...options);
+    const current = data.logs.find((log) => data.current.endsWith(log.path));
+    if (current) select.value = current.path;
+    select.disabled = data.logs.length === 0;
+    select.title = data.data_root ? `logs under ${data.data_root}` : 'start the console with a data root to open other logs';
+    select.onchange = () => { if (select.value) command('/api/log', { path: select.value }); };
+  }
+
+  // ------------------------------------------------------------------------------------ panels
+
+  const panels = [...document.querySelectorAll('img[data-panel]')];
+
+  function refreshPanels(version) {
+    for (const img of panels) {
+      img.dataset.want = String(version);
+      if (!img.dataset.loading) loadPanel(img);
+    }
+  }
+
+  function loadPanel(img) {
+    const version = img.dataset.want;
+    if (version === img.dataset.shown) return;
+    img.dataset.loading = version;
+    img.src = `/api/panels/${img.dataset.panel}.png?v=${version}`;
+  }
+
+  for (const img of panels) {
+    const done = () => {
+      img.dataset.shown = img.dataset.loading;
+      delete img.dataset.loading;
+      if (img.dataset.want !== img.dataset.shown) loadPanel(img); // a newer state arrived meanwhile
+    };
+    img.addEventListener('load', done);
+    img.addEventListener('error', done);
+  }
+
+  // ------------------------------------------------------------------------------------ plots
+
+  function scheduleHistory() {
+    if (ui.historyTimer) return;
+    ui.historyTimer = setTimeout(fetchHistory, 200); // at most ~5 fetches per second
+  }
+
+  async function fetchHistory() {
+    ui.historyTimer = null;
+    if (ui.historyBusy) { scheduleHistory(); return; }
+    const version = ui.state ? ui.state.version : -1;
+    ui.historyBusy = true;
+    try {
+      const response = await fetch('/api/history');
+      if (response.ok) {
+        ui.history = await response.json();
+        ui.historyVersion = version;
+        drawPlots();
+      }
+    } catch (_) { /* next state change retries */ } finally {
+      ui.historyBusy = false;
+    }
+    if (ui.state && ui.state.version !== ui.historyVersion) scheduleHistory();
+  }
+
+  const PLOTS = [
+    { id: 'plot-ess', key: 'ess', color: '#38bdf8', digits: 0,
+      range: (s) => [0, Math.max(s.num_particles, 1)], ref: (s) => s.params.ess_threshold_frac * s.num_particles },
+    { id: 'plot-alpha', key: 'alpha', color: '#a78bfa', digits: 3, range: () => [0, 1] },
+    { id: 'plot-sigma2', key: 'sigma2', color: '#f59e0b', digits: 3, range: null },
+    { id: 'plot-error', key: 'error_m', color: '#f472b6', digits: 2, unit: ' m', range: null },
+  ];
+
+  function niceStep(span, count) {
+    const raw = span / Math.max(count, 1);
+    const power = Math.pow(10, Math.floor(Math.log10(raw)));
+    for (const m of [1, 2, 5, 10]) if (m * power >= raw) return m * power;
+    return 10 * power;
+  }
+
+  function drawPlots() {
+    const h = ui.history;
+    const s = ui.state;
+    if (!h || !s) return;
+    const t = h.t.map((v) => v - ui.t0);
+    for (const plot of PLOTS) drawPlot(plot, t, h[plot.key], s);
+  }
+
+  function drawPlot(plot, t, values, s) {
+    const canvas = $(plot.id);
+    const dpr = window.devicePixelRatio || 1;
+    const width = canvas.clientWidth;
+    const height = canvas.clientHeight;
+    if (!width || !height) return;
+    if (canvas.width !== Math.round(width * dpr) || canvas.height !== Math.round(height * dpr)) {
+      canvas.width = Math.round(width * dpr);
+      canvas.height = Math.round(height * dpr);
+    }
+    const ctx = canvas.getContext('2d');
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, width, height);
+    const left = 36;
+    const right = 8;
+    const top = 6;
+    const bottom = 16;
+    const w = width - left - right;
+    const hgt = height - top - bottom;
+    const finite = values.filter((v) => v !== null && Number.isFinite(v));
+    let [y0, y1] = plot.range ? plot.range(s) : [0, finite.length ? Math.max(...finite) * 1.1 : 1];
+    if (!(y1 > y0)) y1 = y0 + 1;
+    const x0 = t.length ? t[0] : 0;
+    let x1 = t.length ? t[t.length - 1] : 1;
+    if (!(x1 > x0)) x1 = x0 + 1;
+    const X = (v) => left + ((v - x0) / (x1 - x0)) * w;
+    const Y = (v) => top + hgt - ((v - y0) / (y1 - y0)) * hgt;
+
+    ctx.font = '10px system-ui, sans-serif';
+    ctx.fillStyle = '#8791a0';
+    ctx.strokeStyle = '#232a33';
+    ctx.lineWidth = 1;
+    ctx.textAlign = 'right';
+    ctx.textBaseline = 'middle';
+    const ystep = niceStep(y1 - y0, 3);
+    for (let v = Math.ceil(y0 / ystep) * ystep; v <= y1 + 1e-9; v += ystep) {
+      const y = Math.round(Y(v)) + 0.5;
+      ctx.beginPath(); ctx.moveTo(left, y); ctx.lineTo(left + w, y); ctx.stroke();
+      ctx.fillText(Number(v.toPrecision(6)).toString(), left - 4, y);
+    }
+    ctx.textAlign = 'center';
+    ctx.textBaseline = 'top';
+    const xstep = niceStep(x1 - x0, 4);
+    for (let v = Math.ceil(x0 / xstep) * xstep; v <= x1 + 1e-9; v += xstep) {
+      if (X(v) > left + 8) ctx.fillText(`${Number(v.toPrecision(6))}`, X(v), top + hgt + 3);
+    }
+    ctx.textAlign = 'left';
+    ctx.fillText('t (s)', 2, top + hgt + 3);
+
+    if (plot.ref) { // e.g. the ESS resampling threshold
+      const y = Math.round(Y(plot.ref(s))) + 0.5;
+      ctx.save();
+      ctx.setLineDash([4, 3]);
+      ctx.strokeStyle = '#5b6573';
+      ctx.beginPath(); ctx.moveTo(left, y); ctx.lineTo(left + w, y); ctx.stroke();
+      ctx.restore();
+    }
+
+    ctx.strokeStyle = plot.color;
+    ctx.lineWidth = 1.5;
+    ctx.beginPath();
+    let drawing = false;
+    for (let i = 0; i < values.length; i++) {
+      const v = values[i];
+      if (v === null || !Number.isFinite(v)) { drawing = false; continue; }
+      const px = X(t[i]);
+      const py = Y(Math.min(Math.max(v, y0), y1));
+      if (drawing) ctx.lineTo(px, py); else ctx.moveTo(px, py);
+      drawing = true;
+    }
+    if (values.length === 1 && finite.length === 1) ctx.arc(X(t[0]), Y(finite[0]), 1.5, 0, 2 * Math.PI);
+    ctx.stroke();
+
+    const last = values.length ? values[values.length - 1] : null;
+    const readout = $(`${plot.id}-value`);
+    readout.textContent = last === null || last === undefined ? '–' : `${last.toFixed(plot.digits)}${plot.unit || ''}`;
+    readout.style.color = plot.color;
+  }
+
+  window.addEventListener('resize', drawPlots);
+
+  // ------------------------------------------------------------------------------------ start
+
+  buildParams();
+  bindTransport();
+  bindInit();
+  bindParams();
+  loadLogs();
+  fetch('/api/state').then((r) => (r.ok ? r.json() : null)).then((s) => {
+    if (s) {
+      onState(s);
+      fillFromEstimate();
+    }
+  }).catch(() => startPolling());
+  connect();
+})();
