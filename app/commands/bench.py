@@ -15,10 +15,12 @@ them), and a whole frame end to end (observe + filter step) with the aerial feat
 new aerial crop every frame. Medians of --repeats runs after --warmup runs; CUDA is synchronised
 around every timed call. Run it on a quiet machine: the load average is recorded.
 
-Writes OUT/bench.json and OUT/bench.md and prints the Markdown.
+Writes OUT/bench.json and OUT/bench.md and prints the Markdown, which opens with the latency targets
+(PASS / MISS): `lite` at ≥ 5 Hz end to end with N = 128 on the aerial cache, and a frame with N = 1024
+costing at most 2× one with N = 128 (measure both N to check them).
 
 Examples:
-  bevpf bench --model lite --particles 128,1024 --threads 2
+  bevpf bench --model lite --particles 128,512,1024,2048,8192 --threads 1
   bevpf bench --model paper --device cuda --particles 128,512,2048,8192 --out runs/bench_paper
 """
 
@@ -39,14 +41,14 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", default="lite", metavar="lite|paper|PATH.yaml",
                         help="registered architecture or a model config YAML (default: %(default)s)")
     parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
-    parser.add_argument("--particles", type=_counts, default=[128, 512, 2048, 8192], metavar="N1,N2,...",
-                        help="particle counts (default: 128,512,2048,8192)")
+    parser.add_argument("--particles", type=_counts, default=[128, 512, 1024, 2048, 8192], metavar="N1,N2,...",
+                        help="particle counts (default: 128,512,1024,2048,8192)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (default: %(default)s)")
     parser.add_argument("--warmup", type=int, default=2, help="untimed runs before (default: %(default)s)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--score-budget-mib", type=float, default=None, metavar="MIB",
                         help="working memory of one chunk of particle scoring (default: the model config's; "
-                             "small chunks that stay in the CPU's caches are faster on CPUs)")
+                             "on CPU it is capped further to cache-sized chunks, which measured fastest)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and inputs (default: 0)")
     parser.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR",
                         help="output folder (default: %(default)s)")

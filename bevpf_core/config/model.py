@@ -84,7 +84,8 @@ class ModelConfig(Schema):
         "(paper, Eq. 3): sum over all H_b·W_b cells / H_b·W_b.",
     )
     score_memory_budget_mib: float = Field(
-        256.0, gt=0, description="Working memory of the patch scoring; particles are scored in chunks that fit it."
+        256.0, gt=0, description="Upper bound on the working memory of the patch scoring; particles are scored in chunks "
+        "that fit it (on the CPU chunks are further capped at `networks.scoring.CPU_CHUNK_BYTES`, 2 MiB).",
     )
 
     @model_validator(mode="after")

@@ -15,7 +15,8 @@ of a real frame; random image texture and orthophoto — latency does not depend
 as medians over `repeats` runs after `warmup` runs, synchronising CUDA around every timed call, with
 the number of CPU threads and the load average recorded. Peak memory is the memory the timed cached
 end-to-end frames add at their peak (CUDA: `max_memory_allocated`; CPU: the growth of the peak resident set).
-`write_bench` writes the result as JSON and Markdown.
+`check_targets` checks the latency targets (`TARGET_RATE`, `TARGET_SCALING`) on the end-to-end times;
+`write_bench` writes the result and those checks as JSON and Markdown.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from bevpf_core.config.model import ModelConfig
@@ -45,10 +45,25 @@ from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.feature_cache import crop_tensor
 from bevpf_core.localization.observation import LearnedObservationModel, prepare_ground_input
 from bevpf_core.networks.model import BevPatchNet, build_model, model_config
-from bevpf_core.networks.patch_sampler import cell_sampling_grid, feature_transform
-from bevpf_core.networks.scoring import chunk_size_for_budget
+from bevpf_core.networks.patch_sampler import affine_grid_points, feature_transform, pose_grid_affines
+from bevpf_core.networks.scoring import (
+    ScoredCells,
+    chunk_size_for_budget,
+    cosine_head,
+    sample_cells,
+    scored_cells,
+)
 
-__all__ = ["BenchResult", "PAPER_TABLE_III_MS", "bench_frame", "format_markdown", "run_bench", "write_bench"]
+__all__ = [
+    "BenchResult",
+    "PAPER_TABLE_III_MS",
+    "TargetCheck",
+    "bench_frame",
+    "check_targets",
+    "format_markdown",
+    "run_bench",
+    "write_bench",
+]
 
 MODULES = (
     "ground_encoder", "bev_mapper", "bev_encoder", "aerial_encoder", "patch_sampler", "scoring_head", "resampling"
@@ -65,7 +80,11 @@ PAPER_TABLE_III_MS = {
 }
 """The paper's per-module latency (ms; its total includes I/O), DESIGN.md §3."""
 
-_EPS = 1e-6
+TARGET_RATE = (128, 5.0)
+"""Target of the `lite` model on 2 CPU cores: (N, Hz), end-to-end frames (aerial cache) at ≥ 5 Hz with N = 128."""
+TARGET_SCALING = (128, 1024, 2.0)
+"""Target of every model: a frame with N = 1024 particles costs at most 2× one with N = 128."""
+
 CAMERA_HEIGHT_M = 1.5
 CAMERA_PITCH_DEG = 10.0
 CAMERA_WH = (256, 192)
@@ -78,7 +97,9 @@ class BenchResult:
 
     Attributes:
         model: the architecture's name; params_m: its parameters (millions).
-        score_budget_mib: the scoring chunk budget used (`ModelConfig.score_memory_budget_mib`).
+        score_budget_mib: the scoring chunk budget of the config (`ModelConfig.score_memory_budget_mib`).
+        score_chunk: particles per scoring chunk on the device (`networks.scoring.chunk_size_for_budget`:
+            the budget, capped on CPU).
         device: the device; threads: torch CPU threads; load_avg: 1-minute load average before and after.
         repeats, warmup: timed and untimed runs per measurement.
         valid_cell_frac: share of BEV cells with lifted points in the synthetic frame.
@@ -94,6 +115,7 @@ class BenchResult:
     model: str
     params_m: float
     score_budget_mib: float
+    score_chunk: int
     device: str
     threads: int
     load_avg: tuple[float, float]
@@ -201,51 +223,68 @@ def _bench_map(crop_px: int, res_m_per_px: float, rng: np.random.Generator) -> G
     return GeoMap(image, None, epsg=32617, west_utm=600_000.0, north_utm=4_480_000.0, res_m_per_px=res_m_per_px)
 
 
-def _scoring_pieces(net: BevPatchNet, bev, F_aerial: Tensor, T_local_feat: Tensor):
-    """The per-frame constants of scoring and two closures timing its two stages over N poses."""
+def _chunk_size(net: BevPatchNet, scored: ScoredCells, F_aerial: Tensor, device: torch.device) -> int:
+    """Particles per scoring chunk, as `networks.scoring.score_poses` chooses them for one frame."""
+    return chunk_size_for_budget(
+        net.config.score_memory_budget_mib * 2**20,
+        batch=1,
+        feature_dim=F_aerial.shape[1],
+        num_cells=scored.cells.shape[1],
+        element_size=F_aerial.element_size(),
+        device=device,
+    )
+
+
+def _timed_score(
+    net: BevPatchNet, bev, F_aerial: Tensor, T_local_feat: Tensor, poses: Tensor, device: torch.device
+) -> tuple[Tensor, float, float]:
+    """`BevPatchNet.score(bev, F_aerial, poses, T_local_feat)` timed by stage: (scores (N,), sampler s, head s).
+
+    Runs exactly the pieces `networks.scoring.score_poses` runs — the per-frame scored cells and the
+    per-pose affines once, then per chunk the sampling grid and bilinear read (the patch sampler) and
+    the weighted cosines (the scoring head) — reading the clock between the stages (CUDA synchronised).
+    The per-frame constants count as the patch sampler's.
+    """
     cfg = net.config
-    channels = F_aerial.shape[1]
-    valid = bev.valid.reshape(-1)
-    index = (
-        torch.arange(valid.numel(), device=valid.device)
-        if cfg.score_normalization == "grid_cells"
-        else torch.nonzero(valid, as_tuple=False)[:, 0]
-    )
-    bev_h, bev_w = net.bev_hw
-    G_cells = F.normalize(bev.G, dim=1, eps=_EPS).flatten(2)[:, :, index]  # (1, D, V)
-    weight = torch.sigmoid(bev.C_logits.flatten(1))[:, index]  # (1, V)
-    denom = float(max(index.numel(), 1)) if cfg.score_normalization == "valid_cells" else float(bev_h * bev_w)
-    cells = torch.stack([index % bev_w, index // bev_w], dim=-1).to(torch.float32)
-    chunk = chunk_size_for_budget(
-        cfg.score_memory_budget_mib * 2**20, batch=1, feature_dim=channels, num_cells=max(index.numel(), 1)
-    )
-    T = T_local_feat[None]
+    _sync(device)
+    t0 = time.perf_counter()
+    scored = scored_cells(bev.G, bev.C_logits, bev.valid, cfg.score_normalization, dtype=F_aerial.dtype)
+    A = pose_grid_affines(poses[None], T_local_feat[None], F_aerial.shape[-2:], net.bev_hw, bev.res_m_per_px)
+    chunk = _chunk_size(net, scored, F_aerial, device)
+    _sync(device)
+    sampler_s, head_s = time.perf_counter() - t0, 0.0
+    scores = []
+    for start in range(0, poses.shape[0], chunk):
+        t0 = time.perf_counter()
+        samples = sample_cells(F_aerial, affine_grid_points(A[:, start : start + chunk], scored.cells))
+        _sync(device)
+        t1 = time.perf_counter()
+        scores.append(cosine_head(samples, scored.G_unit, scored.weight))
+        _sync(device)
+        sampler_s += t1 - t0
+        head_s += time.perf_counter() - t1
+    return torch.cat(scores, dim=1)[0], sampler_s, head_s
 
-    def sampler(poses: Tensor) -> list[Tensor]:
-        out = []
-        for start in range(0, poses.shape[0], chunk):
-            grid = cell_sampling_grid(
-                poses[None, start : start + chunk], T, F_aerial.shape[-2:], (bev_h, bev_w), bev.res_m_per_px, cells
-            )
-            out.append(F.grid_sample(F_aerial, grid, mode="bilinear", padding_mode="zeros", align_corners=False))
-        return out  # (1, D, n, V) per chunk
 
-    def head(samples: list[Tensor]) -> Tensor:
-        scores = []
-        for s in samples:
-            dot = (s * G_cells[:, :, None]).sum(dim=1)
-            norm = (s * s).sum(dim=1).clamp_min(_EPS**2).sqrt()
-            scores.append(((dot / norm) * weight[:, None]).sum(dim=2) / denom)
-        return torch.cat(scores, dim=1)[0]
-
-    return sampler, head, chunk
+def _median_stages_ms(
+    fn: Callable[[], tuple[Tensor, float, float]], repeats: int, warmup: int
+) -> tuple[Tensor, float, float]:
+    """Run a staged timing `warmup + repeats` times: its last result and the median ms of each stage."""
+    for _ in range(warmup):
+        fn()
+    sampler, head = [], []
+    for _ in range(repeats):
+        result, sampler_s, head_s = fn()
+        sampler.append(sampler_s)
+        head.append(head_s)
+    return result, 1e3 * statistics.median(sampler), 1e3 * statistics.median(head)
 
 
 def run_bench(
     model: str | ModelConfig = "lite",
     *,
     device: torch.device | str = "cpu",
-    particle_counts: Sequence[int] = (128, 512, 2048, 8192),
+    particle_counts: Sequence[int] = (128, 512, 1024, 2048, 8192),
     repeats: int = 5,
     warmup: int = 2,
     threads: int | None = None,
@@ -314,7 +353,8 @@ def run_bench(
         modules["aerial_encoder"] = time_it(lambda: net.encode_aerial(crop_rgb))
         F_aerial = net.encode_aerial(crop_rgb)
         T_local_feat = feature_transform(torch.from_numpy(crop.T_local_crop)).to(device)
-        sampler, head, _ = _scoring_pieces(net, bev, F_aerial, T_local_feat)
+        scored = scored_cells(bev.G, bev.C_logits, bev.valid, config.score_normalization, dtype=F_aerial.dtype)
+        score_chunk = _chunk_size(net, scored, F_aerial, device)
 
     counts = [int(n) for n in particle_counts]
     scaling: list[dict[str, float]] = []
@@ -329,11 +369,10 @@ def run_bench(
         jitter = torch.tensor([0.1, 0.1, 0.1], device=device)
         with torch.inference_mode():
             say(f"N = {n}: patch sampler, scoring head, resampling")
-            sampler_ms = time_it(lambda: sampler(poses))
-            samples = sampler(poses)
-            head_ms = time_it(lambda: head(samples))
-            check = max(check, float((head(samples) - net.score(bev, F_aerial, poses, T_local_feat)).abs().max()))
-            del samples
+            scores, sampler_ms, head_ms = _median_stages_ms(
+                lambda: _timed_score(net, bev, F_aerial, T_local_feat, poses, device), repeats, warmup
+            )
+            check = max(check, float((scores - net.score(bev, F_aerial, poses, T_local_feat)).abs().max()))
 
             def resample() -> Tensor:
                 idx = systematic_resample(log_w, generator)
@@ -365,6 +404,7 @@ def run_bench(
         model=config.name,
         params_m=sum(p.numel() for p in net.parameters()) / 1e6,
         score_budget_mib=float(config.score_memory_budget_mib),
+        score_chunk=score_chunk,
         device=str(device),
         threads=torch.get_num_threads(),
         load_avg=(load_before, os.getloadavg()[0]),
@@ -432,6 +472,48 @@ _LABELS = {
 }
 
 
+@dataclass(frozen=True)
+class TargetCheck:
+    """One latency target and how the bench met it.
+
+    Attributes:
+        target: what is required, in words (e.g. "frame(N = 1024) ≤ 2 × frame(N = 128)").
+        measured: the measured value(s), in words.
+        status: "PASS", "MISS", "not measured" (the particle counts lack an N it needs) or "n/a" (the
+            target is set for another model).
+    """
+
+    target: str
+    measured: str
+    status: str
+
+
+def check_targets(result: BenchResult) -> list[TargetCheck]:
+    """The targets (`TARGET_RATE` for `lite`, `TARGET_SCALING` for every model), checked on the
+    end-to-end frame times with the aerial cache (`scaling[i]["frame_cached"]`)."""
+    frame_ms = {int(row["num_particles"]): row["frame_cached"] for row in result.scaling}
+    n_rate, min_hz = TARGET_RATE
+    rate_target = f"`lite`: ≥ {min_hz:g} Hz end to end at N = {n_rate} (aerial cache)"
+    if n_rate not in frame_ms:
+        rate = TargetCheck(rate_target, "–", "not measured")
+    else:
+        hz = 1e3 / frame_ms[n_rate]
+        status = ("PASS" if hz >= min_hz else "MISS") if result.model == "lite" else "n/a"
+        rate = TargetCheck(rate_target, f"{hz:.2f} Hz ({frame_ms[n_rate]:.1f} ms)", status)
+    n_low, n_high, factor = TARGET_SCALING
+    scaling_target = f"frame(N = {n_high}) ≤ {factor:g} × frame(N = {n_low})"
+    if n_low not in frame_ms or n_high not in frame_ms:
+        scaling = TargetCheck(scaling_target, "–", "not measured")
+    else:
+        ratio = frame_ms[n_high] / frame_ms[n_low]
+        scaling = TargetCheck(
+            scaling_target,
+            f"{ratio:.2f} × ({frame_ms[n_high]:.1f} / {frame_ms[n_low]:.1f} ms)",
+            "PASS" if ratio <= factor else "MISS",
+        )
+    return [rate, scaling]
+
+
 def format_markdown(result: BenchResult) -> str:
     """The result as a Markdown report (Table III layout, then the scaling with N)."""
     n0 = result.particle_counts[0]
@@ -443,8 +525,15 @@ def format_markdown(result: BenchResult) -> str:
         f"Device {result.device} ({where}), {result.threads} torch threads, load average "
         f"{result.load_avg[0]:.2f} before / {result.load_avg[1]:.2f} after; median of {result.repeats} runs "
         f"after {result.warmup} warm-up runs; torch {result.environment.get('torch')}; scoring chunks of "
-        f"{result.score_budget_mib:g} MiB. Synthetic inputs "
+        f"{result.score_chunk} particles (budget {result.score_budget_mib:g} MiB"
+        f"{', capped on CPU' if result.device.startswith('cpu') else ''}). Synthetic inputs "
         f"(ground plane, {100 * result.valid_cell_frac:.1f} % of BEV cells valid), random weights.",
+        "",
+        "## Targets",
+        "",
+        "| target | measured | status |",
+        "|---|---|---|",
+        *(f"| {t.target} | {t.measured} | **{t.status}** |" for t in check_targets(result)),
         "",
         f"## Per module, N = {n0} (cf. the paper's Table III)",
         "",
@@ -491,11 +580,13 @@ def format_markdown(result: BenchResult) -> str:
 
 
 def write_bench(result: BenchResult, out_dir: Path | str) -> tuple[Path, Path]:
-    """Write `bench.json` and `bench.md` to `out_dir` (created); returns their paths."""
+    """Write `bench.json` (the result and its `check_targets`) and `bench.md` to `out_dir` (created);
+    returns their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     json_path = out / "bench.json"
     md_path = out / "bench.md"
-    json_path.write_text(json.dumps(result.to_dict(), indent=2))
+    targets = [asdict(t) for t in check_targets(result)]
+    json_path.write_text(json.dumps({**result.to_dict(), "targets": targets}, indent=2))
     md_path.write_text(format_markdown(result))
     return json_path, md_path

@@ -20,7 +20,14 @@ from torch import Tensor
 
 from bevpf_core.networks.bev_grid import bev_index_to_robot
 
-__all__ = ["cell_sampling_grid", "feature_transform", "patch_grid", "sample_patches"]
+__all__ = [
+    "affine_grid_points",
+    "cell_sampling_grid",
+    "feature_transform",
+    "patch_grid",
+    "pose_grid_affines",
+    "sample_patches",
+]
 
 
 def feature_transform(T_local_crop: Tensor, stride: int = 4) -> Tensor:
@@ -55,15 +62,14 @@ def _local_from_pose(poses: Tensor) -> Tensor:
     )
 
 
-def cell_sampling_grid(
+def pose_grid_affines(
     poses_local: Tensor,
     T_local_feat: Tensor,
     feature_hw: tuple[int, int],
     bev_hw: tuple[int, int],
     res_m_per_px: Tensor,
-    cells: Tensor,
 ) -> Tensor:
-    """`grid_sample` coordinates in F of chosen BEV cells, for every pose.
+    """Per pose, the affine map from BEV cell indices to `grid_sample` coordinates in F.
 
     Args:
         poses_local: (B, N, 3) particle poses (x, y, θ) in map-local metres / radians.
@@ -71,11 +77,10 @@ def cell_sampling_grid(
         feature_hw: (H_a, W_a) of F.
         bev_hw: (H_b, W_b) of the BEV grid.
         res_m_per_px: (B,) BEV cell size in metres.
-        cells: (B, V, 2) or (V, 2) BEV cell indices (col, row), as floats.
 
     Returns:
-        (B, N, V, 2) float32 coordinates in `grid_sample`'s normalised frame (`align_corners=False`:
-        −1 and +1 are F's outer pixel edges).
+        (B, N, 2, 3) float32 `A` with `(g_x, g_y) = A · (col, row, 1)` for BEV cell (col, row), in
+        `grid_sample`'s normalised frame (`align_corners=False`: −1 and +1 are F's outer pixel edges).
     """
     feat_h, feat_w = feature_hw
     bev_h, bev_w = bev_hw
@@ -87,9 +92,44 @@ def cell_sampling_grid(
     T_local_robot = _local_from_pose(poses_local.to(**f64))  # (B, N, 3, 3)
     T_robot_bev = bev_index_to_robot(bev_h, bev_w, res_m_per_px.to(**f64))  # (B, 3, 3)
     A = (T_norm_feat @ T_feat_local)[:, None] @ T_local_robot @ T_robot_bev[:, None]  # (B, N, 3, 3)
-    A = A[..., :2, :].to(torch.float32)  # (B, N, 2, 3): (col, row, 1) → (g_x, g_y)
+    return A[..., :2, :].to(torch.float32)
+
+
+def affine_grid_points(A: Tensor, cells: Tensor) -> Tensor:
+    """Apply per-pose affines to BEV cells: the `grid_sample` grid of those cells for every pose.
+
+    Args:
+        A: (B, N, 2, 3) float32 affines (`pose_grid_affines`).
+        cells: (B, V, 2) or (V, 2) BEV cell indices (col, row), as floats.
+
+    Returns:
+        (B, N, V, 2) float32 coordinates (g_x, g_y).
+    """
     cells = cells.to(A).expand(A.shape[0], -1, -1) if cells.ndim == 2 else cells.to(A)
+    # einsum measured ~4× faster than matmul or broadcast products for these (2 × 2) · (V × 2) shapes on CPU.
     return torch.einsum("bnij,bvj->bnvi", A[..., :2], cells) + A[:, :, None, :, 2]
+
+
+def cell_sampling_grid(
+    poses_local: Tensor,
+    T_local_feat: Tensor,
+    feature_hw: tuple[int, int],
+    bev_hw: tuple[int, int],
+    res_m_per_px: Tensor,
+    cells: Tensor,
+) -> Tensor:
+    """`grid_sample` coordinates in F of chosen BEV cells, for every pose.
+
+    Args:
+        poses_local, T_local_feat, feature_hw, bev_hw, res_m_per_px: as `pose_grid_affines`.
+        cells: (B, V, 2) or (V, 2) BEV cell indices (col, row), as floats.
+
+    Returns:
+        (B, N, V, 2) float32 coordinates in `grid_sample`'s normalised frame (`align_corners=False`:
+        −1 and +1 are F's outer pixel edges).
+    """
+    A = pose_grid_affines(poses_local, T_local_feat, feature_hw, bev_hw, res_m_per_px)
+    return affine_grid_points(A, cells)
 
 
 def patch_grid(

@@ -7,14 +7,25 @@ with either `normalization="valid_cells"` (authors' code: w is zero off the vali
 valid cells) or `"grid_cells"` (paper: every cell counts, Z = H_b·W_b). Cosines use L2-normalised
 features after sampling, so an out-of-crop (all-zero) cell scores 0.
 
-Only the cells that can count are sampled: under "valid_cells" the valid ones (often a small part of the
-grid), under "grid_cells" all. Particles are sampled and reduced a chunk at a time, sized to a memory
-budget, so the (N, D, H_b, W_b) tensor of all patches is never materialised; under autograd each chunk
-is recomputed in the backward pass (activation checkpointing), so training stays within the budget too.
+Only the cells that can count are sampled: under "valid_cells" the valid ones (often a tenth of the
+grid), under "grid_cells" all. The per-frame constants (`scored_cells`) and the per-pose affines
+(`pose_grid_affines`) are computed once; then particles are sampled and reduced a chunk at a time
+(`chunk_size_for_budget`), so the (N, D, V) samples of all particles are never materialised. Under
+autograd each chunk is recomputed in the backward pass (activation checkpointing), so training stays
+within the budget too.
+
+Why chunks stay small on CPU: a chunk's tensors larger than glibc's mmap threshold (≤ 32 MiB) are
+mapped and unmapped on every allocation, so each chunk pays page faults on fresh memory and reads it
+back from DRAM; chunks that fit the L2 cache avoid both. Measured on the lite model (1 709 valid cells
+of 128², D = 16, 1 torch thread, 2-core Xeon with 2 MiB of L2 per core): at N = 1024, 256 MiB chunks
+(~980 particles) took 82 000 minor page faults and 118 ms of system time per call, 2 MiB chunks
+(7 particles) none; 256 MiB chunks cost 200 ms at N = 1024 and 1.6–3 s at N = 8192 (superlinear),
+2 MiB chunks ≈ 50–65 µs per particle at every N (sampling ≈ 27 µs, cosine head ≈ 19 µs, grid ≈ 3 µs).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -22,53 +33,145 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from bevpf_core.networks.patch_sampler import cell_sampling_grid
+from bevpf_core.networks.patch_sampler import affine_grid_points, pose_grid_affines
 
-__all__ = ["ScoreNormalization", "chunk_size_for_budget", "score_poses"]
+__all__ = [
+    "CPU_CHUNK_BYTES",
+    "ScoreNormalization",
+    "ScoredCells",
+    "chunk_size_for_budget",
+    "cosine_head",
+    "sample_cells",
+    "score_poses",
+    "scored_cells",
+]
 
 ScoreNormalization = Literal["valid_cells", "grid_cells"]
 _EPS = 1e-6
 
+CPU_CHUNK_BYTES = 2 * 2**20
+"""Cap of one chunk's working memory on a CPU device (see the module docstring for why)."""
+
+
+@dataclass(frozen=True)
+class ScoredCells:
+    """The per-frame constants of scoring B frames: the cells that can count and what each contributes.
+
+    Attributes:
+        cells: (B, V, 2) float32 BEV cell indices (col, row) to sample, row-major per frame; frames
+            with fewer scored cells than the batch's most are padded with cell 0 at zero weight.
+        G_unit: (B, D, V) the L2-normalised BEV features at those cells.
+        weight: (B, V) each cell's share of the score, w / Z (0 on padding cells).
+    """
+
+    cells: Tensor
+    G_unit: Tensor
+    weight: Tensor
+
+
+def scored_cells(
+    G: Tensor, C_logits: Tensor, valid: Tensor, normalization: ScoreNormalization, *, dtype: torch.dtype | None = None
+) -> ScoredCells:
+    """Gather the cells that can count in the score, with their unit features and weights.
+
+    Args:
+        G: (B, D, H_b, W_b) BEV features (any scale; normalised here).
+        C_logits: (B, 1, H_b, W_b) distinctiveness logits.
+        valid: (B, 1, H_b, W_b) bool, BEV cells with at least one lifted point.
+        normalization: "valid_cells" (the valid cells, Z = their number; V = the most in the batch,
+            at least 1) or "grid_cells" (all H_b·W_b cells, Z = H_b·W_b).
+        dtype: dtype of `G_unit` and `weight` (the aerial features'); None: G's.
+
+    Returns:
+        The `ScoredCells`. A frame without valid cells gets zero weights (its scores are 0).
+    """
+    if normalization not in ("valid_cells", "grid_cells"):
+        raise ValueError(f"normalization must be 'valid_cells' or 'grid_cells', got {normalization!r}")
+    batch, channels, bev_h, bev_w = G.shape
+    dtype = dtype or G.dtype
+    flat = valid.reshape(batch, -1).to(torch.bool)  # (B, H_b·W_b)
+    if normalization == "grid_cells":
+        index = torch.arange(flat.shape[1], device=G.device).expand(batch, -1)
+        real = torch.ones(batch, flat.shape[1], dtype=dtype, device=G.device)
+        denom = torch.full((batch, 1), float(bev_h * bev_w), dtype=dtype, device=G.device)
+    else:
+        count = max(int(flat.sum(dim=1).max()), 1)
+        order = torch.sort((~flat).to(torch.uint8), dim=1, stable=True).indices  # valid cells first, in order
+        index = order[:, :count]  # (B, V)
+        real = flat.gather(1, index).to(dtype)  # 0 on padding
+        denom = real.sum(dim=1, keepdim=True).clamp_min(1)
+    G_cells = G.to(dtype).flatten(2).gather(2, index[:, None].expand(-1, channels, -1))  # (B, D, V)
+    # G / max(‖G‖, ε) as `F.normalize`, on the V gathered cells only (its strided norm over the whole
+    # grid cost 1.8 ms at 128², D = 16); the clamp before the root keeps gradients at G = 0 finite.
+    G_unit = G_cells / (G_cells * G_cells).sum(dim=1, keepdim=True).clamp_min(_EPS**2).sqrt()
+    weight = torch.sigmoid(C_logits.flatten(1).to(dtype)).gather(1, index) * real / denom  # (B, V)
+    cells = torch.stack([index % bev_w, index // bev_w], dim=-1).to(torch.float32)  # (B, V, 2) as (col, row)
+    return ScoredCells(cells=cells, G_unit=G_unit, weight=weight)
+
+
+def sample_cells(F_aerial: Tensor, grid: Tensor) -> Tensor:
+    """Bilinear samples of F at the grid points, zero outside F (the patch sampler's read).
+
+    Args:
+        F_aerial: (B, D, H_a, W_a) aerial features.
+        grid: (B, n, V, 2) `grid_sample` coordinates (`affine_grid_points`).
+
+    Returns:
+        (B, D, n, V) samples. `grid_sample` reads F in place at the n × V points (an n × V "image"):
+        F is never repeated per particle.
+    """
+    return F.grid_sample(F_aerial, grid.to(F_aerial.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def cosine_head(samples: Tensor, G_unit: Tensor, weight: Tensor) -> Tensor:
+    """The scoring head: Σ_cells weight · cos(G_cell, sample_cell) for each particle.
+
+    Args:
+        samples: (B, D, n, V) aerial samples (`sample_cells`).
+        G_unit: (B, D, V) unit BEV features; weight: (B, V) w / Z (`ScoredCells`).
+
+    Returns:
+        (B, n) scores; an all-zero sample (outside the crop) has cosine 0.
+    """
+    # Broadcast products summed over D: on CPU these beat einsum / vector_norm, which fall back to many
+    # tiny matrix products or a strided reduction here.
+    dot = (samples * G_unit[:, :, None]).sum(dim=1)  # (B, n, V)
+    norm = (samples * samples).sum(dim=1).clamp_min(_EPS**2).sqrt()  # max(‖f‖, ε), finite gradient at 0
+    return ((dot / norm) @ weight[:, :, None])[..., 0]  # weighted sum over cells as one batched mat-vec
+
+
+def _score_chunk(F_aerial: Tensor, grid: Tensor, G_unit: Tensor, weight: Tensor) -> Tensor:
+    return cosine_head(sample_cells(F_aerial, grid), G_unit, weight)
+
 
 def chunk_size_for_budget(
-    memory_budget_bytes: float, *, batch: int, feature_dim: int, num_cells: int, element_size: int = 4
+    memory_budget_bytes: float,
+    *,
+    batch: int,
+    feature_dim: int,
+    num_cells: int,
+    element_size: int = 4,
+    device: torch.device | str | None = None,
 ) -> int:
     """Particles per chunk so that one chunk's working tensors fit the budget.
 
     Per particle and scored cell a chunk holds the sampled feature (D values), about as much again in
     reduction temporaries, the sampling grid (2) and a few per-cell scalars (norm, dot, cosine, …).
+
+    Args:
+        memory_budget_bytes: the working memory one chunk may use.
+        batch, feature_dim, num_cells: B, D and the scored cells V.
+        element_size: bytes per value of the features.
+        device: where the chunk runs; on a CPU device the budget is capped at `CPU_CHUNK_BYTES`
+            (cache-sized chunks are faster there). None: no cap.
+
+    Returns:
+        The chunk size, at least 1.
     """
+    if device is not None and torch.device(device).type == "cpu":
+        memory_budget_bytes = min(memory_budget_bytes, CPU_CHUNK_BYTES)
     per_particle = batch * num_cells * (2 * feature_dim + 8) * element_size
     return max(1, int(memory_budget_bytes // per_particle))
-
-
-def _score_chunk(G_cells: Tensor, weight: Tensor, F_aerial: Tensor, grid: Tensor, denom: Tensor) -> Tensor:
-    """(B, D, V), (B, V), (B, D, H_a, W_a), (B, n, V, 2), (B,) → (B, n) scores."""
-    # grid_sample reads F in place at the n × V points (an n × V "image"); F is never repeated per particle.
-    samples = F.grid_sample(F_aerial, grid, mode="bilinear", padding_mode="zeros", align_corners=False)  # (B, D, n, V)
-    # Broadcast products summed over D: on CPU these beat einsum / vector_norm, which fall back to
-    # many tiny matrix products or a strided reduction here.
-    dot = (samples * G_cells[:, :, None]).sum(dim=1)  # (B, n, V)
-    norm = (samples * samples).sum(dim=1).clamp_min(_EPS**2).sqrt()  # max(‖f‖, ε), finite gradient at 0
-    return ((dot / norm) * weight[:, None]).sum(dim=2) / denom[:, None]
-
-
-def _scored_cells(valid: Tensor, all_cells: bool) -> tuple[Tensor, Tensor]:
-    """Flat indices (B, V) of the cells to score and whether each is real (B, V) (padding is not).
-
-    With `all_cells` every cell; otherwise the valid ones of each frame (row-major), padded to the
-    largest count in the batch. Cells outside `valid` carry zero weight in "valid_cells" scoring, so
-    sampling only the valid ones gives the same score for a fraction of the work.
-    """
-    batch = valid.shape[0]
-    flat = valid.reshape(batch, -1)
-    if all_cells:
-        index = torch.arange(flat.shape[1], device=valid.device).expand(batch, -1)
-        return index, torch.ones_like(flat)
-    count = max(int(flat.sum(dim=1).max()), 1)
-    order = torch.sort((~flat).to(torch.uint8), dim=1, stable=True).indices  # valid cells first, in order
-    index = order[:, :count]
-    return index, flat.gather(1, index)
 
 
 def score_poses(
@@ -96,50 +199,38 @@ def score_poses(
         res_m_per_px: (B,) BEV cell size in metres.
         normalization: "valid_cells" (authors' code; only valid cells are sampled) or "grid_cells"
             (paper Eq. 3; every cell is sampled).
-        memory_budget_bytes: working memory of one chunk of particles.
+        memory_budget_bytes: working memory of one chunk of particles (on CPU at most
+            `CPU_CHUNK_BYTES`; see `chunk_size_for_budget`).
 
     Returns:
-        (B, N) scores in [−1, 1]; 0 for a frame without valid cells under "valid_cells".
+        (B, N) scores in [−1, 1]; 0 for a frame without valid cells under "valid_cells" and for a pose
+        whose footprint lies wholly outside F.
 
     Convention: see `bevpf_core.networks.patch_sampler` (pose frame, BEV anchor, T_local_feat).
     """
     batch, channels, bev_h, bev_w = G.shape
-    num = poses_local.shape[1] if poses_local.ndim == 3 else 0
     if F_aerial.shape[:2] != (batch, channels):
         raise ValueError(f"F_aerial must be (B={batch}, D={channels}, H_a, W_a), got {tuple(F_aerial.shape)}")
     if poses_local.ndim != 3 or poses_local.shape[0] != batch or poses_local.shape[2] != 3:
         raise ValueError(f"poses_local must be (B={batch}, N, 3), got {tuple(poses_local.shape)}")
-    if normalization not in ("valid_cells", "grid_cells"):
-        raise ValueError(f"normalization must be 'valid_cells' or 'grid_cells', got {normalization!r}")
-    index, real = _scored_cells(valid, all_cells=normalization == "grid_cells")  # (B, V) each
-    G_unit = F.normalize(G, dim=1, eps=_EPS).to(F_aerial.dtype).flatten(2)  # (B, D, H_b·W_b)
-    G_cells = G_unit.gather(2, index[:, None].expand(-1, channels, -1))  # (B, D, V)
-    weight = torch.sigmoid(C_logits.flatten(1).to(F_aerial.dtype)).gather(1, index) * real  # (B, V)
-    if normalization == "valid_cells":
-        denom = real.sum(dim=1).clamp_min(1).to(weight.dtype)
-    else:
-        denom = torch.full((batch,), float(bev_h * bev_w), dtype=weight.dtype, device=weight.device)
-    cells = torch.stack([index % bev_w, index // bev_w], dim=-1).to(torch.float32)  # (B, V, 2) as (col, row)
+    scored = scored_cells(G, C_logits, valid, normalization, dtype=F_aerial.dtype)
+    A = pose_grid_affines(poses_local, T_local_feat, F_aerial.shape[-2:], (bev_h, bev_w), res_m_per_px)  # (B, N, 2, 3)
+    recompute = torch.is_grad_enabled() and any(t.requires_grad for t in (G, C_logits, F_aerial))
     chunk = chunk_size_for_budget(
         memory_budget_bytes,
         batch=batch,
         feature_dim=channels,
-        num_cells=index.shape[1],
+        num_cells=scored.cells.shape[1],
         element_size=F_aerial.element_size(),
+        device=F_aerial.device,
     )
-    recompute = torch.is_grad_enabled() and any(t.requires_grad for t in (G, C_logits, F_aerial))
     scores = []
-    for start in range(0, num, chunk):
-        grid = cell_sampling_grid(
-            poses_local[:, start : start + chunk],
-            T_local_feat,
-            F_aerial.shape[-2:],
-            (bev_h, bev_w),
-            res_m_per_px,
-            cells,
-        ).to(F_aerial.dtype)  # (B, n, V, 2)
+    for start in range(0, poses_local.shape[1], chunk):
+        grid = affine_grid_points(A[:, start : start + chunk], scored.cells)  # (B, n, V, 2)
         if recompute:
-            scores.append(checkpoint(_score_chunk, G_cells, weight, F_aerial, grid, denom, use_reentrant=False))
+            scores.append(
+                checkpoint(_score_chunk, F_aerial, grid, scored.G_unit, scored.weight, use_reentrant=False)
+            )
         else:
-            scores.append(_score_chunk(G_cells, weight, F_aerial, grid, denom))
+            scores.append(_score_chunk(F_aerial, grid, scored.G_unit, scored.weight))
     return torch.cat(scores, dim=1) if scores else G.new_zeros(batch, 0)

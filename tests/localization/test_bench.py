@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from app import cli
-from bevpf_core.localization.bench import MODULES, bench_frame
+from bevpf_core.localization.bench import MODULES, BenchResult, bench_frame, check_targets, format_markdown
 
 
 def test_bench_frame_sees_flat_ground_ahead():
@@ -39,10 +39,50 @@ def test_bench_cli_writes_json_and_markdown(tmp_path, capsys):
     assert data["score_check_max_abs_diff"] < 1e-5  # the timed pieces compute BevPatchNet.score
     assert 0.0 < data["valid_cell_frac"] < 0.5
     markdown = (out / "bench.md").read_text()
-    for text in ("Ground encoder", "BEV mapper", "Scoring head", "Resampling", "Scaling with N", "| 16 |"):
+    sections = ("## Targets", "Ground encoder", "BEV mapper", "Scoring head", "Resampling", "Scaling with N", "| 16 |")
+    for text in sections:
         assert text in markdown
+    # N = 8, 16 measure neither target's particle counts: both say so rather than pass.
+    assert [t["status"] for t in data["targets"]] == ["not measured", "not measured"]
+    assert data["score_chunk"] >= 1
     assert "1 torch threads" in markdown
     assert "written:" in capsys.readouterr().out
+
+
+def bench_result(model: str, frame_ms: dict[int, float]) -> BenchResult:
+    """A `BenchResult` with the given end-to-end frame times (ms) per N; the other figures are 1 ms."""
+    modules = dict.fromkeys(MODULES, 1.0)
+    scaling = [
+        dict(num_particles=n, patch_sampler=1.0, scoring_head=1.0, resampling=1.0, total_cached_ms=ms,
+             total_uncached_ms=ms + 1, frame_cached=ms, aerial_recomputed=0.0, peak_mib=1.0)
+        for n, ms in frame_ms.items()
+    ]
+    return BenchResult(model=model, params_m=1.0, score_budget_mib=256.0, score_chunk=7, device="cpu", threads=1,
+                       load_avg=(0.1, 0.1), repeats=1, warmup=0, particle_counts=list(frame_ms),
+                       valid_cell_frac=0.1, modules_ms=modules, scaling=scaling, frame_per_frame_ms=300.0,
+                       score_check_max_abs_diff=0.0, environment={"cpu_count": "2", "torch": "x"})
+
+
+@pytest.mark.parametrize(
+    ("model", "frame_ms", "statuses"),
+    [
+        pytest.param("lite", {128: 150.0, 512: 170.0, 1024: 299.0}, ["PASS", "PASS"], id="both-met"),
+        pytest.param("lite", {128: 201.0, 1024: 403.0}, ["MISS", "MISS"], id="both-missed"),
+        pytest.param("lite", {1024: 150.0}, ["not measured", "not measured"], id="no-N128"),
+        pytest.param("paper", {128: 400.0, 1024: 700.0}, ["n/a", "PASS"], id="rate-is-lite's-target"),
+    ],
+)
+def test_targets_are_computed_from_the_cached_frame_times(model, frame_ms, statuses):
+    result = bench_result(model, frame_ms)
+    targets = check_targets(result)
+    assert [t.status for t in targets] == statuses
+    if 128 in frame_ms:
+        assert f"{1e3 / frame_ms[128]:.2f} Hz" in targets[0].measured
+    if 1024 in frame_ms and 128 in frame_ms:
+        assert targets[1].measured.startswith(f"{frame_ms[1024] / frame_ms[128]:.2f} ×")
+    markdown = format_markdown(result)
+    for t in targets:
+        assert f"| {t.target} | {t.measured} | **{t.status}** |" in markdown
 
 
 def test_bench_cli_rejects_bad_arguments(capsys):

@@ -1,4 +1,5 @@
-"""Particle scoring: the formula, the two normalisations, chunking, gradients and working memory."""
+"""Particle scoring: the formula, the two normalisations, the valid-cell gather, chunking, gradients and
+working memory."""
 
 from __future__ import annotations
 
@@ -7,9 +8,20 @@ import torch
 import torch.nn.functional as F
 
 from bevpf_core.networks.patch_sampler import feature_transform, sample_patches
-from bevpf_core.networks.scoring import chunk_size_for_budget, score_poses
+from bevpf_core.networks.scoring import CPU_CHUNK_BYTES, chunk_size_for_budget, score_poses, scored_cells
 
 T_LOCAL_CROP = torch.tensor([[0.5, 0.0, -20.0], [0.0, -0.5, 20.0], [0.0, 0.0, 1.0]])  # 80 px crop, 40 m
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Score on one torch thread (restored after each test): on the shared 2-core machines two OpenMP
+    threads wait on each other when another process holds a core (the paper-size memory test took
+    10 s on two threads under load)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def small_inputs(batch=2, num=37, channels=8, bev=16, feat=20, seed=0):
@@ -71,6 +83,44 @@ def test_frames_with_different_valid_counts_and_an_empty_frame():
     assert (scores[1] == 0).all()
 
 
+def test_valid_cell_gather_matches_the_full_grid_path_at_the_lite_shape():
+    """Sampling only the valid cells (a tenth of a 64² grid, D = 16, a 48² feature map) gives the scores
+    of sampling every cell and masking: a frame with valid cells, one without any, and particles
+    wholly off the crop (score exactly 0)."""
+    inp = small_inputs(batch=3, num=100, channels=16, bev=64, feat=48, seed=7)
+    inp["res_m_per_px"] = torch.tensor([0.3, 0.45, 0.3])
+    gen = torch.Generator().manual_seed(8)
+    inp["valid"] = torch.rand(3, 1, 64, 64, generator=gen) < 0.1
+    inp["valid"][2] = False  # nothing lifted in frame 2
+    off_crop = [[300.0, 0.0], [-300.0, 10.0], [0.0, 300.0], [5.0, -300.0], [200.0, 200.0]]
+    inp["poses_local"][:, :5, :2] = torch.tensor(off_crop)
+    with torch.no_grad():
+        scores = score_poses(**inp)
+        reference = reference_scores(inp, "valid_cells")
+    reference[2] = 0.0  # the reference divides 0 by 0 cells
+    assert float((scores - reference).abs().max()) <= 1e-5
+    assert (scores[:, :5] == 0).all() and (scores[2] == 0).all()
+    assert scores[:2, 5:].abs().min() > 0  # in-crop poses do score
+
+
+def test_scored_cells_gather_the_valid_cells_with_weights_summing_to_the_mean_distinctiveness():
+    inp = small_inputs()
+    inp["valid"][1, 0, 4:] = False  # frame 1 has fewer valid cells: padded at zero weight
+    cells = scored_cells(inp["G"], inp["C_logits"], inp["valid"], "valid_cells")
+    count = inp["valid"].flatten(1).sum(1)
+    assert cells.cells.shape == (2, int(count.max()), 2) and cells.G_unit.shape == (2, 8, int(count.max()))
+    for b in range(2):
+        rows, cols = torch.nonzero(inp["valid"][b, 0], as_tuple=True)  # row-major, as scored
+        n = int(count[b])
+        torch.testing.assert_close(cells.cells[b, :n], torch.stack([cols, rows], -1).float())
+        torch.testing.assert_close(cells.weight[b].sum(), torch.sigmoid(inp["C_logits"][b, 0, rows, cols]).mean())
+        assert (cells.weight[b, n:] == 0).all()
+    torch.testing.assert_close(cells.G_unit.norm(dim=1), torch.ones(2, int(count.max())))
+    everything = scored_cells(inp["G"], inp["C_logits"], inp["valid"], "grid_cells")
+    assert everything.cells.shape == (2, 256, 2)
+    torch.testing.assert_close(everything.weight.sum(1), torch.sigmoid(inp["C_logits"]).mean((1, 2, 3)))
+
+
 def test_normalisations_agree_when_every_cell_is_valid():
     inp = small_inputs()
     inp["valid"] = torch.ones_like(inp["valid"])
@@ -126,12 +176,35 @@ def test_chunk_size_follows_the_budget():
     assert chunk_size_for_budget(0, **kwargs) == 1
     assert chunk_size_for_budget(10 * per_particle, **kwargs) == 10
     assert chunk_size_for_budget(256 * 2**20, **kwargs) == 18
+    assert chunk_size_for_budget(256 * 2**20, **kwargs, device="cuda") == 18  # no cap off the CPU
+
+
+def test_cpu_chunks_are_capped_to_the_cache_size():
+    lite = dict(batch=1, feature_dim=16, num_cells=1709)  # the lite bench frame: 267 KiB per particle
+    per_particle = 1709 * (2 * 16 + 8) * 4
+    assert chunk_size_for_budget(256 * 2**20, **lite, device="cpu") == CPU_CHUNK_BYTES // per_particle == 7
+    assert chunk_size_for_budget(per_particle, **lite, device=torch.device("cpu")) == 1  # a smaller budget holds
+    assert chunk_size_for_budget(256 * 2**20, **lite) == 981
+
+
+def test_working_memory_does_not_grow_with_the_particle_count(peak_cpu_bytes, scoring_inputs):
+    """On CPU the chunks are capped at `CPU_CHUNK_BYTES` whatever the budget: scoring 8× more particles
+    adds only their poses, float64 affines and scores (a few hundred bytes per particle), not working
+    memory (one particle's samples are V · D · 4 ≈ 66 KiB here)."""
+    peaks = {}
+    for num in (64, 512):
+        inputs = scoring_inputs(num, bev_cells=64, feature_dim=16, feature_px=48)
+        inputs["valid"] = inputs["valid"] & (torch.arange(64)[:, None] > 40)  # ~25 % of the cells
+        with torch.inference_mode():
+            _, peaks[num] = peak_cpu_bytes(lambda inputs=inputs: score_poses(**inputs, memory_budget_bytes=2**30))
+    assert peaks[512] < peaks[64] + 448 * 1024  # < 1 KiB per extra particle
+    assert peaks[512] < 1.5 * CPU_CHUNK_BYTES
 
 
 def test_working_memory_stays_within_the_budget_at_the_paper_size(peak_cpu_bytes, scoring_inputs):
     """At 224² × D = 32 one particle's patch is 6.1 MiB: N = 48 at once would hold 294 MiB of patches
-    alone; chunked (2 particles per 32 MiB chunk, every cell scored) the working memory stays within
-    the budget."""
+    alone; chunked (every cell scored; on CPU one particle per chunk, the budget capped at
+    `CPU_CHUNK_BYTES`) the working memory is one chunk's."""
     budget, num = 32 * 2**20, 48
     inputs = scoring_inputs(num)
     with torch.inference_mode():
@@ -139,6 +212,10 @@ def test_working_memory_stays_within_the_budget_at_the_paper_size(peak_cpu_bytes
             lambda: score_poses(**inputs, normalization="grid_cells", memory_budget_bytes=budget)
         )
     assert scores.shape == (1, num) and torch.isfinite(scores).all()
+    chunk_bytes = 224 * 224 * (2 * 32 + 8) * 4  # one particle: more than the CPU cap
+    frame_bytes = 224 * 224 * 32 * 4  # the unit BEV features of the scored cells, held for the frame
+    assert chunk_size_for_budget(budget, batch=1, feature_dim=32, num_cells=224 * 224, device="cpu") == 1
     all_patches = num * 32 * 224 * 224 * 4
-    assert all_patches > 8 * budget
-    assert 0.25 * budget < peak < 1.25 * budget  # the probe sees the chunk's tensors, and only those
+    assert all_patches > 10 * (chunk_bytes + frame_bytes)
+    # The probe sees the chunk's tensors and the frame's constants, and only those.
+    assert 0.25 * chunk_bytes < peak < 1.25 * (chunk_bytes + frame_bytes)
