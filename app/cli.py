@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.commands import ate, bench, console, export, log, replay, run, train, world
+from app.commands import ate, bench, console, export, log, replay, robustness, run, train, world
 
-COMMANDS = [ate, log, train, world, run, bench, export, replay, console]
+COMMANDS = [ate, log, train, world, run, robustness, bench, export, replay, console]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,217 @@
+"""`bevpf robustness`: global initialisation and kidnap recovery over a world's routes
+(`bevpf_core.localization.robustness`)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+from pathlib import Path
+
+NAME = "robustness"
+HELP = "Robustness experiments: global initialisation from K frames, and kidnapping with recovery on and off."
+
+EPILOG = """\
+Experiments:
+  global-init   for --starts start frames of every route and each K of --frames, search the whole map
+                with K frames (no start pose), seed the particles at the modes and run the filter; the
+                share of trials within 5 m of the truth after the K frames and after --horizon frames
+  kidnap        track from the ground truth, then move every particle --jump-m metres in a random
+                direction (--kidnaps per route) and run --within frames more, with recovery on and off;
+                the recovery rate (within 5 m again, for 5 frames, within --within frames) and the time
+                to recover (frames, log seconds, wall seconds)
+
+The map's aerial features are encoded once (tiles of the network's crop). Routes: --routes, else the
+routes of --splits (default: seen_test, unseen_test).
+
+Config: configs/filter/default.yaml and configs/map/default.yaml with the manifest's map, then --set
+overrides: section.key=VALUE for the filter (filter.tau_s=0.05), and for the two sections of these
+experiments, global_init.* (yaw_bins, search_stride, top_k, nms_radius_m, refine_xy_m, refine_steps,
+num_particles, sigma_xy_m, sigma_yaw_rad, mode_temperature, tile_px, overlap_px) and recovery.*
+(warmup_frames, baseline_rate, score_drop_z, min_score_drop, min_score_std, min_ess_frac,
+max_spread_m, patience_frames, cooldown_frames, action global|spread, reinject_frac, search_radius_m,
+search_frames, spread_sigma_xy_m, spread_sigma_yaw_rad). --frames sets the K of global-init (a list) and
+recovery.search_frames of kidnap (one value).
+
+Writes to OUT: global_init.json/.md/.png or kidnap.json/.md/.png (trials, the table per split, error
+against frame), and prints the table.
+
+Examples:
+  bevpf robustness global-init --manifest /tmp/demo_world/manifest.yaml --model models/lite_demo.pt \\
+      --set filter.tau_s=0.05 --frames 1,3,5 --threads 1 --out runs/global_init
+  bevpf robustness kidnap --manifest /tmp/demo_world/manifest.yaml --model models/lite_demo.pt \\
+      --set filter.tau_s=0.05 --set recovery.search_radius_m=150 --threads 1 --out runs/kidnap
+"""
+
+EXPERIMENTS = ("global-init", "kidnap")
+SECTIONS = ("global_init", "recovery")  # this command's config sections (besides BevpfConfig's)
+SPLITS = ("seen_test", "unseen_test")
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in text.split(",") if p.strip())
+
+
+def _counts(text: str) -> tuple[int, ...]:
+    try:
+        counts = tuple(int(p) for p in text.split(",") if p.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected frame counts such as 1,3,5, got {text!r}") from None
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"frame counts must be ≥ 1, got {text!r}")
+    return counts
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = EPILOG
+    parser.add_argument("experiment", choices=EXPERIMENTS, help="which experiment")
+    parser.add_argument("--manifest", required=True, type=Path, metavar="M",
+                        help="the world's manifest.yaml (or its folder)")
+    parser.add_argument("--model", required=True, type=Path, metavar="CKPT", help="network checkpoint")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    parser.add_argument("--routes", type=_names, default=None, metavar="R1,R2,...",
+                        help="only these routes (default: every route of --splits)")
+    parser.add_argument("--splits", type=_names, default=SPLITS, metavar="S1,S2,...",
+                        help=f"route splits (default: {','.join(SPLITS)})")
+    parser.add_argument("--frames", type=_counts, default=None, metavar="K[,K2,...]",
+                        help="global-init: frames per search, compared (default 1,3,5); "
+                             "kidnap: frames the recovery search uses (default: recovery.search_frames)")
+    parser.add_argument("--starts", type=int, default=3, metavar="N",
+                        help="global-init: start frames per route (default: %(default)s)")
+    parser.add_argument("--horizon", type=int, default=30, metavar="F",
+                        help="global-init: frames from the start to the second check (default: %(default)s)")
+    parser.add_argument("--kidnaps", type=int, default=3, metavar="N",
+                        help="kidnap: kidnaps per route (default: %(default)s)")
+    parser.add_argument("--jump-m", type=float, default=50.0, metavar="M",
+                        help="kidnap: distance the particles are moved (default: %(default)s)")
+    parser.add_argument("--within", type=int, default=60, metavar="T",
+                        help="kidnap: frames after the kidnap a recovery may take (default: %(default)s)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. filter.tau_s=0.05 or recovery.reinject_frac=0.7 (repeatable)")
+    parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the filter and the kidnap directions (default: 0)")
+    parser.add_argument("--threads", type=int, default=None, metavar="N", help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--no-plot", action="store_true", help="do not draw the figure")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.set_defaults(func=run)
+
+
+def split_overrides(overrides: list[str]) -> tuple[list[str], dict[str, dict[str, str]]]:
+    """`--set` items for `BevpfConfig`, and those of this command's sections as {section: {key: raw value}}.
+
+    Raises:
+        ValueError: an item without '=' or a key of these sections without a field name.
+    """
+    rest: list[str] = []
+    sections: dict[str, dict[str, str]] = {name: {} for name in SECTIONS}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        section, dot, field = key.strip().partition(".")
+        if section in SECTIONS:
+            if not sep or not dot or not field or "." in field:
+                raise ValueError(f"--set {item!r}: expected {section}.KEY=VALUE")
+            sections[section][field] = raw
+        else:
+            rest.append(item)
+    return rest, sections
+
+
+def _section(schema, section: str, values: dict[str, str]):
+    import yaml
+
+    from bevpf_core.config import ConfigError
+
+    unknown = sorted(set(values) - set(schema.model_fields))
+    if unknown:
+        raise ConfigError(f"--set {section}.{unknown[0]}: unknown key; known: {', '.join(schema.model_fields)}")
+    try:
+        return schema.model_validate({k: yaml.safe_load(v) for k, v in values.items()})
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        raise ConfigError(f"--set {section}.*: {exc}") from None
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    parts = ["bevpf", "robustness", args.experiment, "--manifest", str(args.manifest), "--model", str(args.model)]
+    for item in args.overrides:
+        parts += ["--set", item]
+    if args.routes:
+        parts += ["--routes", ",".join(args.routes)]
+    else:
+        parts += ["--splits", ",".join(args.splits)]
+    if args.frames:
+        parts += ["--frames", ",".join(str(k) for k in args.frames)]
+    if args.experiment == "global-init":
+        parts += ["--starts", str(args.starts), "--horizon", str(args.horizon)]
+    else:
+        parts += ["--kidnaps", str(args.kidnaps), "--jump-m", f"{args.jump_m:g}", "--within", str(args.within)]
+    parts += ["--seed", str(args.seed), "--device", args.device, "--out", str(args.out)]
+    if args.threads is not None:
+        parts += ["--threads", str(args.threads)]
+    return shlex.join(parts)
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.commands.run import _device, resolve_config
+    from bevpf_core.data.world.generate import load_manifest
+    from bevpf_core.localization.global_init import GlobalInitConfig
+    from bevpf_core.localization.recovery import RecoveryConfig
+
+    if not args.manifest.exists():
+        raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
+    if not args.model.is_file():
+        raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads must be ≥ 1, got {args.threads}")
+    for name in ("starts", "horizon", "kidnaps", "within"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be ≥ 1, got {getattr(args, name)}")
+    if not args.jump_m > 0:
+        raise ValueError(f"--jump-m must be positive, got {args.jump_m}")
+    if args.experiment == "kidnap" and args.frames is not None and len(args.frames) != 1:
+        raise ValueError(f"--frames for kidnap is the recovery search's frame count: one value, got {list(args.frames)}")
+    device = _device(args.device)
+    rest, sections = split_overrides(args.overrides)
+    search = _section(GlobalInitConfig, "global_init", sections["global_init"])
+    recovery = _section(RecoveryConfig, "recovery", sections["recovery"])
+    if args.experiment == "kidnap" and args.frames is not None:
+        recovery = recovery.model_copy(update={"search_frames": args.frames[0]})
+    manifest = load_manifest(args.manifest)
+    world_dir = args.manifest if args.manifest.is_dir() else args.manifest.parent
+    map_path = (world_dir / manifest.map.path).resolve()
+    config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=rest))
+
+    import torch
+
+    from bevpf_core.localization import robustness
+    from bevpf_core.training.checkpoint import load_checkpoint
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    net, _ = load_checkpoint(args.model, device)
+    net.config = net.config.model_copy(
+        update={"score_normalization": config.model.score_normalization,
+                "score_memory_budget_mib": config.model.score_memory_budget_mib}
+    )
+    world = robustness.RobustnessWorld.open(
+        args.manifest, net, splits=args.splits, routes=args.routes, device=device, search=search,
+        progress=not args.quiet,
+    )
+    command = _command_line(args)
+    if args.experiment == "global-init":
+        spec = robustness.GlobalInitSpec(
+            frame_counts=args.frames or (1, 3, 5), starts_per_route=args.starts, horizon_frames=args.horizon,
+            seed=args.seed,
+        )
+        report = robustness.run_global_init(world, spec, config, search, progress=not args.quiet)
+        written = robustness.write_global_init_report(report, args.out, command=command, plot=not args.no_plot)
+        table = written["global_init.md"]
+    else:
+        spec = robustness.KidnapSpec(
+            kidnaps_per_route=args.kidnaps, jump_m=args.jump_m, recover_within=args.within, seed=args.seed
+        )
+        report = robustness.run_kidnap(world, spec, config, recovery, search, progress=not args.quiet)
+        written = robustness.write_kidnap_report(report, args.out, command=command, plot=not args.no_plot)
+        table = written["kidnap.md"]
+    print(table.read_text(), end="")
+    print(f"-> {args.out} ({', '.join(sorted(written))})")
+    return 0

@@ -1,0 +1,838 @@
+"""Robustness experiments on a world's routes: global initialisation, and kidnapping with recovery on / off.
+
+* **global-init** (`run_global_init`): for a few start frames s of each route and each K of
+  `frame_counts`, search the whole map with frames s … s+K−1 (`global_init.global_localize`, their
+  odometry joining them), seed the particles at the modes and run the filter on to frame
+  s + `horizon_frames` − 1. A trial is localised when the position error is below `success_m`; the
+  report gives the share localised right after the search (frame s+K−1, after that frame's update) and
+  at the horizon, per split and K, with the search's time.
+* **kidnap** (`run_kidnap`): track from the ground truth for `track_frames` frames, then at frame k
+  move every particle `jump_m` metres in a random direction (the images cannot be moved, so the filter
+  is put where the robot is not: the same as a robot teleported away from where the filter believes it
+  is) and run `recover_within` frames more, with recovery on (`RecoveryConfig.action`) and off (the
+  monitor still runs, action "none", to time its detection). A trial recovers at the first frame after k
+  from which the error stays below `success_m` for `hold_frames` frames; the report gives the recovery
+  rate and the time to recover (frames, seconds of the log, wall seconds), per split and arm.
+
+Both drive `RecoveringLocalizer` (a `ParticleFilterLocalizer` with the learned model behind a
+`ScoreTap`, scoring on the whole map's features: `MapFeatureCache`) frame by frame with the runner's
+odometry increments: the filtering is the runner's.
+`write_global_init_report` / `write_kidnap_report` write JSON, a Markdown table and a plot.
+
+Convention: errors in metres / degrees against the bag's ground truth (UTM, no alignment); frame indices
+are the log's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bevpf_core.config.schema import BevpfConfig
+from bevpf_core.data.frame import Frame
+from bevpf_core.data.world.generate import RouteEntry, load_manifest
+from bevpf_core.filter.particle_filter import ParticleFilter
+from bevpf_core.geo.geomap import GeoMap
+from bevpf_core.localization.global_init import (
+    GlobalInitConfig,
+    MapFeatureCache,
+    MapFeatures,
+    encode_map_features,
+    global_localize,
+    particles_from_modes,
+    relative_poses,
+)
+from bevpf_core.localization.observation import LearnedObservationModel
+from bevpf_core.localization.recovery import RecoveringLocalizer, RecoveryConfig, ScoreTap
+from bevpf_core.localization.runner import Estimate, odometry_increment
+from bevpf_core.networks.model import BevPatchNet
+
+__all__ = [
+    "GlobalInitReport",
+    "GlobalInitSpec",
+    "GlobalInitTrial",
+    "KidnapReport",
+    "KidnapSpec",
+    "KidnapTrial",
+    "RobustnessWorld",
+    "recovery_frame",
+    "run_global_init",
+    "settle_frame",
+    "run_kidnap",
+    "write_global_init_report",
+    "write_kidnap_report",
+]
+
+DEFAULT_SPLITS: tuple[str, ...] = ("seen_test", "unseen_test")
+
+
+# ---------------------------------------------------------------------------------------- the world
+
+
+@dataclass
+class RobustnessWorld:
+    """What both experiments share: the network, the map and its features, the routes.
+
+    Attributes:
+        net: the network (eval mode).
+        geomap: the world's orthophoto.
+        features: its aerial features (`encode_map_features`, computed once).
+        routes: the selected routes of the manifest.
+        root: the manifest's folder (bags are relative to it).
+        device: where the network runs.
+    """
+
+    net: BevPatchNet
+    geomap: GeoMap
+    features: MapFeatures
+    routes: list[RouteEntry]
+    root: Path
+    device: str
+
+    @classmethod
+    def open(
+        cls,
+        manifest_path: Path | str,
+        net: BevPatchNet,
+        *,
+        splits: Sequence[str] = DEFAULT_SPLITS,
+        routes: Sequence[str] | None = None,
+        device: str = "cpu",
+        search: GlobalInitConfig | None = None,
+        progress: bool = False,
+    ) -> RobustnessWorld:
+        """Open a world manifest, select routes, encode the map's features.
+
+        Args:
+            manifest_path: `manifest.yaml` or its folder.
+            net: the network (on `device`).
+            splits: route splits to keep (ignored when `routes` is given).
+            routes: route names to keep, in this order.
+            device: the network's device.
+            search: its `tile_px` / `overlap_px` are used for the map features.
+            progress: tqdm bar while encoding.
+
+        Raises:
+            FileNotFoundError: no manifest or map.
+            ValueError: an unknown route or split, or nothing selected.
+        """
+        manifest_path = Path(manifest_path)
+        manifest = load_manifest(manifest_path)
+        root = manifest_path if manifest_path.is_dir() else manifest_path.parent
+        map_path = root / manifest.map.path
+        if not map_path.is_file():
+            raise FileNotFoundError(f"{manifest_path}: map {map_path} not found")
+        by_name = {r.name: r for r in manifest.routes}
+        if routes:
+            unknown = [name for name in routes if name not in by_name]
+            if unknown:
+                raise ValueError(f"--routes: {', '.join(unknown)} not in {manifest_path} (routes: {', '.join(by_name)})")
+            selected = [by_name[name] for name in routes]
+        else:
+            known = sorted({r.split for r in manifest.routes})
+            unknown = [s for s in splits if s not in known]
+            if unknown:
+                raise ValueError(f"--splits: {', '.join(unknown)} not in {manifest_path} (splits: {', '.join(known)})")
+            selected = [r for r in manifest.routes if r.split in splits]
+        if not selected:
+            raise ValueError(f"{manifest_path}: no route selected")
+        geomap = GeoMap.open(map_path)
+        search = GlobalInitConfig() if search is None else search
+        features = encode_map_features(
+            net, geomap, device=device, tile_px=search.tile_px, overlap_px=search.overlap_px, progress=progress
+        )
+        return cls(net.eval(), geomap, features, selected, root, device)
+
+    def open_log(self, route: RouteEntry, config: BevpfConfig) -> Any:
+        """The route's log (close it after use)."""
+        from bevpf_core.data.loginfo import open_log
+
+        log = open_log(self.root / route.bag, config.source)
+        if getattr(log, "gt_poses_utm", None) is None:
+            raise ValueError(f"route {route.name} ({self.root / route.bag}) has no ground truth: cannot score it")
+        return log
+
+    def localizer(
+        self, config: BevpfConfig, recovery: RecoveryConfig, search: GlobalInitConfig, seed: int
+    ) -> RecoveringLocalizer:
+        """A fresh BEV-Patch-PF localizer with lost-track monitoring, scoring on the whole map's features
+        (`MapFeatureCache`: particles seeded at far-apart modes are all scored where they are)."""
+        cache = MapFeatureCache(self.features, self.geomap)
+        tap = ScoreTap(LearnedObservationModel(self.net, self.geomap, device=self.device, cache=cache))
+        pf = ParticleFilter(config.filter, self.device, observation_model=tap)
+        generator = torch.Generator().manual_seed(int(seed))
+        return RecoveringLocalizer(pf, tap, generator, recovery, net=self.net, map_features=self.features, search=search)
+
+
+def _errors(geomap: GeoMap, estimate: Estimate, frame: Frame) -> tuple[float, float]:
+    """Position error (m) and absolute heading error (deg) of an estimate against the frame's ground truth."""
+    gt = np.asarray(frame.gt_pose_utm, dtype=np.float64)
+    gt_local = geomap.utm_to_local(gt[:2])
+    position = float(np.hypot(*(estimate.pose_local[:2] - gt_local)))
+    heading = abs(math.remainder(float(estimate.pose_local[2] - gt[2]), 2 * math.pi))
+    return position, math.degrees(heading)
+
+
+def _evenly(lo: int, hi: int, n: int) -> list[int]:
+    """n distinct integers spread evenly over [lo, hi] (fewer when the range is short)."""
+    if hi < lo:
+        return []
+    return sorted({int(round(v)) for v in np.linspace(lo, hi, n)})
+
+
+def _median(values: Sequence[float]) -> float:
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return statistics.median(finite) if finite else math.nan
+
+
+# ---------------------------------------------------------------------------------------- global init
+
+
+@dataclass(frozen=True)
+class GlobalInitSpec:
+    """The global-initialisation experiment.
+
+    Attributes:
+        frame_counts: the K compared (frames used by the search).
+        starts_per_route: start frames per route, spread evenly over it.
+        horizon_frames: the filter runs to frame start + horizon − 1 (the second success check).
+        success_m: localised = position error below this.
+        seed: the filter's seed.
+    """
+
+    frame_counts: tuple[int, ...] = (1, 3, 5)
+    starts_per_route: int = 3
+    horizon_frames: int = 30
+    success_m: float = 5.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.frame_counts or min(self.frame_counts) < 1:
+            raise ValueError(f"frame counts K must be ≥ 1, got {list(self.frame_counts)}")
+        if max(self.frame_counts) > self.horizon_frames:
+            raise ValueError(f"K = {max(self.frame_counts)} exceeds the horizon of {self.horizon_frames} frames")
+        if self.starts_per_route < 1 or self.success_m <= 0:
+            raise ValueError("starts_per_route must be ≥ 1 and success_m positive")
+
+
+@dataclass(frozen=True)
+class GlobalInitTrial:
+    """One (route, start, K) of the global-initialisation experiment.
+
+    Attributes:
+        route, split: the route.
+        start: the first frame used; ref_frame = start + K − 1 is the frame the modes are poses of.
+        frames: K.
+        search_s: wall time of the search (the K frames' ground branch, correlation, refinement), seconds.
+        top_mode_error_m: position error of the best mode (the search alone).
+        mode_rank: index of the first mode within `success_m` of the truth, or None.
+        num_modes: modes found.
+        error_after_k_m, heading_error_after_k_deg: the filter's error at ref_frame (after its update).
+        error_horizon_m, heading_error_horizon_deg: at frame start + horizon − 1.
+        errors_m: the filter's position error at every frame from ref_frame to the horizon.
+        filter_s: wall time of the filter over those frames, seconds.
+    """
+
+    route: str
+    split: str
+    start: int
+    frames: int
+    ref_frame: int
+    search_s: float
+    top_mode_error_m: float
+    mode_rank: int | None
+    num_modes: int
+    error_after_k_m: float
+    heading_error_after_k_deg: float
+    error_horizon_m: float
+    heading_error_horizon_deg: float
+    errors_m: list[float]
+    filter_s: float
+
+
+@dataclass(frozen=True)
+class GlobalInitReport:
+    """The global-initialisation experiment's outcome: trials, the spec and configs, the map encoding time,
+    the torch threads it ran on, the summary (`summarize_global_init`)."""
+
+    spec: GlobalInitSpec
+    trials: list[GlobalInitTrial]
+    search: GlobalInitConfig
+    map_encode_s: float
+    threads: int
+    summary: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _global_init_trial(
+    world: RobustnessWorld,
+    log: Any,
+    route: RouteEntry,
+    start: int,
+    k: int,
+    spec: GlobalInitSpec,
+    config: BevpfConfig,
+    search: GlobalInitConfig,
+) -> GlobalInitTrial:
+    localizer = world.localizer(config, RecoveryConfig(action="none"), search, spec.seed)
+    frames = [log[i] for i in range(start, start + k)]
+    t0 = time.perf_counter()
+    bevs = [localizer.tap.model.observe(frame).bev for frame in frames]
+    result = global_localize(
+        world.net, world.features, bevs, relative_poses(np.stack([f.odom_pose for f in frames])), search
+    )
+    search_s = time.perf_counter() - t0
+    ref = frames[-1]
+    gt_local = world.geomap.utm_to_local(np.asarray(ref.gt_pose_utm)[:2])
+    mode_errors = [float(np.hypot(*(m.pose_local[:2] - gt_local))) for m in result.modes]
+    rank = next((i for i, e in enumerate(mode_errors) if e < spec.success_m), None)
+    num = search.num_particles or config.filter.num_particles
+    particles = particles_from_modes(
+        result.modes, num, search.sigma_xy_m, search.sigma_yaw_rad, localizer.generator,
+        temperature=search.mode_temperature, timestamp_s=ref.timestamp_s, device=world.device,
+    )
+    t0 = time.perf_counter()
+    estimate = localizer.start_from_particles(ref, particles)
+    after_k = _errors(world.geomap, estimate, ref)
+    errors = [after_k[0]]
+    previous = ref
+    for i in range(start + k, start + spec.horizon_frames):
+        frame = log[i]
+        estimate = localizer.step(frame, odometry_increment(previous.odom_pose, frame.odom_pose))
+        errors.append(_errors(world.geomap, estimate, frame)[0])
+        previous = frame
+    horizon = _errors(world.geomap, estimate, previous)
+    return GlobalInitTrial(
+        route=route.name, split=route.split, start=start, frames=k, ref_frame=start + k - 1, search_s=search_s,
+        top_mode_error_m=mode_errors[0], mode_rank=rank, num_modes=len(result.modes),
+        error_after_k_m=after_k[0], heading_error_after_k_deg=after_k[1],
+        error_horizon_m=horizon[0], heading_error_horizon_deg=horizon[1],
+        errors_m=errors, filter_s=time.perf_counter() - t0,
+    )
+
+
+def run_global_init(
+    world: RobustnessWorld,
+    spec: GlobalInitSpec,
+    config: BevpfConfig,
+    search: GlobalInitConfig,
+    *,
+    progress: bool = False,
+) -> GlobalInitReport:
+    """Run the global-initialisation experiment on every selected route (see the module docstring).
+
+    Args:
+        world: network, map features, routes.
+        spec: the starts, K values, horizon and success radius.
+        config: the filter section is used (`filter.tau_s`, `num_particles`, …); `source` reads the logs.
+        search: the global search (and the particles seeded at its modes).
+        progress: a tqdm bar over the trials.
+
+    Returns:
+        The report, with `summary` per split and K.
+    """
+    from tqdm import tqdm
+
+    trials: list[GlobalInitTrial] = []
+    plan = []
+    logs = {}
+    for route in world.routes:
+        log = logs[route.name] = world.open_log(route, config)
+        for start in _evenly(0, len(log) - spec.horizon_frames, spec.starts_per_route):
+            plan += [(route, start, k) for k in spec.frame_counts]
+    try:
+        for route, start, k in tqdm(plan, desc="global init", unit="trial", disable=not progress):
+            trials.append(_global_init_trial(world, logs[route.name], route, start, k, spec, config, search))
+    finally:
+        for log in logs.values():
+            if hasattr(log, "close"):
+                log.close()
+    return GlobalInitReport(
+        spec, trials, search, world.features.compute_s, torch.get_num_threads(), summarize_global_init(trials, spec)
+    )
+
+
+def settle_frame(errors_m: Sequence[float], success_m: float) -> int | None:
+    """The first index from which every error is below `success_m` (to the end), or None."""
+    for i in range(len(errors_m)):
+        if all(e < success_m for e in errors_m[i:]):
+            return i
+    return None
+
+
+def summarize_global_init(trials: Sequence[GlobalInitTrial], spec: GlobalInitSpec) -> list[dict[str, Any]]:
+    """Per split (and "all") and K: trials, shares localised (the search's best mode, the filter's mean
+    at frame K and at the horizon), frames for the mean to settle within `success_m`, the median error
+    at the horizon and the median search time."""
+    rows = []
+    splits = sorted({t.split for t in trials})
+    for split in [*splits, "all"] if len(splits) > 1 else splits:
+        for k in spec.frame_counts:
+            group = [t for t in trials if t.frames == k and (split == "all" or t.split == split)]
+            if not group:
+                continue
+            n = len(group)
+            rows.append({
+                "split": split,
+                "frames": k,
+                "trials": n,
+                "top_mode_within": sum(t.top_mode_error_m < spec.success_m for t in group) / n,
+                "any_mode_within": sum(t.mode_rank is not None for t in group) / n,
+                "within_after_k": sum(t.error_after_k_m < spec.success_m for t in group) / n,
+                "within_horizon": sum(t.error_horizon_m < spec.success_m for t in group) / n,
+                "median_settle_frames": _median(
+                    [f for f in (settle_frame(t.errors_m, spec.success_m) for t in group) if f is not None]
+                ),
+                "median_error_horizon_m": _median([t.error_horizon_m for t in group]),
+                "median_search_s": _median([t.search_s for t in group]),
+            })
+    return rows
+
+
+# ---------------------------------------------------------------------------------------- kidnap
+
+
+@dataclass(frozen=True)
+class KidnapSpec:
+    """The kidnap experiment.
+
+    Attributes:
+        kidnaps_per_route: kidnap frames per route, spread evenly over it.
+        jump_m: how far the particles are moved.
+        track_frames: frames tracked from the ground truth before the kidnap.
+        recover_within: T, frames after the kidnap a recovery may take.
+        hold_frames: a recovery counts when the error stays below `success_m` this many frames.
+        success_m: the error radius.
+        seed: the filter's seed; the jump directions draw from `numpy.random.default_rng([seed, route, k])`.
+    """
+
+    kidnaps_per_route: int = 3
+    jump_m: float = 50.0
+    track_frames: int = 20
+    recover_within: int = 60
+    hold_frames: int = 5
+    success_m: float = 5.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kidnaps_per_route < 1 or self.track_frames < 1 or self.recover_within < 1 or self.hold_frames < 1:
+            raise ValueError("kidnaps_per_route, track_frames, recover_within and hold_frames must be ≥ 1")
+        if self.jump_m <= 0 or self.success_m <= 0:
+            raise ValueError(f"jump_m and success_m must be positive, got {self.jump_m}, {self.success_m}")
+
+
+@dataclass(frozen=True)
+class KidnapTrial:
+    """One kidnap, with recovery on or off.
+
+    Attributes:
+        route, split: the route.
+        kidnap_frame: k, the frame after whose update the particles were moved.
+        recovery: True: recovery on; False: detection only.
+        jump_xy_m: (2,) the displacement applied (east, north).
+        first_frame: the first frame run; errors_m[i] is the error at frame first_frame + i.
+        errors_m: position error at every frame run.
+        error_before_m: error at the kidnap frame, before the jump.
+        recovered: the error came back below `success_m` (and held) within T frames.
+        recover_frames, recover_log_s, recover_wall_s: frames, log seconds and wall seconds from the
+            kidnap to the recovery frame (None when not recovered).
+        detect_frames: frames from the kidnap to the monitor's first "lost" after it (None: never).
+        false_alarms: "lost" declared before the kidnap.
+        events: the recovery events (`RecoveryEvent.to_dict`).
+        wall_s: wall time of the frames after the kidnap, seconds.
+    """
+
+    route: str
+    split: str
+    kidnap_frame: int
+    recovery: bool
+    jump_xy_m: list[float]
+    first_frame: int
+    errors_m: list[float]
+    error_before_m: float
+    recovered: bool
+    recover_frames: int | None
+    recover_log_s: float | None
+    recover_wall_s: float | None
+    detect_frames: int | None
+    false_alarms: int
+    events: list[dict[str, Any]]
+    wall_s: float
+
+
+@dataclass(frozen=True)
+class KidnapReport:
+    """The kidnap experiment's outcome: trials, the spec and configs, the map encoding time, the torch
+    threads it ran on, the summary (`summarize_kidnap`)."""
+
+    spec: KidnapSpec
+    trials: list[KidnapTrial]
+    recovery: RecoveryConfig
+    search: GlobalInitConfig
+    map_encode_s: float
+    threads: int
+    summary: list[dict[str, Any]] = field(default_factory=list)
+
+
+def recovery_frame(errors_m: Sequence[float], after: int, within: int, hold: int, success_m: float) -> int | None:
+    """The first index i in (after, after + within] from which `errors_m` stays below `success_m`
+    for `hold` entries (or to the end of the list), or None.
+
+    Args:
+        errors_m: errors, one per frame.
+        after: the index of the kidnap.
+        within: frames after it a recovery may take.
+        hold: entries the error must stay below the radius.
+        success_m: the radius.
+    """
+    last = min(after + within, len(errors_m) - 1)
+    for i in range(after + 1, last + 1):
+        window = errors_m[i : i + hold]
+        if window and all(e < success_m for e in window):
+            return i
+    return None
+
+
+def _jump(geomap: GeoMap, pose_local: np.ndarray, distance_m: float, rng: np.random.Generator) -> np.ndarray:
+    """A displacement of `distance_m` in a random direction that keeps the pose on the map (20 m margin)
+    when one of 32 draws does; the last draw otherwise."""
+    west, south, east, north = geomap.bounds_utm
+    lo = geomap.utm_to_local(np.array([west, south])) + 20.0
+    hi = geomap.utm_to_local(np.array([east, north])) - 20.0
+    for _ in range(32):
+        angle = rng.uniform(0.0, 2.0 * math.pi)
+        offset = distance_m * np.array([math.cos(angle), math.sin(angle)])
+        target = pose_local[:2] + offset
+        if np.all(target >= lo) and np.all(target <= hi):
+            break
+    return offset
+
+
+def _kidnap_trial(
+    world: RobustnessWorld,
+    log: Any,
+    route: RouteEntry,
+    route_index: int,
+    kidnap: int,
+    recovery_on: bool,
+    spec: KidnapSpec,
+    config: BevpfConfig,
+    recovery: RecoveryConfig,
+    search: GlobalInitConfig,
+) -> KidnapTrial:
+    arm = recovery if recovery_on else recovery.model_copy(update={"action": "none"})
+    localizer = world.localizer(config, arm, search, spec.seed)
+    first = kidnap - spec.track_frames
+    last = min(kidnap + spec.recover_within + spec.hold_frames, len(log))
+    rng = np.random.default_rng([spec.seed, route_index, kidnap])
+    errors: list[float] = []
+    timestamps: list[float] = []
+    walls: list[float] = []
+    jump = np.zeros(2)
+    error_before = math.nan
+    kidnap_events = 0
+    previous: Frame | None = None
+    for i in range(first, last):
+        frame = log[i]
+        if previous is None:
+            gt = np.asarray(frame.gt_pose_utm, dtype=np.float64)
+            estimate = localizer.start(frame, np.array([*world.geomap.utm_to_local(gt[:2]), gt[2]]))
+        else:
+            estimate = localizer.step(frame, odometry_increment(previous.odom_pose, frame.odom_pose))
+        previous = frame
+        errors.append(_errors(world.geomap, estimate, frame)[0])
+        timestamps.append(float(frame.timestamp_s))
+        walls.append(time.perf_counter())
+        if i == kidnap:
+            # The teleport: every particle moves by the same offset (the robot stays where the images are).
+            assert localizer.state is not None
+            particles = localizer.state.particles
+            jump = _jump(world.geomap, estimate.pose_local, spec.jump_m, rng)
+            offset = torch.tensor([jump[0], jump[1], 0.0], dtype=particles.poses.dtype, device=particles.device)
+            localizer.state = replace(localizer.state, particles=replace(particles, poses=particles.poses + offset))
+            error_before = errors[-1]
+            kidnap_events = len(localizer.events)
+    at = kidnap - first
+    hit = recovery_frame(errors, at, spec.recover_within, spec.hold_frames, spec.success_m)
+    events = [e.to_dict() for e in localizer.events]
+    after = localizer.events[kidnap_events:]
+    return KidnapTrial(
+        route=route.name, split=route.split, kidnap_frame=kidnap, recovery=recovery_on,
+        jump_xy_m=[float(v) for v in jump], first_frame=first, errors_m=errors, error_before_m=error_before,
+        recovered=hit is not None,
+        recover_frames=None if hit is None else hit - at,
+        recover_log_s=None if hit is None else timestamps[hit] - timestamps[at],
+        recover_wall_s=None if hit is None else walls[hit] - walls[at],
+        detect_frames=None if not after else after[0].frame_index - kidnap,
+        false_alarms=kidnap_events,
+        events=events,
+        wall_s=walls[-1] - walls[at],
+    )
+
+
+def run_kidnap(
+    world: RobustnessWorld,
+    spec: KidnapSpec,
+    config: BevpfConfig,
+    recovery: RecoveryConfig,
+    search: GlobalInitConfig,
+    *,
+    progress: bool = False,
+) -> KidnapReport:
+    """Run the kidnap experiment on every selected route, recovery on and off (see the module docstring).
+
+    Args:
+        world: network, map features, routes.
+        spec: kidnaps per route, jump, frames before and after.
+        config: the filter section is used; `source` reads the logs.
+        recovery: the monitor's thresholds and the recovery action of the "on" arm.
+        search: the global search of action "global" / "window".
+        progress: a tqdm bar over the trials.
+
+    Returns:
+        The report, with `summary` per split and arm.
+    """
+    from tqdm import tqdm
+
+    if recovery.action == "none":
+        raise ValueError("recovery.action 'none' leaves nothing to compare: use global, window or spread")
+    trials: list[KidnapTrial] = []
+    plan = []
+    logs = {}
+    for index, route in enumerate(world.routes):
+        log = logs[route.name] = world.open_log(route, config)
+        hi = len(log) - spec.recover_within - spec.hold_frames
+        for kidnap in _evenly(spec.track_frames, hi, spec.kidnaps_per_route + 2)[1:-1] or _evenly(
+            spec.track_frames, hi, 1
+        ):
+            plan += [(route, index, kidnap, on) for on in (True, False)]
+    try:
+        for route, index, kidnap, on in tqdm(plan, desc="kidnap", unit="trial", disable=not progress):
+            trials.append(
+                _kidnap_trial(world, logs[route.name], route, index, kidnap, on, spec, config, recovery, search)
+            )
+    finally:
+        for log in logs.values():
+            if hasattr(log, "close"):
+                log.close()
+    return KidnapReport(
+        spec, trials, recovery, search, world.features.compute_s, torch.get_num_threads(), summarize_kidnap(trials)
+    )
+
+
+def summarize_kidnap(trials: Sequence[KidnapTrial]) -> list[dict[str, Any]]:
+    """Per split (and "all") and arm: trials, recovery rate, median time to recover, detection, false alarms."""
+    rows = []
+    splits = sorted({t.split for t in trials})
+    for split in [*splits, "all"] if len(splits) > 1 else splits:
+        for on in (True, False):
+            group = [t for t in trials if t.recovery == on and (split == "all" or t.split == split)]
+            if not group:
+                continue
+            done = [t for t in group if t.recovered]
+            detected = [t for t in group if t.detect_frames is not None]
+            rows.append({
+                "split": split,
+                "recovery": "on" if on else "off",
+                "trials": len(group),
+                "recovered": len(done) / len(group),
+                "median_recover_frames": _median([t.recover_frames for t in done]),
+                "median_recover_log_s": _median([t.recover_log_s for t in done]),
+                "median_recover_wall_s": _median([t.recover_wall_s for t in done]),
+                "detected": len(detected) / len(group),
+                "median_detect_frames": _median([t.detect_frames for t in detected]),
+                "false_alarms": sum(t.false_alarms for t in group),
+                "median_search_s": _median([e["search_s"] for t in group for e in t.events if e["action"] != "none"]),
+            })
+    return rows
+
+
+# ---------------------------------------------------------------------------------------- reports
+
+
+def _fmt(value: Any, digits: int = 2) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _pct(value: float) -> str:
+    return f"{100 * value:.0f} %"
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> Path:
+    def default(obj: Any) -> Any:
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+        if isinstance(obj, (np.floating, np.integer)):
+            return obj.item()
+        if isinstance(obj, Path):
+            return str(obj)
+        raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
+
+    path.write_text(json.dumps(data, indent=2, default=default, allow_nan=True) + "\n")
+    return path
+
+
+def write_global_init_report(report: GlobalInitReport, out_dir: Path | str, *, command: str = "",
+                             plot: bool = True) -> dict[str, Path]:
+    """Write ``global_init.json`` (spec, configs, trials, summary), ``global_init.md`` (the table) and
+    ``global_init.png`` (error vs frame after the search, per K). Returns the paths by file name."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = report.spec
+    data = {
+        "command": command,
+        "spec": asdict(spec),
+        "search": report.search.model_dump(mode="json"),
+        "map_encode_s": report.map_encode_s,
+        "threads": report.threads,
+        "summary": report.summary,
+        "trials": [asdict(t) for t in report.trials],
+    }
+    written = {"global_init.json": _write_json(out / "global_init.json", data)}
+    lines = [
+        f"# Global initialisation (no start pose): localised = error < {spec.success_m:g} m",
+        "",
+        f"{len(report.trials)} trials; map features encoded in {report.map_encode_s:.1f} s; "
+        f"{report.search.yaw_bins} heading bins, search stride {report.search.search_stride}, "
+        f"top {report.search.top_k} modes; torch threads {report.threads}.",
+        "",
+        "At frame K the filter's estimate is the weighted mean of a cloud still spread over the modes; the "
+        "search's best mode is the estimate to read there. 'Settle' counts the frames after frame K until "
+        "the mean stays within the radius.",
+        "",
+        f"| split | K frames | trials | search: best mode < {spec.success_m:g} m | truth among the modes "
+        f"| filter mean < {spec.success_m:g} m at frame K | at frame {spec.horizon_frames} | settle (frames, median) "
+        f"| median error at frame {spec.horizon_frames} (m) | search s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report.summary:
+        lines.append(
+            f"| {r['split']} | {r['frames']} | {r['trials']} | {_pct(r['top_mode_within'])} | {_pct(r['any_mode_within'])} "
+            f"| {_pct(r['within_after_k'])} | {_pct(r['within_horizon'])} | {_fmt(r['median_settle_frames'], 0)} "
+            f"| {_fmt(r['median_error_horizon_m'])} | {_fmt(r['median_search_s'], 1)} |"
+        )
+    if command:
+        lines += ["", f"Command: `{command}`"]
+    md = out / "global_init.md"
+    md.write_text("\n".join(lines) + "\n")
+    written["global_init.md"] = md
+    if plot and report.trials:
+        written["global_init.png"] = _plot_global_init(report, out / "global_init.png")
+    return written
+
+
+def write_kidnap_report(report: KidnapReport, out_dir: Path | str, *, command: str = "",
+                        plot: bool = True) -> dict[str, Path]:
+    """Write ``kidnap.json`` (spec, configs, trials, summary), ``kidnap.md`` (the table) and
+    ``kidnap.png`` (error vs frame around the kidnap, recovery on and off). Returns the paths by name."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = report.spec
+    data = {
+        "command": command,
+        "spec": asdict(spec),
+        "recovery": report.recovery.model_dump(mode="json"),
+        "search": report.search.model_dump(mode="json"),
+        "map_encode_s": report.map_encode_s,
+        "threads": report.threads,
+        "summary": report.summary,
+        "trials": [asdict(t) for t in report.trials],
+    }
+    written = {"kidnap.json": _write_json(out / "kidnap.json", data)}
+    lines = [
+        f"# Kidnap: the particles jump {spec.jump_m:g} m after {spec.track_frames} tracked frames; "
+        f"recovered = error < {spec.success_m:g} m for {spec.hold_frames} frames within {spec.recover_within} frames",
+        "",
+        f"{len(report.trials)} trials; recovery action '{report.recovery.action}'"
+        + (f" within {report.recovery.search_radius_m:g} m" if report.recovery.search_radius_m else "")
+        + f", {report.recovery.reinject_frac:.0%} of the particles re-injected; torch threads {report.threads}.",
+        "",
+        "| split | recovery | trials | recovered | frames to recover (median) | log s | wall s "
+        "| lost detected | detection delay (frames) | false alarms | search s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in report.summary:
+        lines.append(
+            f"| {r['split']} | {r['recovery']} | {r['trials']} | {_pct(r['recovered'])} "
+            f"| {_fmt(r['median_recover_frames'], 0)} "
+            f"| {_fmt(r['median_recover_log_s'], 1)} | {_fmt(r['median_recover_wall_s'], 1)} | {_pct(r['detected'])} "
+            f"| {_fmt(r['median_detect_frames'], 0)} | {r['false_alarms']} | {_fmt(r['median_search_s'], 1)} |"
+        )
+    if command:
+        lines += ["", f"Command: `{command}`"]
+    md = out / "kidnap.md"
+    md.write_text("\n".join(lines) + "\n")
+    written["kidnap.md"] = md
+    if plot and report.trials:
+        written["kidnap.png"] = _plot_kidnap(report, out / "kidnap.png")
+    return written
+
+
+def _plot_global_init(report: GlobalInitReport, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = report.spec
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for j, k in enumerate(spec.frame_counts):
+        colour = colours[j % len(colours)]
+        for n, t in enumerate(t for t in report.trials if t.frames == k):
+            x = np.arange(t.ref_frame - t.start, t.ref_frame - t.start + len(t.errors_m))
+            ax.plot(x, np.maximum(t.errors_m, 1e-2), color=colour, lw=0.8, alpha=0.6, label=f"K = {k}" if n == 0 else None)
+    ax.axhline(spec.success_m, color="k", ls="--", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel("frames since the first frame of the search")
+    ax.set_ylabel("position error (m)")
+    ax.set_title(f"Global initialisation: error after the search from K frames ({len(report.trials)} trials)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _plot_kidnap(report: KidnapReport, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = report.spec
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for on, colour in ((True, "tab:blue"), (False, "tab:red")):
+        group = [t for t in report.trials if t.recovery == on]
+        for n, t in enumerate(group):
+            x = np.arange(len(t.errors_m)) - (t.kidnap_frame - t.first_frame)
+            label = (f"recovery on ({sum(g.recovered for g in group)}/{len(group)} recovered)" if on
+                     else f"recovery off ({sum(g.recovered for g in group)}/{len(group)})") if n == 0 else None
+            ax.plot(x, np.maximum(t.errors_m, 1e-2), color=colour, lw=0.8, alpha=0.6, label=label)
+            for e in t.events:
+                if e["action"] != "none" and e["frame_index"] >= t.kidnap_frame:
+                    ax.plot(e["frame_index"] - t.kidnap_frame, t.errors_m[e["frame_index"] - t.first_frame], "v",
+                            color=colour, ms=4)
+    ax.axhline(spec.success_m, color="k", ls="--", lw=0.8)
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel("frames since the kidnap (▼ recovery)")
+    ax.set_ylabel("position error (m)")
+    ax.set_title(f"Kidnap: {spec.jump_m:g} m jump of the particles")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,144 @@
+"""`bevpf robustness`: both experiments end to end on a generated world with a tiny random network, and
+one-line argument errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from app import cli
+from app.commands.robustness import split_overrides
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A 200 m world with one 45 m route (34 frames with ground truth), split 'train'."""
+    from bevpf_core.data.world.generate import generate_world
+    from bevpf_core.data.world.presets import WorldConfig, preset
+
+    values = preset("small").model_dump()
+    values.update(name="cli_robustness_test", size_m=(200.0, 200.0))
+    values["trails"].update(node_spacing_m=40.0, max_edge_m=100.0)
+    values["drive"].update(num_train=1, num_seen_test=0, num_unseen_test=0, length_m=(40.0, 50.0))
+    out = tmp_path_factory.mktemp("cli_robustness") / "world"
+    generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, tiny_model_config):
+    """The tiny network with seeded random weights, as a weights export of the training checkpoint format."""
+    from bevpf_core.networks.model import seeded_model
+    from bevpf_core.training.checkpoint import CHECKPOINT_FORMAT
+
+    net = seeded_model(tiny_model_config())
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "kind": "weights", "model_config": net.config.model_dump(mode="json"),
+                "model": net.state_dict()}, path)
+    return path
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def base_args(world, checkpoint, out) -> list[str]:
+    return ["--manifest", str(world / "manifest.yaml"), "--model", str(checkpoint), "--out", str(out),
+            "--routes", "route_00", "--set", "filter.num_particles=32", "--set", "global_init.yaw_bins=12",
+            "--threads", "1", "--quiet"]
+
+
+@pytest.mark.slow
+def test_global_init_end_to_end(world, checkpoint, tmp_path, capsys):
+    out = tmp_path / "gi"
+    rc = cli.main(["robustness", "global-init", *base_args(world, checkpoint, out),
+                   "--starts", "2", "--frames", "1,2", "--horizon", "4"])
+    assert rc == 0
+    stdout = capsys.readouterr().out
+    assert "| split | K frames |" in stdout and "| train | 2 | 2 |" in stdout
+    data = json.loads((out / "global_init.json").read_text())
+    assert data["search"]["yaw_bins"] == 12 and data["spec"]["frame_counts"] == [1, 2]
+    trials = data["trials"]
+    assert [(t["start"], t["frames"]) for t in trials] == [(0, 1), (0, 2), (30, 1), (30, 2)]  # 34 frames − 4
+    for t in trials:
+        assert t["ref_frame"] == t["start"] + t["frames"] - 1
+        assert len(t["errors_m"]) == 4 - t["frames"] + 1  # from the reference frame to the horizon
+        assert t["error_after_k_m"] == t["errors_m"][0] and t["error_horizon_m"] == t["errors_m"][-1]
+        assert t["num_modes"] >= 1 and t["search_s"] > 0
+    assert "robustness global-init" in data["command"]
+    assert (out / "global_init.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_kidnap_end_to_end(world, checkpoint, tmp_path, capsys):
+    out = tmp_path / "kidnap"
+    rc = cli.main(["robustness", "kidnap", *base_args(world, checkpoint, out), "--kidnaps", "1", "--within", "4",
+                   "--jump-m", "30", "--frames", "2", "--set", "recovery.max_spread_m=0.000001",
+                   "--set", "recovery.warmup_frames=2", "--no-plot"])
+    assert rc == 0
+    assert "| train | on | 1 |" in capsys.readouterr().out
+    data = json.loads((out / "kidnap.json").read_text())
+    assert data["recovery"]["search_frames"] == 2 and data["recovery"]["max_spread_m"] == 1e-6
+    on, off = data["trials"]
+    assert (on["recovery"], off["recovery"]) == (True, False)
+    assert on["kidnap_frame"] == off["kidnap_frame"] and on["jump_xy_m"] == off["jump_xy_m"]
+    assert abs(sum(v * v for v in on["jump_xy_m"]) ** 0.5 - 30.0) < 1e-9
+    assert len(on["errors_m"]) == 20 + 4 + 5 and on["first_frame"] == on["kidnap_frame"] - 20
+    # A 1 µm spread limit makes every frame suspicious: "lost" after the warm-up, before the kidnap too.
+    assert on["false_alarms"] >= 1 and {e["action"] for e in on["events"]} == {"global"}
+    assert {e["action"] for e in off["events"]} == {"none"}
+    assert not (out / "kidnap.png").exists()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--set", "recovery.nope=1"], "--set recovery.nope: unknown key"),
+        (["--set", "recovery.reinject_frac=2"], "reinject_frac"),
+        (["--set", "global_init.yaw_bins=two"], "yaw_bins"),
+        (["--set", "recovery=1"], "expected recovery.KEY=VALUE"),
+        (["--frames", "1,3"], "one value"),
+        (["--threads", "0"], "--threads must be ≥ 1"),
+        (["--within", "0"], "--within must be ≥ 1"),
+        (["--set", "filter.nope=1"], "unknown key 'filter.nope'"),
+    ],
+)
+def test_kidnap_argument_errors_are_one_line(world, checkpoint, tmp_path, capsys, extra, message):
+    args = ["robustness", "kidnap", "--manifest", str(world / "manifest.yaml"), "--model", str(checkpoint),
+            "--out", str(tmp_path / "x"), *extra]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bevpf robustness: error:") and message in err
+
+
+def test_missing_inputs_and_unknown_routes(world, checkpoint, tmp_path, capsys):
+    manifest = str(world / "manifest.yaml")
+    assert cli.main(["robustness", "global-init", "--manifest", str(tmp_path / "none.yaml"), "--model",
+                     str(checkpoint), "--out", str(tmp_path / "x")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert cli.main(["robustness", "global-init", "--manifest", manifest, "--model", str(tmp_path / "none.pt"),
+                     "--out", str(tmp_path / "x")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert cli.main(["robustness", "global-init", "--manifest", manifest, "--model", str(checkpoint),
+                     "--out", str(tmp_path / "x"), "--routes", "route_99"]) == 2
+    assert "route_99 not in" in capsys.readouterr().err
+    assert cli.main(["robustness", "kidnap", "--manifest", manifest, "--model", str(checkpoint),
+                     "--out", str(tmp_path / "x")]) == 2  # the world has only a train route
+    assert "--splits: seen_test, unseen_test not in" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["robustness", "teleport", "--manifest", manifest, "--model", str(checkpoint), "--out", "x"])
+
+
+def test_split_overrides():
+    rest, sections = split_overrides(["filter.tau_s=0.05", "recovery.action=spread", "global_init.top_k=3",
+                                      "map.crop_size_px=512"])
+    assert rest == ["filter.tau_s=0.05", "map.crop_size_px=512"]
+    assert sections == {"global_init": {"top_k": "3"}, "recovery": {"action": "spread"}}
+    with pytest.raises(ValueError, match="expected global_init.KEY=VALUE"):
+        split_overrides(["global_init.a.b=1"])
