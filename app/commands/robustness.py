@@ -43,7 +43,6 @@ Examples:
 """
 
 EXPERIMENTS = ("global-init", "kidnap")
-SECTIONS = ("global_init", "recovery")  # this command's config sections (besides BevpfConfig's)
 SPLITS = ("seen_test", "unseen_test")
 
 
@@ -96,40 +95,6 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=run)
 
 
-def split_overrides(overrides: list[str]) -> tuple[list[str], dict[str, dict[str, str]]]:
-    """`--set` items for `BevpfConfig`, and those of this command's sections as {section: {key: raw value}}.
-
-    Raises:
-        ValueError: an item without '=' or a key of these sections without a field name.
-    """
-    rest: list[str] = []
-    sections: dict[str, dict[str, str]] = {name: {} for name in SECTIONS}
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        section, dot, field = key.strip().partition(".")
-        if section in SECTIONS:
-            if not sep or not dot or not field or "." in field:
-                raise ValueError(f"--set {item!r}: expected {section}.KEY=VALUE")
-            sections[section][field] = raw
-        else:
-            rest.append(item)
-    return rest, sections
-
-
-def _section(schema, section: str, values: dict[str, str]):
-    import yaml
-
-    from bevpf_core.config import ConfigError
-
-    unknown = sorted(set(values) - set(schema.model_fields))
-    if unknown:
-        raise ConfigError(f"--set {section}.{unknown[0]}: unknown key; known: {', '.join(schema.model_fields)}")
-    try:
-        return schema.model_validate({k: yaml.safe_load(v) for k, v in values.items()})
-    except ValueError as exc:  # pydantic's ValidationError is a ValueError
-        raise ConfigError(f"--set {section}.*: {exc}") from None
-
-
 def _command_line(args: argparse.Namespace) -> str:
     parts = ["bevpf", "robustness", args.experiment, "--manifest", str(args.manifest), "--model", str(args.model)]
     for item in args.overrides:
@@ -153,8 +118,6 @@ def _command_line(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     from app.commands.run import _device, resolve_config
     from bevpf_core.data.world.generate import load_manifest
-    from bevpf_core.localization.global_init import GlobalInitConfig
-    from bevpf_core.localization.recovery import RecoveryConfig
 
     if not args.manifest.exists():
         raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
@@ -170,15 +133,13 @@ def run(args: argparse.Namespace) -> int:
     if args.experiment == "kidnap" and args.frames is not None and len(args.frames) != 1:
         raise ValueError(f"--frames for kidnap is the recovery search's frame count: one value, got {list(args.frames)}")
     device = _device(args.device)
-    rest, sections = split_overrides(args.overrides)
-    search = _section(GlobalInitConfig, "global_init", sections["global_init"])
-    recovery = _section(RecoveryConfig, "recovery", sections["recovery"])
-    if args.experiment == "kidnap" and args.frames is not None:
-        recovery = recovery.model_copy(update={"search_frames": args.frames[0]})
     manifest = load_manifest(args.manifest)
     world_dir = args.manifest if args.manifest.is_dir() else args.manifest.parent
     map_path = (world_dir / manifest.map.path).resolve()
-    config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=rest))
+    config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=args.overrides))
+    search, recovery = config.global_init, config.recovery
+    if args.experiment == "kidnap" and args.frames is not None:
+        recovery = recovery.model_copy(update={"search_frames": args.frames[0]})
 
     import torch
 

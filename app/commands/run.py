@@ -20,9 +20,13 @@ Methods:
   gt              the ground-truth pose of the first frame (default)
   X,Y,THETA       UTM easting and northing in metres (the map's zone) and the heading in radians,
                   counter-clockwise from east, e.g. --init 603061.07,4478917.65,-2.1177
-  global          global initialisation: not implemented yet
+  global          no pose known: search the whole map from the first global_init.frames frames
+                  (default 3) and start the particles at the best modes (bevpf only)
 
-Config: configs/filter/default.yaml and configs/map/default.yaml, the source config (--source), then
+--recovery: detect a lost track (score drop, spread; config section "recovery") and re-inject
+particles from a global search (bevpf only; encodes the whole map's features once).
+
+Config: configs/filter/<--filter>.yaml and configs/map/default.yaml, the source config (--source), then
 --set overrides (section.key=VALUE, YAML values), e.g. --set filter.num_particles=512. The network's
 architecture is the checkpoint's; only model.score_normalization and model.score_memory_budget_mib
 may be overridden. --map defaults to the map named in the log's sidecar (<log>.yaml).
@@ -57,6 +61,11 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="start pose: 'gt', or UTM easting,northing in metres and heading in radians "
                              "(default: %(default)s)")
     parser.add_argument("--method", choices=METHODS, default="bevpf", help="localization method (default: %(default)s)")
+    parser.add_argument("--filter", default="default", metavar="CFG",
+                        help="filter config: a name in configs/filter/ or a YAML file (default: %(default)s; "
+                             "lite_demo: tuned for models/lite_demo.pt)")
+    parser.add_argument("--recovery", action="store_true",
+                        help="lost-track detection and recovery (config section 'recovery')")
     parser.add_argument("--source", default="default", metavar="CFG",
                         help="source config: a name in configs/sources/ or a YAML file (default: %(default)s)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -121,8 +130,13 @@ def resolve_config(args: argparse.Namespace):
     if not source_path.is_file():
         known = sorted(p.stem for p in (config_dir() / "sources").glob("*.yaml"))
         raise ConfigError(f"--source {args.source!r}: not found ({source_path}); known: {', '.join(known) or 'none'}")
+    filter_name = getattr(args, "filter", "default")
+    filter_path = config_file("filter", filter_name)
+    if not filter_path.is_file():
+        known = sorted(p.stem for p in (config_dir() / "filter").glob("*.yaml"))
+        raise ConfigError(f"--filter {filter_name!r}: not found ({filter_path}); known: {', '.join(known) or 'none'}")
     config = BevpfConfig(
-        filter=load_section(config_file("filter"), FilterConfig),
+        filter=load_section(filter_path, FilterConfig),
         map=load_section(config_file("map"), MapConfig),
         source=load_section(source_path, SourceConfig),
     )
@@ -172,6 +186,7 @@ def run(args: argparse.Namespace) -> int:
         aerial_cache=args.aerial_cache,
         start=start,
         stop=stop,
+        recovery=args.recovery,
     )
     summary = localize(spec, config, args.out, progress=not args.quiet, plot=not args.no_plot)
     print(f"{summary.rows} poses of {summary.frames} frames -> {summary.csv_path}")

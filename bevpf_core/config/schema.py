@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field
 
 from bevpf_core.config.base import Schema
+from bevpf_core.config.localization import GlobalInitConfig, RecoveryConfig
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
 
@@ -118,3 +119,5 @@ class BevpfConfig(Schema):
     source: SourceConfig = Field(default_factory=SourceConfig)
     server: ServerConfig = Field(default_factory=ServerConfig)
     training: TrainingConfig = Field(default_factory=TrainingConfig)
+    global_init: GlobalInitConfig = Field(default_factory=GlobalInitConfig)
+    recovery: RecoveryConfig = Field(default_factory=RecoveryConfig)

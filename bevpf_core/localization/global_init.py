@@ -47,15 +47,15 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from typing import Any
 from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import Field
 from torch import Tensor
 
-from bevpf_core.config.base import Schema
+from bevpf_core.config.localization import GlobalInitConfig
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.geo.geomap import GeoMap, MapCrop
 from bevpf_core.geometry import se2
@@ -76,38 +76,11 @@ __all__ = [
     "multi_frame_score",
     "particles_from_modes",
     "relative_poses",
+    "start_global",
     "yaw_bin_centres",
 ]
 
 _EPS = 1e-6  # the scoring's norm floor (`bevpf_core.networks.scoring`)
-
-
-class GlobalInitConfig(Schema):
-    """Global initialisation: the search over the map and the particles seeded at its modes."""
-
-    yaw_bins: int = Field(72, ge=4, description="Heading bins R of the correlation search (72: 5° apart).")
-    top_k: int = Field(8, ge=1, description="Modes kept after non-maximum suppression.")
-    nms_radius_m: float = Field(10.0, gt=0, description="Modes closer than this to a better one are dropped.")
-    refine_xy_m: float = Field(
-        1.2, ge=0, description="Half-width of the exact-score grid search around each mode, per axis (0: none)."
-    )
-    refine_steps: int = Field(5, ge=1, description="Grid points per axis (x, y, θ) of that refinement.")
-    search_stride: int = Field(
-        2, ge=1, description="Feature pixels between the correlation's candidate positions (2: 4× fewer, ~8× faster on CPU; the "
-        "refinement then spans at least one coarse pixel)."
-    )
-    num_particles: int | None = Field(
-        None, gt=0, description="Particles seeded at the modes; None: the filter's `num_particles`."
-    )
-    sigma_xy_m: float = Field(1.5, ge=0, description="Std of the seeded particles around a mode, per axis.")
-    sigma_yaw_rad: float = Field(math.radians(5.0), ge=0, description="Std of their headings.")
-    mode_temperature: float | None = Field(
-        None, gt=0, description="Particles per mode ∝ softmax(score / T); None: the same count for every mode."
-    )
-    tile_px: int | None = Field(
-        None, gt=0, description="Side of the tiles the map is encoded in (map pixels); None: the network's crop."
-    )
-    overlap_px: int = Field(64, ge=0, description="Overlap of neighbouring tiles (map pixels).")
 
 
 # ------------------------------------------------------------------------------------- map features
@@ -742,3 +715,48 @@ def particles_from_modes(
     poses = poses.to(device, dtype)
     log_weights = torch.full((num_particles,), -math.log(num_particles), dtype=dtype, device=poses.device)
     return ParticleSet(poses=poses, log_weights=log_weights, timestamp_s=float(timestamp_s))
+
+
+def start_global(
+    stepper: Any,
+    net: BevPatchNet,
+    features: MapFeatures,
+    config: GlobalInitConfig,
+    *,
+    start: int = 0,
+    num_particles: int | None = None,
+) -> tuple[Any, GlobalInitResult]:
+    """Globally initialise a `RunStepper`'s particle filter: search frames `start … start + config.frames − 1`
+    of its log, seed particles at the modes and start the filter at the last of those frames.
+
+    Args:
+        stepper: a `bevpf_core.localization.runner.RunStepper` whose localizer is a `ParticleFilterLocalizer`
+            on a `LearnedObservationModel` (or a `ScoreTap` around one) — scoring on `MapFeatureCache(features)`,
+            so that every mode's particles are scored where they are.
+        net: the network; features: `encode_map_features` of the stepper's map; config: the search.
+        start: the first frame searched.
+        num_particles: N; default `config.num_particles`, else the filter's `num_particles`.
+
+    Returns:
+        The `FrameResult` of the frame the filter started at, and the search's `GlobalInitResult`.
+
+    Raises:
+        ValueError: the localizer is not a particle filter, or the log has no frame at `start`.
+    """
+    localizer = stepper.localizer
+    model = getattr(localizer, "model", None)
+    if model is None or not hasattr(model, "observe"):
+        raise ValueError("global initialisation needs the BEV-Patch-PF method (a particle filter on the learned model)")
+    if not 0 <= start < len(stepper.log):
+        raise ValueError(f"global initialisation: frame {start} is outside the log's {len(stepper.log)} frames")
+    indices = range(start, min(start + config.frames, len(stepper.log)))
+    frames = [stepper.log[i] for i in indices]
+    bevs = [model.observe(frame).bev for frame in frames]
+    odom = np.stack([np.asarray(f.odom_pose, dtype=np.float64) for f in frames])
+    result = global_localize(net, features, bevs, relative_poses(odom), config)
+    count = num_particles or config.num_particles or localizer.pf.config.num_particles
+    particles = particles_from_modes(
+        result.modes, count, config.sigma_xy_m, config.sigma_yaw_rad, localizer.generator,
+        temperature=config.mode_temperature, timestamp_s=float(frames[-1].timestamp_s), device=localizer.pf.device,
+    )
+    return stepper.start_from_particles(indices[-1], particles), result

@@ -40,14 +40,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-from pydantic import Field
 from torch import Tensor
 
-from bevpf_core.config.base import Schema
+from bevpf_core.config.localization import RecoveryConfig
 from bevpf_core.data.frame import Frame
 from bevpf_core.filter.particle_filter import ParticleFilter, StepInfo
 from bevpf_core.filter.particles import ParticleSet
@@ -76,34 +75,6 @@ __all__ = [
     "mix_particles",
     "update_monitor",
 ]
-
-
-class RecoveryConfig(Schema):
-    """Lost-track detection (`LostTrackMonitor`) and recovery (`RecoveringLocalizer`)."""
-
-    warmup_frames: int = Field(5, ge=1, description="Frames that only feed the running statistics (no decisions).")
-    baseline_rate: float = Field(0.1, gt=0, le=1, description="EMA rate of the best score's running mean and variance.")
-    score_drop_z: float = Field(3.0, gt=0, description="Suspicious: best score below the running mean by this many stds…")
-    min_score_drop: float = Field(0.1, ge=0, description="…and by at least this much (raw score units).")
-    min_score_std: float = Field(0.02, gt=0, description="Floor of the running std of the best score.")
-    min_ess_frac: float = Field(0.0, ge=0, le=1, description="Suspicious: ESS below this fraction of N (0: off).")
-    max_spread_m: float = Field(20.0, gt=0, description="Suspicious: position std of the cloud (√(σ_x² + σ_y²)) above this.")
-    patience_frames: int = Field(3, ge=1, description="Consecutive suspicious frames that declare the track lost.")
-    cooldown_frames: int = Field(
-        10, ge=0, description="Frames after a recovery that do not count towards the next alarm (it settles)."
-    )
-    action: Literal["global", "spread", "none"] = Field(
-        "global",
-        description="'global': particles at global-search modes; 'spread': around the estimate, σ large; "
-        "'none': detect and report only.",
-    )
-    reinject_frac: float = Field(0.5, gt=0, le=1, description="Share of the N particles replaced on recovery.")
-    search_radius_m: float | None = Field(
-        None, gt=0, description="'global': search within this distance of the estimate; None: the whole map."
-    )
-    search_frames: int = Field(3, ge=1, description="'global': the last frames (with odometry) the search uses.")
-    spread_sigma_xy_m: float = Field(30.0, gt=0, description="'spread': position std around the estimate.")
-    spread_sigma_yaw_rad: float = Field(math.radians(30.0), ge=0, description="'spread': heading std.")
 
 
 # ---------------------------------------------------------------------------------------- the tap

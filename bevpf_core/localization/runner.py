@@ -25,7 +25,7 @@ import json
 import math
 import statistics
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol
@@ -89,7 +89,6 @@ CSV_COLUMNS = (
 )
 _COV_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # upper triangle, in CSV order
 TIMING_KEYS = ("load", "ground", "aerial", "score", "filter", "total")
-GLOBAL_INIT_ERROR = "--init global: not implemented yet: use gt or x,y,theta"
 
 
 # ---------------------------------------------------------------------------------------- per frame
@@ -545,7 +544,7 @@ def run_localization(
     log: Log,
     geomap: GeoMap,
     localizer: Localizer,
-    init_pose_utm: np.ndarray,
+    init_pose_utm: np.ndarray | Callable[[RunStepper], FrameResult | None],
     *,
     csv_path: Path | str | None = None,
     start: int = 0,
@@ -557,7 +556,9 @@ def run_localization(
         log: the recording (random access; frames are read once each, in order).
         geomap: the orthophoto (its `origin_utm` defines the map-local frame).
         localizer: the method, fresh (its `start` is called on the first frame).
-        init_pose_utm: (3,) float64 pose (easting, northing, θ) at frame `start`.
+        init_pose_utm: (3,) float64 pose (easting, northing, θ) at frame `start`; or a function that
+            starts the given `RunStepper` itself at frame `start` or later (global initialisation:
+            `global_init.start_global`) and returns that frame's result.
         csv_path: when given, the trajectory CSV to write (created or overwritten; one flushed row
             per yielded result).
         start, stop: the frame range (Python slice semantics, `stop=None`: to the end).
@@ -574,13 +575,18 @@ def run_localization(
     stepper = RunStepper(log, geomap, localizer)
     writer = TrajectoryCsvWriter(csv_path) if csv_path is not None else None
     try:
-        for i in indices:
-            result = stepper.start(i, init_pose_utm) if i == indices[0] else stepper.step()
-            if result is None:
-                continue
-            if writer is not None:
-                writer.write(result)
-            yield result
+        if callable(init_pose_utm):
+            result = init_pose_utm(stepper)
+        else:
+            result = stepper.start(indices[0], init_pose_utm)
+        while True:
+            if result is not None:
+                if writer is not None:
+                    writer.write(result)
+                yield result
+            if stepper.index is None or stepper.index >= indices[-1]:
+                break
+            result = stepper.step()
     finally:
         if writer is not None:
             writer.close()
@@ -645,10 +651,10 @@ def resolve_init_pose(init: InitSpec, first_frame: Frame) -> np.ndarray:
     """The initial pose (3,) float64 in UTM for an `InitSpec`.
 
     Raises:
-        ValueError: "gt" without ground truth at the first frame; "global" (not implemented yet).
+        ValueError: "gt" without ground truth at the first frame; "global" (no pose: see `localize`).
     """
     if init == "global":
-        raise ValueError(GLOBAL_INIT_ERROR)
+        raise ValueError("--init global has no initial pose: the filter is started by a global search")
     if init == "gt":
         if first_frame.gt_pose_utm is None:
             raise ValueError(
@@ -671,12 +677,13 @@ class RunSpec:
         model_path: the network checkpoint (`bevpf_core.training.checkpoint` format); required for the
             "bevpf" and "retrieval" methods.
         method: "bevpf", "dead_reckoning", "retrieval" or "gps".
-        init: "gt" (the first frame's ground truth), "global" (not implemented yet) or (x, y, θ) in
-            UTM metres / radians.
+        init: "gt" (the first frame's ground truth), "global" (a search over the whole map from the
+            first `global_init.frames` frames, no pose known) or (x, y, θ) in UTM metres / radians.
         device: where the network and the particles live ("cpu", "cuda", "cuda:1", …).
         seed: seed of the filter's generator.
         aerial_cache: "reuse" (features reused while the cloud stays inside the crop) or "per_frame".
         start, stop: frame range (slice semantics).
+        recovery: lost-track detection and recovery (`config.recovery`; BEV-Patch-PF only).
     """
 
     log_path: Path
@@ -688,6 +695,7 @@ class RunSpec:
     aerial_cache: CachePolicy = "reuse"
     start: int = 0
     stop: int | None = None
+    recovery: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
@@ -734,14 +742,19 @@ def _open_map(config: BevpfConfig, log: Log) -> GeoMap:
     return geomap
 
 
-def build_localizer(spec: RunSpec, config: BevpfConfig, geomap: GeoMap, net: Any | None) -> tuple[Localizer, Any]:
+def build_localizer(
+    spec: RunSpec, config: BevpfConfig, geomap: GeoMap, net: Any | None, *, map_features: Any | None = None
+) -> tuple[Localizer, Any]:
     """The localizer of a run and its observation model (None for the non-filter methods).
 
     Args:
-        spec: the run (method, device, seed, cache policy).
-        config: the filter section is used.
+        spec: the run (method, device, seed, cache policy, recovery).
+        config: the filter, recovery and global_init sections are used.
         geomap: the map.
         net: the network for "bevpf" / "retrieval" (ignored otherwise).
+        map_features: the whole map's aerial features (`global_init.encode_map_features`); when given,
+            BEV-Patch-PF scores every particle on them instead of on a crop around the cloud (needed
+            while the cloud spans far-apart modes: global initialisation, recovery).
     """
     from bevpf_core.localization.baselines import DeadReckoningLocalizer, GpsLocalizer, RetrievalObservationModel
     from bevpf_core.localization.observation import LearnedObservationModel
@@ -754,13 +767,30 @@ def build_localizer(spec: RunSpec, config: BevpfConfig, geomap: GeoMap, net: Any
         raise ValueError(f"--method {spec.method!r}: expected one of {', '.join(METHODS)}")
     if net is None:
         raise ValueError(f"--method {spec.method} needs a trained network: give --model CKPT")
-    if spec.method == "bevpf":
-        model = LearnedObservationModel(net, geomap, device=spec.device, cache_policy=spec.aerial_cache)
-    else:
-        model = RetrievalObservationModel(net, geomap, device=spec.device, cache_policy=spec.aerial_cache)
-    pf = ParticleFilter(config.filter, spec.device, observation_model=model)
     generator = torch.Generator().manual_seed(int(spec.seed))
-    return ParticleFilterLocalizer(pf, model, generator), model
+    if spec.method == "retrieval":
+        if spec.recovery or spec.init == "global":
+            raise ValueError("global initialisation and recovery are implemented for --method bevpf only")
+        model = RetrievalObservationModel(net, geomap, device=spec.device, cache_policy=spec.aerial_cache)
+        pf = ParticleFilter(config.filter, spec.device, observation_model=model)
+        return ParticleFilterLocalizer(pf, model, generator), model
+    cache = None
+    if map_features is not None:
+        from bevpf_core.localization.global_init import MapFeatureCache
+
+        cache = MapFeatureCache(map_features, geomap)
+    model = LearnedObservationModel(net, geomap, device=spec.device, cache=cache, cache_policy=spec.aerial_cache)
+    if not spec.recovery:
+        pf = ParticleFilter(config.filter, spec.device, observation_model=model)
+        return ParticleFilterLocalizer(pf, model, generator), model
+    from bevpf_core.localization.recovery import RecoveringLocalizer, ScoreTap
+
+    tap = ScoreTap(model)
+    pf = ParticleFilter(config.filter, spec.device, observation_model=tap)
+    localizer = RecoveringLocalizer(
+        pf, tap, generator, config.recovery, net=net, map_features=map_features, search=config.global_init
+    )
+    return localizer, model
 
 
 def localize(
@@ -804,8 +834,8 @@ def localize(
     log_path = Path(spec.log_path)
     if not log_path.exists():
         raise FileNotFoundError(f"--log {log_path}: no such recording")
-    if spec.init == "global":
-        raise ValueError(GLOBAL_INIT_ERROR)
+    if spec.init == "global" and spec.method != "bevpf":
+        raise ValueError(f"--init global needs --method bevpf (got {spec.method})")
     net = None
     if spec.method in ("bevpf", "retrieval"):
         if spec.model_path is None:
@@ -836,17 +866,35 @@ def localize(
     if len(first) == 0:
         raise ValueError(f"frame range [{spec.start}:{spec.stop}] of {log_path} ({len(log)} frames) is empty")
     first_frame = log[first[0]]
-    init_pose = resolve_init_pose(spec.init, first_frame)
-    init_text = spec.init if isinstance(spec.init, str) else ",".join(f"{v:g}" for v in spec.init)
-    _check_pose_in_map(init_pose, geomap, f"--init {init_text}: the initial pose")
-    localizer, model = build_localizer(spec, config, geomap, net)
+    map_features = None
+    if spec.init == "global" or (spec.recovery and config.recovery.action == "global"):
+        from bevpf_core.localization.global_init import encode_map_features
+
+        map_features = encode_map_features(
+            net, geomap, device=spec.device, tile_px=config.global_init.tile_px,
+            overlap_px=config.global_init.overlap_px, progress=progress,
+        )
+    localizer, model = build_localizer(spec, config, geomap, net, map_features=map_features)
+    global_search: list[Any] = []
+    if spec.init == "global":
+        from bevpf_core.localization.global_init import start_global
+
+        def init(stepper: RunStepper) -> FrameResult | None:
+            result, search = start_global(stepper, net, map_features, config.global_init, start=first[0])
+            global_search.append(search)
+            return result
+
+        init_pose = None
+    else:
+        init_pose = resolve_init_pose(spec.init, first_frame)
+        init_text = spec.init if isinstance(spec.init, str) else ",".join(f"{v:g}" for v in spec.init)
+        _check_pose_in_map(init_pose, geomap, f"--init {init_text}: the initial pose")
+        init = init_pose
     csv_path = out_dir / "trajectory.csv"
     results: list[FrameResult] = []
     bar = tqdm(total=len(first), desc=f"{spec.method} {log_path.name}", unit="frame", disable=not progress)
     try:
-        for result in run_localization(
-            log, geomap, localizer, init_pose, csv_path=csv_path, start=spec.start, stop=spec.stop
-        ):
+        for result in run_localization(log, geomap, localizer, init, csv_path=csv_path, start=spec.start, stop=spec.stop):
             results.append(result)
             bar.update(result.index - first[0] + 1 - bar.n)
             if result.step_info is not None:
@@ -866,12 +914,16 @@ def localize(
     ground_truth = trajectory(frames_gt, np.stack([r.gt_pose_utm for r in frames_gt])) if frames_gt else None
     # Dead reckoning from the start pose at the first frame, at the frames that have an estimate
     # (a method may skip frames: GPS without a fix). Rotation about the start, then the UTM offset in float64.
-    odom = torch.as_tensor(np.stack([first_frame.odom_pose, *(r.odom_pose for r in results)]))
-    dr_utm = dead_reckoning(odom, torch.as_tensor(np.array([0.0, 0.0, init_pose[2]]))).numpy()[1:]
-    dr_utm[:, :2] += init_pose[:2]
-    dead = trajectory(results, dr_utm)
+    # A global start has no start pose: dead reckoning then starts from the ground truth where there is one.
+    dr_start = init_pose if init_pose is not None else first_frame.gt_pose_utm
+    dead = None
+    if dr_start is not None:
+        odom = torch.as_tensor(np.stack([first_frame.odom_pose, *(r.odom_pose for r in results)]))
+        dr_utm = dead_reckoning(odom, torch.as_tensor(np.array([0.0, 0.0, dr_start[2]]))).numpy()[1:]
+        dr_utm[:, :2] += np.asarray(dr_start[:2], dtype=np.float64)
+        dead = trajectory(results, dr_utm)
     ate_est = ate(estimate, ground_truth) if ground_truth is not None and len(ground_truth) >= 2 else None
-    ate_dr = ate(dead, ground_truth) if ate_est is not None else None
+    ate_dr = ate(dead, ground_truth) if ate_est is not None and dead is not None else None
 
     plot_path = None
     if plot:
@@ -880,7 +932,7 @@ def localize(
         layers = {f"estimate ({spec.method})": estimate}
         if ground_truth is not None:
             layers["ground truth"] = ground_truth
-        if spec.method != "dead_reckoning":
+        if spec.method != "dead_reckoning" and dead is not None:
             layers["dead reckoning"] = dead
         plot_path = plot_run_on_map(geomap, layers, out_dir / "trajectory.png", title=f"{log_path.name}: {spec.method}")
 
@@ -893,7 +945,14 @@ def localize(
         "method": spec.method,
         "frames": len(first),
         "rows": len(results),
-        "init_pose_utm": init_pose.tolist(),
+        "init_pose_utm": None if init_pose is None else init_pose.tolist(),
+        "global_init": None
+        if not global_search
+        else {"frames": config.global_init.frames, "start_frame": results[0].index,
+              "modes": [{"pose_utm": [*geomap.local_to_utm(m.pose_local[:2]).tolist(), float(m.pose_local[2])],
+                         "score": m.score, "z": m.z} for m in global_search[0].modes],
+              "timings_s": global_search[0].timings_s},
+        "recovery_events": [e.to_dict() for e in getattr(localizer, "events", [])],
         "ate": None if ate_est is None else ate_est.to_dict(),
         "ate_dead_reckoning": None if ate_dr is None else ate_dr.to_dict(),
         "timings_median_ms": timings,

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from app import cli
-from app.commands.robustness import split_overrides
 
 
 @pytest.fixture(scope="module")
@@ -99,10 +98,10 @@ def test_kidnap_end_to_end(world, checkpoint, tmp_path, capsys):
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--set", "recovery.nope=1"], "--set recovery.nope: unknown key"),
+        (["--set", "recovery.nope=1"], "unknown key 'recovery.nope'"),
         (["--set", "recovery.reinject_frac=2"], "reinject_frac"),
         (["--set", "global_init.yaw_bins=two"], "yaw_bins"),
-        (["--set", "recovery=1"], "expected recovery.KEY=VALUE"),
+        (["--set", "recovery=1"], "key 'recovery'"),
         (["--frames", "1,3"], "one value"),
         (["--threads", "0"], "--threads must be ≥ 1"),
         (["--within", "0"], "--within must be ≥ 1"),
@@ -133,12 +132,3 @@ def test_missing_inputs_and_unknown_routes(world, checkpoint, tmp_path, capsys):
     assert "--splits: seen_test, unseen_test not in" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["robustness", "teleport", "--manifest", manifest, "--model", str(checkpoint), "--out", "x"])
-
-
-def test_split_overrides():
-    rest, sections = split_overrides(["filter.tau_s=0.05", "recovery.action=spread", "global_init.top_k=3",
-                                      "map.crop_size_px=512"])
-    assert rest == ["filter.tau_s=0.05", "map.crop_size_px=512"]
-    assert sections == {"global_init": {"top_k": "3"}, "recovery": {"action": "spread"}}
-    with pytest.raises(ValueError, match="expected global_init.KEY=VALUE"):
-        split_overrides(["global_init.a.b=1"])

@@ -125,7 +125,8 @@ def test_argument_errors_are_one_line_and_name_the_argument(world, lite_checkpoi
     for bad in ("1,2", "east,north,up", "603000,4479000,inf"):
         line = error("--log", bag, *model, "--init", bad)
         assert "--init" in line and bad in line
-    assert "--init global: not implemented yet: use gt or x,y,theta" in error("--log", bag, *model, "--init", "global")
+    assert "--init global needs --method bevpf" in error("--log", bag, *dead, "--init", "global")
+    assert "--filter 'nope'" in error("--log", bag, *dead, "--filter", "nope")
     assert "--model" in error("--log", bag)
     line = error("--log", bag, "--model", str(tmp_path / "none.pt"))
     assert "--model" in line and "none.pt" in line

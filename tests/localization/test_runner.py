@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from bevpf_core.config.schema import BevpfConfig, FilterConfig
 from bevpf_core.evaluation.trajectory import read_csv
 from bevpf_core.filter import ParticleFilter
+from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.baselines import DeadReckoningLocalizer
 from bevpf_core.localization.observation import LearnedObservationModel
 from bevpf_core.localization.runner import (
@@ -77,7 +80,7 @@ def test_init_parsing_and_resolution(world_log):
     frame = world_log[0]
     np.testing.assert_array_equal(resolve_init_pose("gt", frame), frame.gt_pose_utm)
     np.testing.assert_array_equal(resolve_init_pose((1.0, 2.0, 0.5), frame), [1.0, 2.0, 0.5])
-    with pytest.raises(ValueError, match="not implemented yet: use gt or x,y,theta"):
+    with pytest.raises(ValueError, match="no initial pose"):
         resolve_init_pose("global", frame)
 
 
@@ -103,11 +106,38 @@ def test_localize_writes_the_run_folder(world, world_log, tmp_path):
     assert math.isfinite(summary.timings_median_ms["total"])
 
 
-def test_localize_refuses_global_init_and_a_missing_model(world, tmp_path):
+def test_localize_refuses_global_init_without_bevpf_and_a_missing_model(world, tmp_path):
     config = BevpfConfig()
-    with pytest.raises(ValueError, match="not implemented yet"):
-        localize(RunSpec(log_path=world / "bags" / "route_00", init="global"), config, tmp_path)
+    with pytest.raises(ValueError, match="--init global needs --method bevpf"):
+        localize(RunSpec(log_path=world / "bags" / "route_00", method="dead_reckoning", init="global"), config, tmp_path)
     with pytest.raises(ValueError, match="--model"):
         localize(RunSpec(log_path=world / "bags" / "route_00", method="bevpf"), config, tmp_path)
     with pytest.raises(FileNotFoundError, match="--log"):
         localize(RunSpec(log_path=tmp_path / "nope", method="dead_reckoning"), config, tmp_path)
+
+
+def test_localize_with_global_init_and_recovery_starts_from_the_search(world, tiny_net, tmp_path):
+    """`--init global`: no pose given; the filter starts at frame frames−1 from the search's modes, scoring
+    on the whole map's features; recovery monitors every frame. (A random tiny network: the plumbing, not
+    the accuracy — `bevpf robustness` measures that with the trained one.)"""
+    from tests.localization.conftest import save_weights_checkpoint
+
+    checkpoint = save_weights_checkpoint(tiny_net, tmp_path / "tiny.pt")
+    config = BevpfConfig()
+    config = config.model_copy(update={
+        "map": config.map.model_copy(update={"path": world / "aerial.tif"}),
+        "filter": config.filter.model_copy(update={"num_particles": 64}),
+        "global_init": config.global_init.model_copy(update={"frames": 2, "yaw_bins": 8, "top_k": 3}),
+    })
+    spec = RunSpec(log_path=world / "bags" / "route_00", model_path=checkpoint, init="global", recovery=True, stop=6)
+    summary = localize(spec, config, tmp_path / "run", progress=False, plot=False)
+    data = json.loads(summary.summary_path.read_text())
+    assert data["init_pose_utm"] is None
+    assert data["global_init"]["start_frame"] == 1 and 1 <= len(data["global_init"]["modes"]) <= 3
+    west, south, east, north = GeoMap.open(world / "aerial.tif").bounds_utm
+    for mode in data["global_init"]["modes"]:
+        assert west <= mode["pose_utm"][0] <= east and south <= mode["pose_utm"][1] <= north
+    assert summary.rows == 5  # frames 1..5: the search used frames 0 and 1
+    assert summary.ate is not None and summary.ate_dead_reckoning is not None  # DR from the ground truth
+    assert isinstance(data["recovery_events"], list)
+    assert yaml.safe_load((tmp_path / "run" / "run.yaml").read_text())["recovery"] is True
