@@ -1,0 +1,162 @@
+"""`bevpf eval`: every method on every route of a world, with seeds; tables and figures
+(`bevpf_core.localization.evaluate`, `bevpf_core.localization.eval_report`)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+from pathlib import Path
+
+from app.commands.run import CACHE_POLICIES, METHODS
+
+NAME = "eval"
+HELP = "Evaluate the methods on every route of a world's manifest: per-route and per-split tables, targets, figures."
+
+EPILOG = """\
+Runs each method on each route of the selected splits of a world (its manifest.yaml, written by
+`bevpf world generate`), from the ground-truth start pose, into OUT/runs/<route>/<method>/seed<k>/
+(the run folder of `bevpf run`). bevpf and retrieval run once per seed (0 … K−1); dead_reckoning and
+gps are deterministic and run once. A run that finished with the same spec, config and checkpoint is
+skipped, so an interrupted evaluation resumes where it stopped.
+
+Config: configs/filter/<--filter>.yaml (lite_demo: tuned for models/lite_demo.pt),
+configs/map/default.yaml with the manifest's orthophoto, configs/sources/default.yaml, then --set
+overrides (as `bevpf run`).
+
+Writes to OUT: results.csv (one row per run with every metric), table_routes.md/.csv (per route and
+method: ATE RMSE, median, max, heading RMSE, mean ± std over seeds), table_splits.md/.csv (per split,
+with the ratios to dead reckoning and retrieval, and the targets: unseen-test ATE ≤ --target-ate,
+ATE ≥ 5× below dead reckoning and ≥ 3× below retrieval on every split, no error over 10 m),
+summary.json, cdf.png (error CDF per method and split) and trajectories_<split>.png (the routes on
+the orthophoto). Prints table_splits.md.
+
+Examples:
+  bevpf eval --manifest /tmp/demo_world/manifest.yaml --model models/lite_demo.pt \\
+      --set filter.tau_s=0.05 --seeds 3 --threads 1 --out runs/eval_demo
+  bevpf eval --manifest world/manifest.yaml --methods dead_reckoning,gps --splits unseen_test --out runs/dr
+"""
+
+SPLITS = ("train", "seen_test", "unseen_test")  # `bevpf_core.data.world.routes.SPLITS`, without importing it
+DEFAULT_METHODS = ("bevpf", "retrieval", "dead_reckoning", "gps")
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in text.split(",") if p.strip())
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = EPILOG
+    parser.add_argument("--manifest", required=True, type=Path, metavar="M",
+                        help="the world's manifest.yaml (or its folder)")
+    parser.add_argument("--model", type=Path, default=None, metavar="CKPT",
+                        help="network checkpoint (needed by bevpf and retrieval)")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="evaluation folder")
+    parser.add_argument("--seeds", type=int, default=1, metavar="K",
+                        help="seeds per particle-filter method (default: %(default)s)")
+    parser.add_argument("--methods", type=_names, default=DEFAULT_METHODS, metavar="M1,M2,...",
+                        help=f"methods, in report order (default: {','.join(DEFAULT_METHODS)}; "
+                             f"known: {', '.join(METHODS)})")
+    parser.add_argument("--splits", type=_names, default=SPLITS, metavar="S1,S2,...",
+                        help=f"splits to evaluate (default: {','.join(SPLITS)})")
+    parser.add_argument("--routes", type=_names, default=None, metavar="R1,R2,...",
+                        help="only these routes (default: every route of the splits)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. filter.tau_s=0.05 (repeatable)")
+    parser.add_argument("--filter", default="default", metavar="CFG",
+                        help="filter config: a name in configs/filter/ or a YAML file (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
+    parser.add_argument("--frames", default=None, metavar="A:B",
+                        help="frame range of every route, Python slice (default: all)")
+    parser.add_argument("--aerial-cache", choices=CACHE_POLICIES, default="reuse",
+                        help="aerial feature reuse, as `bevpf run` (default: %(default)s)")
+    parser.add_argument("--recovery", action="store_true",
+                        help="bevpf with lost-track detection and recovery, as `bevpf run --recovery`")
+    parser.add_argument("--target-ate", type=float, default=2.0, metavar="M",
+                        help="the unseen-test ATE target in metres (default: %(default)s; 3 for the canopy world)")
+    parser.add_argument("--no-plot", action="store_true", help="no figures (neither per run nor of the evaluation)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    """The evaluation's command line, spelt out (for the report)."""
+    parts = ["bevpf", "eval", "--manifest", str(args.manifest)]
+    if args.model is not None:
+        parts += ["--model", str(args.model)]
+    for item in args.overrides:
+        parts += ["--set", item]
+    if args.filter != "default":
+        parts += ["--filter", args.filter]
+    parts += ["--seeds", str(args.seeds), "--methods", ",".join(args.methods), "--splits", ",".join(args.splits)]
+    if args.routes is not None:
+        parts += ["--routes", ",".join(args.routes)]
+    if args.frames is not None:
+        parts += ["--frames", args.frames]
+    if args.aerial_cache != "reuse":
+        parts += ["--aerial-cache", args.aerial_cache]
+    if args.recovery:
+        parts.append("--recovery")
+    if args.target_ate != 2.0:
+        parts += ["--target-ate", f"{args.target_ate:g}"]
+    parts += ["--device", args.device, "--out", str(args.out)]
+    if args.threads is not None:
+        parts += ["--threads", str(args.threads)]
+    return shlex.join(parts)
+
+
+def resolve_eval_config(args: argparse.Namespace, map_path: Path):
+    """The `BevpfConfig` of every run: `bevpf run`'s resolution (`run.resolve_config`) with the world's map."""
+    from app.commands.run import resolve_config
+
+    return resolve_config(
+        argparse.Namespace(log=None, map=map_path, source="default", filter=args.filter, overrides=args.overrides)
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.commands.run import _device, _frame_range
+    from bevpf_core.data.world.generate import load_manifest
+    from bevpf_core.localization.eval_report import write_report
+    from bevpf_core.localization.evaluate import EvalSpec, Targets, run_evaluation
+
+    if not args.manifest.exists():
+        raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
+    manifest = load_manifest(args.manifest)
+    world_dir = args.manifest if args.manifest.is_dir() else args.manifest.parent
+    start, stop = _frame_range(args.frames)
+    if args.model is not None and not args.model.is_file():
+        raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
+    if not args.target_ate > 0:
+        raise ValueError(f"--target-ate must be positive, got {args.target_ate}")
+    spec = EvalSpec(
+        manifest_path=args.manifest.resolve(),
+        model_path=None if args.model is None else args.model.resolve(),
+        methods=args.methods,
+        splits=args.splits,
+        routes=args.routes,
+        seeds=args.seeds,
+        device=_device(args.device),
+        aerial_cache=args.aerial_cache,
+        start=start,
+        stop=stop,
+        recovery=args.recovery,
+    )
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be ≥ 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
+    map_path = (world_dir / manifest.map.path).resolve()
+    config = resolve_eval_config(args, map_path)
+    result = run_evaluation(spec, config, args.out, targets=Targets(unseen_ate_m=args.target_ate),
+                            progress=not args.quiet, plot_runs=not args.no_plot)
+    written = write_report(result, command=_command_line(args), plots=not args.no_plot)
+    print(written["table_splits.md"].read_text(), end="")
+    c = result.run_count
+    print(f"\n{c['planned']} runs ({c['ran']} run, {c['skipped']} already finished) in {result.wall_s:.0f} s "
+          f"-> {args.out} ({', '.join(sorted(written))})")
+    return 0

@@ -1,0 +1,785 @@
+"""Evaluation over a world: every method on every route of a manifest, with seeds, aggregated per route and split.
+
+`run_evaluation(spec, config, out_dir)` plans one run per (route, method, seed) — the deterministic
+methods (dead reckoning, GPS) once, as seed 0 — and runs each through `runner.localize` into
+``out_dir/runs/<route>/<method>/seed<k>/``. A finished run leaves ``eval_run.json`` beside its
+``summary.json``, holding the fingerprint of what made it (the `RunSpec`, the config, the checkpoint's
+SHA-256); a later evaluation with the same fingerprint skips it, so an interrupted evaluation resumes.
+
+Every run's errors are computed from its ``trajectory.csv`` against the bag's ground truth
+(`evaluation.ate`, no alignment). The aggregation is plain functions over `RunRecord`s:
+
+* per route and method (`aggregate_routes`): ATE RMSE, median and max position error and the heading
+  RMSE, each as mean ± sample std over the seeds;
+* per split and method (`aggregate_splits`): for each seed the mean over the split's routes of those
+  per-route values, the pooled RMSE over every pose of the split and the worst route's max error; then
+  mean ± std over the seeds; with the ratios of the dead-reckoning and retrieval ATEs to the method's;
+* the targets (`evaluate_targets`): unseen-test ATE, the ratios vs dead reckoning and retrieval on
+  every split, and the largest error of any route, each PASS or MISS with its margin.
+
+`bevpf_core.localization.eval_report` writes the tables and figures.
+
+Convention:
+    Errors are in the map frame (UTM metres, headings in radians, reported in degrees where the name
+    says `_deg`). "Seed k" is the seed of the particle filter's generator (`RunSpec.seed`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevpf_core.config.schema import BevpfConfig
+from bevpf_core.data.world.generate import Manifest, RouteEntry, load_manifest
+from bevpf_core.data.world.routes import SPLITS
+from bevpf_core.evaluation.metrics import AteResult, ate
+from bevpf_core.evaluation.trajectory import Trajectory, read_csv
+from bevpf_core.localization.runner import METHODS, RunSpec
+
+__all__ = [
+    "DETERMINISTIC_METHODS",
+    "NETWORK_METHODS",
+    "ROUTE_METRICS",
+    "SPLIT_METRICS",
+    "EvalResult",
+    "EvalSpec",
+    "MeanStd",
+    "PlannedRun",
+    "RouteStats",
+    "RunRecord",
+    "SplitStats",
+    "TargetCheck",
+    "Targets",
+    "aggregate_routes",
+    "aggregate_splits",
+    "evaluate_targets",
+    "file_sha256",
+    "ground_truth_trajectory",
+    "plan_runs",
+    "run_evaluation",
+    "select_routes",
+]
+
+DETERMINISTIC_METHODS: tuple[str, ...] = ("dead_reckoning", "gps")
+"""Methods without randomness: run once (as seed 0), whatever the number of seeds."""
+NETWORK_METHODS: tuple[str, ...] = ("bevpf", "retrieval")
+"""Methods that need the network checkpoint."""
+ROUTE_METRICS: tuple[str, ...] = ("ate_rmse_m", "ate_median_m", "ate_max_m", "heading_rmse_deg")
+"""Per-run values aggregated per route and per split (position RMSE = ATE, median, max; heading RMSE)."""
+SPLIT_METRICS: tuple[str, ...] = (*ROUTE_METRICS, "pooled_rmse_m", "worst_max_m")
+"""Per split: the route metrics averaged over routes, the RMSE over every pose, the worst route's max."""
+EVAL_RUN_NAME = "eval_run.json"
+
+
+# ------------------------------------------------------------------------------------------------ spec
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """What an evaluation runs, besides the `BevpfConfig` (whose `map.path` must be the world's map).
+
+    Attributes:
+        manifest_path: the world's ``manifest.yaml`` (or its folder).
+        model_path: the network checkpoint; required when `methods` holds "bevpf" or "retrieval".
+        methods: methods to run, in report order (`runner.METHODS`).
+        splits: splits whose routes are evaluated (`SPLITS`).
+        routes: route names to keep (None: every route of `splits`).
+        seeds: number of seeds per stochastic method (seeds 0 … seeds − 1).
+        device: where the network and the particles live.
+        aerial_cache: the runs' aerial cache policy ("reuse" or "per_frame").
+        start, stop: frame range of every route (slice semantics).
+        recovery: run bevpf with lost-track detection and recovery (`RunSpec.recovery`).
+    """
+
+    manifest_path: Path
+    model_path: Path | None = None
+    methods: tuple[str, ...] = ("bevpf", "retrieval", "dead_reckoning", "gps")
+    splits: tuple[str, ...] = SPLITS
+    routes: tuple[str, ...] | None = None
+    seeds: int = 1
+    device: str = "cpu"
+    aerial_cache: str = "reuse"
+    start: int = 0
+    stop: int | None = None
+    recovery: bool = False
+
+    def __post_init__(self) -> None:
+        for arg, given, known in (("--methods", self.methods, METHODS), ("--splits", self.splits, SPLITS)):
+            unknown = [name for name in given if name not in known]
+            if unknown or not given:
+                what = "unknown " + ", ".join(map(repr, unknown)) if unknown else "none given"
+                raise ValueError(f"{arg} {','.join(given) or '(empty)'}: {what}; known: {', '.join(known)}")
+            if len(set(given)) != len(given):
+                raise ValueError(f"{arg} {','.join(given)}: a name is repeated")
+        if self.seeds < 1:
+            raise ValueError(f"--seeds must be ≥ 1, got {self.seeds}")
+        needs_model = [m for m in self.methods if m in NETWORK_METHODS]
+        if self.model_path is None and needs_model:
+            raise ValueError(f"--model is required for the methods {', '.join(needs_model)}")
+
+    def seeds_of(self, method: str) -> range:
+        """The seeds a method runs with: 0 … seeds − 1, or only 0 for the deterministic methods."""
+        return range(1) if method in DETERMINISTIC_METHODS else range(self.seeds)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "manifest_path": str(self.manifest_path),
+            "model_path": None if self.model_path is None else str(self.model_path),
+            "methods": list(self.methods),
+            "splits": list(self.splits),
+            "routes": None if self.routes is None else list(self.routes),
+            "seeds": self.seeds,
+            "device": self.device,
+            "aerial_cache": self.aerial_cache,
+            "start": self.start,
+            "stop": self.stop,
+            "recovery": self.recovery,
+        }
+
+
+def select_routes(manifest: Manifest, splits: Sequence[str], routes: Sequence[str] | None) -> list[RouteEntry]:
+    """The manifest's routes in `splits` (manifest order), narrowed to the names in `routes` when given.
+
+    Raises:
+        ValueError: a route name the manifest does not have or whose split is not selected (the
+            known names are listed), or an empty selection.
+    """
+    known = {r.name: r for r in manifest.routes}
+    if routes is not None:
+        unknown = [name for name in routes if name not in known]
+        if unknown:
+            raise ValueError(
+                f"--routes: unknown route(s) {', '.join(unknown)} in world {manifest.name!r}; known: "
+                + ", ".join(f"{r.name} ({r.split})" for r in manifest.routes)
+            )
+        outside = [name for name in routes if known[name].split not in splits]
+        if outside:
+            raise ValueError(
+                f"--routes: {', '.join(f'{n} ({known[n].split})' for n in outside)} not in --splits {','.join(splits)}"
+            )
+    chosen = [r for r in manifest.routes if r.split in splits and (routes is None or r.name in routes)]
+    if not chosen:
+        present = sorted({r.split for r in manifest.routes}, key=SPLITS.index)
+        raise ValueError(
+            f"no routes to evaluate: world {manifest.name!r} has no routes in --splits {','.join(splits)} "
+            f"(its splits: {', '.join(present)})"
+        )
+    return chosen
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One (route, method, seed) run of an evaluation.
+
+    Attributes:
+        route: the manifest's entry.
+        method: the method.
+        seed: the filter's seed (0 for the deterministic methods).
+        run_spec: what `localize` is given.
+        out_dir: the run folder, ``<eval>/runs/<route>/<method>/seed<k>``.
+    """
+
+    route: RouteEntry
+    method: str
+    seed: int
+    run_spec: RunSpec
+    out_dir: Path
+
+
+def plan_runs(spec: EvalSpec, routes: Sequence[RouteEntry], world_dir: Path, out_dir: Path) -> list[PlannedRun]:
+    """Every run of an evaluation, seed-major (all routes at seed 0 first, so a cut-short evaluation
+    has every route once), then route (manifest order), then method (`spec.methods` order).
+
+    Args:
+        spec: the evaluation.
+        routes: the selected routes (`select_routes`).
+        world_dir: the manifest's folder (route bags are relative to it).
+        out_dir: the evaluation folder.
+    """
+    plan = []
+    for seed in range(spec.seeds):
+        for route in routes:
+            for method in spec.methods:
+                if seed not in spec.seeds_of(method):
+                    continue
+                run_spec = RunSpec(
+                    log_path=world_dir / route.bag,
+                    model_path=spec.model_path if method in NETWORK_METHODS else None,
+                    method=method,  # type: ignore[arg-type]
+                    device=spec.device,
+                    seed=seed,
+                    aerial_cache=spec.aerial_cache,  # type: ignore[arg-type]
+                    start=spec.start,
+                    stop=spec.stop,
+                    recovery=spec.recovery and method == "bevpf",  # the runner's recovery is bevpf's only
+                )
+                run_dir = out_dir / "runs" / route.name / method / f"seed{seed}"
+                plan.append(PlannedRun(route, method, seed, run_spec, run_dir))
+    return plan
+
+
+def file_sha256(path: Path | str) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+FINGERPRINT_SECTIONS = ("filter", "map", "source", "model", "global_init", "recovery")
+"""The config sections a run's output depends on (of `model` only the inference settings)."""
+INFERENCE_MODEL_KEYS = ("score_normalization", "score_memory_budget_mib")
+
+
+def _fingerprint_of(run_spec: RunSpec, config: BevpfConfig, model_sha256: str | None) -> dict[str, Any]:
+    data = config.model_dump(mode="json")
+    data["model"] = {k: data["model"][k] for k in INFERENCE_MODEL_KEYS}
+    return json.loads(json.dumps({  # through JSON: tuples become lists, as in the stored record
+        "run": run_spec.to_dict(),
+        "config": {k: data[k] for k in FINGERPRINT_SECTIONS},
+        "model_sha256": model_sha256,
+    }))
+
+
+def _fingerprint(run: PlannedRun, config: BevpfConfig, model_sha256: str | None) -> dict[str, Any]:
+    """What determines a run's output: its spec, the config sections it reads (of the model section
+    only the inference settings: the architecture is the checkpoint's) and the checkpoint's content."""
+    return _fingerprint_of(run.run_spec, config, model_sha256 if run.method in NETWORK_METHODS else None)
+
+
+def _same(stored: Any, current: Any, default: Any) -> bool:
+    """`stored` (an earlier run's fingerprint) describes the same run as `current`.
+
+    A key that `current` has and `stored` lacks (a field added to `RunSpec` or the config since) is
+    the same when its current value is that field's default, which is what the earlier code did;
+    keys the current one lacks (a field removed since) make it another run.
+    """
+    if not (isinstance(stored, dict) and isinstance(current, dict)):
+        return stored == current
+    if not set(stored) <= set(current):
+        return False
+    default = default if isinstance(default, dict) else {}
+    for key, value in current.items():
+        if key in stored:
+            if not _same(stored[key], value, default.get(key)):
+                return False
+        elif key not in default or value != default[key]:
+            return False
+    return True
+
+
+def _finished(run: PlannedRun, fingerprint: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The run's ``eval_run.json`` when it finished with the same fingerprint (`_same`), else None.
+
+    Of the stored record's config only the fingerprint's sections are compared (records may hold more).
+    """
+    record_path = run.out_dir / EVAL_RUN_NAME
+    if not (run.out_dir / "summary.json").is_file() or not record_path.is_file():
+        return None
+    try:
+        record = json.loads(record_path.read_text())
+        stored = record["fingerprint"]
+        stored = {"run": stored["run"],
+                  "config": {k: v for k, v in stored["config"].items() if k in FINGERPRINT_SECTIONS},
+                  "model_sha256": stored["model_sha256"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    defaults = _fingerprint_of(RunSpec(log_path=run.run_spec.log_path), BevpfConfig(), None)
+    return record if _same(stored, fingerprint, defaults) else None
+
+
+# --------------------------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True, eq=False)
+class RunRecord:
+    """The errors of one finished run.
+
+    Attributes:
+        route, split, method, seed: which run.
+        run_dir: its folder (trajectory.csv, summary.json, trajectory.png, …).
+        ate: errors of its trajectory against the route's ground truth.
+        frames: frames processed; rows: poses estimated (GPS skips frames without a fix).
+        wall_s: seconds the run took when it ran (also for a skipped, earlier run).
+        ms_per_frame: median milliseconds per frame (`summary.json` "timings_median_ms.total").
+        skipped: this evaluation found it finished and did not run it again.
+    """
+
+    route: str
+    split: str
+    method: str
+    seed: int
+    run_dir: Path
+    ate: AteResult
+    frames: int
+    rows: int
+    wall_s: float
+    ms_per_frame: float
+    skipped: bool
+
+    def metrics(self) -> dict[str, float]:
+        """ATE RMSE, mean, median, max, std and final position error (m); heading RMSE, median, max (°)."""
+        a = self.ate
+        return {
+            "ate_rmse_m": a.rmse_m,
+            "ate_mean_m": a.mean_m,
+            "ate_median_m": a.median_m,
+            "ate_max_m": a.max_m,
+            "ate_std_m": a.std_m,
+            "final_error_m": float(a.position_errors_m[-1]),
+            "heading_rmse_deg": a.heading_rmse_deg,
+            "heading_median_deg": a.heading_median_deg,
+            "heading_max_deg": a.heading_max_deg,
+        }
+
+
+def ground_truth_trajectory(log: Any) -> Trajectory:
+    """The ground truth of a `Log` with `gt_poses_utm` (NaN rows dropped) as a `Trajectory`.
+
+    Raises:
+        ValueError: the log has no ground truth.
+    """
+    gt = getattr(log, "gt_poses_utm", None)
+    where = log.metadata.get("path", "the log")
+    if gt is None:
+        raise ValueError(f"{where}: no ground truth: the evaluation needs it on every route")
+    gt = np.asarray(gt, dtype=np.float64)
+    keep = np.isfinite(gt).all(axis=1)
+    if keep.sum() < 2:
+        raise ValueError(f"{where}: fewer than two ground-truth poses")
+    return Trajectory(np.asarray(log.timestamps_s, dtype=np.float64)[keep], gt[keep, :2], gt[keep, 2])
+
+
+def _record(run: PlannedRun, gt: Trajectory, wall_s: float, skipped: bool) -> RunRecord:
+    summary = json.loads((run.out_dir / "summary.json").read_text())
+    estimate = read_csv(run.out_dir / "trajectory.csv")
+    return RunRecord(
+        route=run.route.name,
+        split=run.route.split,
+        method=run.method,
+        seed=run.seed,
+        run_dir=run.out_dir,
+        ate=ate(estimate, gt),
+        frames=int(summary["frames"]),
+        rows=int(summary["rows"]),
+        wall_s=float(wall_s),
+        ms_per_frame=float(summary["timings_median_ms"]["total"]),
+        skipped=skipped,
+    )
+
+
+# ------------------------------------------------------------------------------------------ aggregation
+
+
+@dataclass(frozen=True)
+class MeanStd:
+    """Mean and sample standard deviation (ddof = 1; NaN for one value) of `n` values."""
+
+    mean: float
+    std: float
+    n: int
+
+    @classmethod
+    def of(cls, values: Iterable[float]) -> MeanStd:
+        v = np.asarray(list(values), dtype=np.float64)
+        if v.size == 0:
+            raise ValueError("MeanStd.of needs at least one value")
+        return cls(float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size))
+
+
+@dataclass(frozen=True)
+class RouteStats:
+    """One method on one route, over its seeds.
+
+    Attributes:
+        route, split, method: which.
+        seeds: the seeds aggregated.
+        poses: poses evaluated per run (of the first seed).
+        metrics: `ROUTE_METRICS` name → mean ± std over the seeds.
+    """
+
+    route: str
+    split: str
+    method: str
+    seeds: tuple[int, ...]
+    poses: int
+    metrics: Mapping[str, MeanStd]
+
+
+@dataclass(frozen=True)
+class SplitStats:
+    """One method on one split, over its seeds.
+
+    Attributes:
+        split, method: which.
+        routes: the split's routes aggregated.
+        seeds: the seeds aggregated (those every route of the split has).
+        poses: poses evaluated per seed, over the split's routes.
+        metrics: `SPLIT_METRICS` name → mean ± std over the seeds of the per-seed value (route metrics:
+            mean over the routes; ``pooled_rmse_m``: RMSE over every pose of the split;
+            ``worst_max_m``: the largest route max).
+        worst_route: the route (and seed) with the largest error of all, e.g. "route_06 seed 2".
+        ratio_vs_dead_reckoning: dead reckoning's ATE over this method's (mean ATE over routes, mean
+            over seeds), None when dead reckoning was not evaluated; > 1 means more accurate.
+        ratio_vs_retrieval: the same against retrieval.
+    """
+
+    split: str
+    method: str
+    routes: tuple[str, ...]
+    seeds: tuple[int, ...]
+    poses: int
+    metrics: Mapping[str, MeanStd]
+    worst_route: str
+    ratio_vs_dead_reckoning: float | None = None
+    ratio_vs_retrieval: float | None = None
+
+
+def _by_key(records: Iterable[RunRecord], key: Callable[[RunRecord], Any]) -> dict[Any, list[RunRecord]]:
+    groups: dict[Any, list[RunRecord]] = {}
+    for r in records:
+        groups.setdefault(key(r), []).append(r)
+    return groups
+
+
+def aggregate_routes(records: Sequence[RunRecord]) -> list[RouteStats]:
+    """Per (route, method): `ROUTE_METRICS` as mean ± std over the seeds, in the records' order."""
+    stats = []
+    for (route, method), group in _by_key(records, lambda r: (r.route, r.method)).items():
+        group = sorted(group, key=lambda r: r.seed)
+        values = [r.metrics() for r in group]
+        stats.append(
+            RouteStats(
+                route=route,
+                split=group[0].split,
+                method=method,
+                seeds=tuple(r.seed for r in group),
+                poses=group[0].ate.n,
+                metrics={m: MeanStd.of(v[m] for v in values) for m in ROUTE_METRICS},
+            )
+        )
+    return stats
+
+
+def aggregate_splits(records: Sequence[RunRecord]) -> list[SplitStats]:
+    """Per (split, method): `SPLIT_METRICS` over the split's routes, mean ± std over the seeds, and
+    the ratios to dead reckoning and retrieval; in the order splits and methods first appear.
+
+    A seed enters a split's value only when every route of the split has it (a partial evaluation
+    does not mix routes into one seed's average); its routes are those of the records.
+    """
+    stats = []
+    for (split, method), group in _by_key(records, lambda r: (r.split, r.method)).items():
+        routes = tuple(dict.fromkeys(r.route for r in group))
+        by_seed = _by_key(group, lambda r: r.seed)
+        seeds = tuple(sorted(s for s, rs in by_seed.items() if {r.route for r in rs} == set(routes)))
+        if not seeds:
+            continue
+        per_seed: dict[str, list[float]] = {m: [] for m in SPLIT_METRICS}
+        worst = (-math.inf, "")
+        for seed in seeds:
+            runs = by_seed[seed]
+            for m in ROUTE_METRICS:
+                per_seed[m].append(float(np.mean([r.metrics()[m] for r in runs])))
+            errors = np.concatenate([r.ate.position_errors_m for r in runs])
+            per_seed["pooled_rmse_m"].append(math.sqrt(float(np.mean(errors * errors))))
+            per_seed["worst_max_m"].append(max(r.ate.max_m for r in runs))
+            top = max(runs, key=lambda r: r.ate.max_m)
+            if top.ate.max_m > worst[0]:
+                worst = (top.ate.max_m, f"{top.route} seed {top.seed}")
+        stats.append(
+            SplitStats(
+                split=split,
+                method=method,
+                routes=routes,
+                seeds=seeds,
+                poses=sum(r.ate.n for r in by_seed[seeds[0]]),
+                metrics={m: MeanStd.of(per_seed[m]) for m in SPLIT_METRICS},
+                worst_route=worst[1],
+            )
+        )
+    ates = {(s.split, s.method): s.metrics["ate_rmse_m"].mean for s in stats}
+
+    def ratio(split: str, reference: str, value: float) -> float | None:
+        if (split, reference) not in ates:
+            return None
+        return ates[(split, reference)] / value if value > 0 else math.inf
+
+    return [
+        replace(
+            s,
+            ratio_vs_dead_reckoning=ratio(s.split, "dead_reckoning", s.metrics["ate_rmse_m"].mean),
+            ratio_vs_retrieval=ratio(s.split, "retrieval", s.metrics["ate_rmse_m"].mean),
+        )
+        for s in stats
+    ]
+
+
+# --------------------------------------------------------------------------------------------- targets
+
+
+@dataclass(frozen=True)
+class Targets:
+    """The accuracy targets of BEV-Patch-PF's evaluation (issue 5).
+
+    Attributes:
+        unseen_ate_m: largest ATE (mean over the unseen-test routes and the seeds), metres.
+        ratio_vs_dead_reckoning: least factor by which the ATE is below dead reckoning's, every split.
+        ratio_vs_retrieval: the same against the retrieval particle filter.
+        max_error_m: largest position error of any route, any seed, metres.
+        method: the method the targets are for.
+    """
+
+    unseen_ate_m: float = 2.0
+    ratio_vs_dead_reckoning: float = 5.0
+    ratio_vs_retrieval: float = 3.0
+    max_error_m: float = 10.0
+    method: str = "bevpf"
+
+
+@dataclass(frozen=True)
+class TargetCheck:
+    """One target, computed.
+
+    Attributes:
+        name: short name, e.g. "unseen_test ATE".
+        requirement: the target in words, e.g. "bevpf ATE ≤ 2.00 m".
+        value: the measured value (None when it could not be computed).
+        threshold: the target's bound.
+        unit: "m" or "×".
+        passed: True (PASS), False (MISS) or None (not evaluated: see `detail`).
+        margin: headroom in `unit` (positive: met by that much; negative: missed by that much).
+        detail: where the value comes from, or why it was not evaluated.
+    """
+
+    name: str
+    requirement: str
+    value: float | None
+    threshold: float
+    unit: str
+    passed: bool | None
+    margin: float | None
+    detail: str
+
+    @property
+    def verdict(self) -> str:
+        return "n/a" if self.passed is None else ("PASS" if self.passed else "MISS")
+
+
+def _at_most(name: str, requirement: str, value: float, threshold: float, detail: str) -> TargetCheck:
+    return TargetCheck(name, requirement, value, threshold, "m", value <= threshold, threshold - value, detail)
+
+
+def _at_least(name: str, requirement: str, value: float, threshold: float, detail: str) -> TargetCheck:
+    return TargetCheck(name, requirement, value, threshold, "×", value >= threshold, value - threshold, detail)
+
+
+def evaluate_targets(
+    split_stats: Sequence[SplitStats], records: Sequence[RunRecord], targets: Targets = Targets()
+) -> list[TargetCheck]:
+    """The `Targets` checked against an evaluation's split statistics and runs.
+
+    Checks, in order: the unseen-test ATE; per split (in `split_stats` order) the ratio to dead
+    reckoning, then per split the ratio to retrieval; the largest error of any route. A check whose
+    inputs were not evaluated (no unseen-test route, no dead-reckoning run, …) is listed as "n/a".
+    """
+    method = targets.method
+    mine = {s.split: s for s in split_stats if s.method == method}
+    checks = []
+    name = "unseen_test ATE"
+    requirement = f"{method} ATE ≤ {targets.unseen_ate_m:.2f} m"
+    if "unseen_test" in mine:
+        s = mine["unseen_test"]
+        ms = s.metrics["ate_rmse_m"]
+        checks.append(_at_most(name, requirement, ms.mean, targets.unseen_ate_m,
+                               f"mean over {len(s.routes)} route(s) and {len(s.seeds)} seed(s)"))
+    else:
+        checks.append(TargetCheck(name, requirement, None, targets.unseen_ate_m, "m", None, None,
+                                  f"no unseen_test routes evaluated with {method}"))
+    for reference, bound, attr in (
+        ("dead_reckoning", targets.ratio_vs_dead_reckoning, "ratio_vs_dead_reckoning"),
+        ("retrieval", targets.ratio_vs_retrieval, "ratio_vs_retrieval"),
+    ):
+        for split in dict.fromkeys(s.split for s in split_stats):
+            name = f"{split} vs {reference}"
+            requirement = f"{method} ATE ≥ {bound:g}× lower than {reference}"
+            s = mine.get(split)
+            ratio = None if s is None else getattr(s, attr)
+            if ratio is None:
+                missing = method if s is None else reference
+                checks.append(TargetCheck(name, requirement, None, bound, "×", None, None,
+                                          f"{missing} not evaluated on {split}"))
+                continue
+            reference_ate = next(r.metrics["ate_rmse_m"].mean for r in split_stats
+                                 if r.split == split and r.method == reference)
+            detail = f"{reference} {reference_ate:.2f} m / {method} {s.metrics['ate_rmse_m'].mean:.2f} m"
+            checks.append(_at_least(name, requirement, ratio, bound, detail))
+    name = "max error"
+    requirement = f"no {method} route with an error over {targets.max_error_m:g} m"
+    runs = [r for r in records if r.method == method]
+    if runs:
+        top = max(runs, key=lambda r: r.ate.max_m)
+        over = sorted({r.route for r in runs if r.ate.max_m > targets.max_error_m})
+        detail = f"largest on {top.route} seed {top.seed}"
+        if over:
+            detail += f"; over the bound: {', '.join(over)}"
+        checks.append(_at_most(name, requirement, top.ate.max_m, targets.max_error_m, detail))
+    else:
+        checks.append(TargetCheck(name, requirement, None, targets.max_error_m, "m", None, None,
+                                  f"{method} not evaluated"))
+    return checks
+
+
+# ------------------------------------------------------------------------------------------------- run
+
+
+@dataclass(frozen=True, eq=False)
+class EvalResult:
+    """The outcome of `run_evaluation`.
+
+    Attributes:
+        spec: the evaluation.
+        config: the resolved config of the runs (the model section: the config's, not the checkpoint's).
+        manifest: the world's manifest.
+        map_path: the orthophoto (the config's `map.path`).
+        out_dir: the evaluation folder.
+        routes: the evaluated routes (manifest order).
+        records: one per run, in plan order.
+        ground_truth: route name → its ground truth.
+        route_stats, split_stats, targets: the aggregates (see the module docstring).
+        wall_s: seconds this evaluation took (runs skipped as finished cost almost nothing).
+        model_sha256: the checkpoint's SHA-256, or None without one.
+    """
+
+    spec: EvalSpec
+    config: BevpfConfig
+    manifest: Manifest
+    map_path: Path
+    out_dir: Path
+    routes: list[RouteEntry]
+    records: list[RunRecord]
+    ground_truth: dict[str, Trajectory]
+    route_stats: list[RouteStats]
+    split_stats: list[SplitStats]
+    targets: list[TargetCheck]
+    wall_s: float
+    model_sha256: str | None = None
+    run_count: dict[str, int] = field(default_factory=dict)
+
+
+def run_evaluation(
+    spec: EvalSpec,
+    config: BevpfConfig,
+    out_dir: Path | str,
+    *,
+    targets: Targets = Targets(),
+    progress: bool = True,
+    plot_runs: bool = True,
+) -> EvalResult:
+    """Run (or resume) every planned run of an evaluation and aggregate the results.
+
+    Args:
+        spec: the evaluation.
+        config: the resolved config of every run (`map.path`: the world's orthophoto; `source`: how to
+            read its bags).
+        out_dir: the evaluation folder (``runs/`` is created in it).
+        targets: the targets to check.
+        progress: a tqdm bar over the runs (postfix: the current route / method / seed, the last ATE).
+        plot_runs: each run draws its ``trajectory.png``.
+
+    Returns:
+        The `EvalResult` (the tables and figures are `eval_report.write_report`'s).
+
+    Raises:
+        FileNotFoundError: no manifest, no checkpoint, or a route's bag is missing (named with its path).
+        ValueError: unknown route names, a route without ground truth, or an error of a run.
+    """
+    from tqdm import tqdm
+
+    from bevpf_core.data.loginfo import open_log
+    from bevpf_core.localization.runner import localize
+
+    t0 = time.perf_counter()
+    manifest_path = Path(spec.manifest_path)
+    manifest = load_manifest(manifest_path)
+    world_dir = manifest_path if manifest_path.is_dir() else manifest_path.parent
+    if spec.model_path is not None and any(m in NETWORK_METHODS for m in spec.methods):
+        if not Path(spec.model_path).is_file():
+            raise FileNotFoundError(f"--model {spec.model_path}: no such checkpoint")
+        model_sha256 = file_sha256(spec.model_path)
+    else:
+        model_sha256 = None
+    if config.map.path is None:
+        raise ValueError("the config has no map.path: set it to the world's orthophoto")
+    routes = select_routes(manifest, spec.splits, spec.routes)
+    for route in routes:
+        if not (world_dir / route.bag).exists():
+            raise FileNotFoundError(f"route {route.name}: its bag {world_dir / route.bag} is missing")
+
+    out_dir = Path(out_dir)
+    plan = plan_runs(spec, routes, world_dir, out_dir)
+    ground_truth: dict[str, Trajectory] = {}
+    for route in routes:
+        log = open_log(world_dir / route.bag, config.source, require_depth=False)
+        try:
+            ground_truth[route.name] = ground_truth_trajectory(log)
+        finally:
+            if hasattr(log, "close"):
+                log.close()
+
+    records: list[RunRecord] = []
+    count = {"planned": len(plan), "ran": 0, "skipped": 0}
+    bar = tqdm(total=len(plan), desc=f"eval {manifest.name}", unit="run", disable=not progress)
+    try:
+        for run in plan:
+            bar.set_postfix_str(f"{run.route.name}/{run.method} seed {run.seed}", refresh=True)
+            fingerprint = _fingerprint(run, config, model_sha256)
+            done = _finished(run, fingerprint)
+            if done is not None:
+                record = _record(run, ground_truth[run.route.name], done["wall_s"], skipped=True)
+                count["skipped"] += 1
+            else:
+                # No record until the run has finished: an interrupted run is never taken as finished.
+                (run.out_dir / EVAL_RUN_NAME).unlink(missing_ok=True)
+                start = time.perf_counter()
+                localize(run.run_spec, config, run.out_dir, progress=False, plot=plot_runs)
+                wall_s = time.perf_counter() - start
+                (run.out_dir / EVAL_RUN_NAME).write_text(
+                    json.dumps({"fingerprint": fingerprint, "wall_s": wall_s}, indent=2)
+                )
+                record = _record(run, ground_truth[run.route.name], wall_s, skipped=False)
+                count["ran"] += 1
+            records.append(record)
+            bar.update(1)
+            bar.set_postfix_str(
+                f"{run.route.name}/{run.method} seed {run.seed}: ATE {record.ate.rmse_m:.2f} m", refresh=False
+            )
+    finally:
+        bar.close()
+
+    split_stats = aggregate_splits(records)
+    return EvalResult(
+        spec=spec,
+        config=config,
+        manifest=manifest,
+        map_path=Path(config.map.path),
+        out_dir=out_dir,
+        routes=routes,
+        records=records,
+        ground_truth=ground_truth,
+        route_stats=aggregate_routes(records),
+        split_stats=split_stats,
+        targets=evaluate_targets(split_stats, records, targets),
+        wall_s=time.perf_counter() - t0,
+        model_sha256=model_sha256,
+        run_count=count,
+    )

@@ -1,0 +1,140 @@
+"""`bevpf eval`: end to end on a generated world (dead reckoning and GPS; the tiny network with a
+--filter file and --set), and its one-line argument errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+import yaml
+
+from app import cli
+from app.commands import eval as eval_command
+from bevpf_core.data.world.routes import SPLITS
+from bevpf_core.localization.evaluate import EvalSpec
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A 200 m world with a 25–30 m train route and an unseen-test route."""
+    from bevpf_core.data.world.generate import generate_world
+    from bevpf_core.data.world.presets import WorldConfig, preset
+
+    values = preset("small").model_dump()
+    values.update(name="cli_eval_test", size_m=(200.0, 200.0))
+    values["trails"].update(node_spacing_m=40.0, max_edge_m=100.0)
+    values["drive"].update(num_train=1, num_seen_test=0, num_unseen_test=1, length_m=(25.0, 30.0))
+    out = tmp_path_factory.mktemp("cli_eval") / "world"
+    generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tiny_model_config, tmp_path_factory):
+    from bevpf_core.networks.model import seeded_model
+    from bevpf_core.training.checkpoint import CHECKPOINT_FORMAT
+
+    net = seeded_model(tiny_model_config())
+    path = tmp_path_factory.mktemp("cli_eval_ckpt") / "tiny.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "kind": "weights", "model_config": net.config.model_dump(mode="json"),
+                "model": net.state_dict()}, path)
+    return path
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.slow
+def test_baselines_without_a_model_write_the_tables(world, tmp_path, capsys):
+    out = tmp_path / "eval"
+    rc = cli.main(["eval", "--manifest", str(world / "manifest.yaml"), "--methods", "dead_reckoning,gps",
+                   "--out", str(out), "--quiet", "--no-plot"])
+    assert rc == 0
+    stdout = capsys.readouterr().out
+    assert stdout.startswith("# Per-split results") and "## Targets" in stdout
+    assert "4 runs (4 run, 0 already finished)" in stdout
+    for name in ("results.csv", "table_routes.md", "table_routes.csv", "table_splits.md", "table_splits.csv",
+                 "summary.json"):
+        assert (out / name).is_file(), name
+    assert not (out / "cdf.png").exists()
+    assert (out / "runs" / "route_01" / "gps" / "seed0" / "trajectory.csv").is_file()
+    summary = json.loads((out / "summary.json").read_text())
+    assert [s["split"] for s in summary["splits"]] == ["train", "train", "unseen_test", "unseen_test"]
+    assert summary["command"].startswith("bevpf eval --manifest")
+    # Again: every run is found finished.
+    assert cli.main(["eval", "--manifest", str(world), "--methods", "dead_reckoning,gps", "--out", str(out),
+                     "--quiet", "--no-plot"]) == 0
+    assert "4 runs (0 run, 4 already finished)" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_the_network_methods_with_a_filter_file_and_overrides(world, tiny_checkpoint, tmp_path, capsys):
+    filter_yaml = tmp_path / "filter.yaml"
+    filter_yaml.write_text(yaml.safe_dump({"num_particles": 16, "tau_alpha": 0.5}))
+    out = tmp_path / "eval"
+    rc = cli.main(["eval", "--manifest", str(world / "manifest.yaml"), "--model", str(tiny_checkpoint),
+                   "--filter", str(filter_yaml), "--set", "filter.tau_s=0.05", "--methods", "bevpf,dead_reckoning",
+                   "--routes", "route_01", "--seeds", "2", "--frames", "0:4", "--threads", "1", "--out", str(out),
+                   "--quiet"])
+    assert rc == 0
+    stdout = capsys.readouterr().out
+    assert "3 runs (3 run, 0 already finished)" in stdout
+    assert "| unseen_test | BEV-Patch-PF | 1 | 2 |" in stdout
+    run_config = yaml.safe_load((out / "runs" / "route_01" / "bevpf" / "seed1" / "config.yaml").read_text())
+    assert run_config["filter"]["num_particles"] == 16      # --filter
+    assert run_config["filter"]["tau_alpha"] == 0.5         # --filter
+    assert run_config["filter"]["tau_s"] == 0.05            # --set, over the --filter file
+    assert run_config["map"]["path"] == str((world / "aerial.tif").resolve())
+    assert yaml.safe_load((out / "runs" / "route_01" / "bevpf" / "seed1" / "run.yaml").read_text())["stop"] == 4
+    for name in ("cdf.png", "trajectories_unseen_test.png", "runs/route_01/bevpf/seed0/trajectory.png"):
+        assert (out / name).is_file(), name
+    assert torch.get_num_threads() == 1
+
+
+def _error(capsys, argv) -> str:
+    assert cli.main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("bevpf eval: error: ")
+    return lines[0]
+
+
+def test_argument_errors_are_one_line_and_name_the_argument(world, tiny_checkpoint, tmp_path, capsys):
+    manifest = str(world / "manifest.yaml")
+    base = ["eval", "--out", str(tmp_path / "out")]
+    assert "--manifest" in _error(capsys, [*base, "--manifest", str(tmp_path / "nope.yaml")])
+    assert "no such checkpoint" in _error(capsys, [*base, "--manifest", manifest, "--model", str(tmp_path / "x.pt")])
+    assert "--model is required for the methods bevpf, retrieval" in _error(capsys, [*base, "--manifest", manifest])
+    line = _error(capsys, [*base, "--manifest", manifest, "--methods", "bevpf,ekf", "--model", str(tiny_checkpoint)])
+    assert "'ekf'" in line and "known: bevpf, dead_reckoning, retrieval, gps" in line
+    line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--splits", "val"])
+    assert "'val'" in line and "known: train, seen_test, unseen_test" in line
+    line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--routes", "route_07"])
+    assert "route_07" in line and "known: route_00 (train), route_01 (unseen_test)" in line
+    line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--splits", "seen_test"])
+    assert "no routes to evaluate" in line and "its splits: train, unseen_test" in line
+    line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--filter", "fast"])
+    assert "--filter 'fast'" in line and "known: " in line and "default" in line
+    assert "--frames" in _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--frames", "7"])
+    assert "--set" in _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--set", "filter.nope=1"])
+    assert "--seeds" in _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--seeds", "0"])
+
+
+def test_a_missing_bag_names_the_route_and_its_path(world, tmp_path, capsys):
+    broken = tmp_path / "world"
+    shutil.copytree(world, broken, ignore=shutil.ignore_patterns("route_01*"))
+    line = _error(capsys, ["eval", "--manifest", str(broken / "manifest.yaml"), "--methods", "gps",
+                           "--out", str(tmp_path / "out")])
+    assert f"route route_01: its bag {broken / 'bags' / 'route_01'} is missing" in line
+
+
+def test_the_command_spells_the_library_choices():
+    assert eval_command.SPLITS == SPLITS
+    assert eval_command.DEFAULT_METHODS == EvalSpec.__dataclass_fields__["methods"].default
