@@ -144,7 +144,13 @@ def _console_imports() -> set[str]:
                 modules |= {alias.name.split(".")[0] for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 modules.add(node.module.split(".")[0])
-    return {m for m in modules if m not in sys.stdlib_module_names and m not in ("app", "bevpf_core", "__future__")}
+    # Playwright drives the bandwidth measurement (`python -m app.console.bandwidth`), a developer tool
+    # imported lazily with an install hint; the console itself never imports it.
+    dev_tools = ("playwright",)
+    return {
+        m for m in modules
+        if m not in sys.stdlib_module_names and m not in ("app", "bevpf_core", "__future__", *dev_tools)
+    }
 
 
 def test_the_image_installs_every_package_the_console_imports():
