@@ -2,25 +2,40 @@
  *
  * State comes from the /api/stream websocket (the JSON of GET /api/state, pushed on every change), with
  * polling of /api/state while the websocket is down. Every control calls the REST API (OpenAPI at
- * /docs); the server answers with the new state. Panels are <img> reloaded once per state version;
- * the time plots are drawn on canvases from /api/history. Poses on the wire are UTM metres and radians;
- * the page shows headings in degrees (counter-clockwise from east).
+ * /docs); the server answers with the new state. Poses on the wire are UTM metres and radians; the page
+ * shows headings in degrees (counter-clockwise from east).
+ *
+ * Bandwidth (the robot's Wi-Fi; see docs/console.md): the state stream is flow-controlled (the page
+ * acknowledges each state, `?ack=1`, and gets at most STATE_MAX_HZ a second); each panel <img> reloads
+ * at its own rate (chosen in its caption, kept in localStorage; `off` stops it) and never more often
+ * than twice its last download time, only when the state changed; the time plots append the readouts
+ * of each state and fetch /api/history only after a jump. A lag probe (GET /api/health every
+ * PROBE_PERIOD_MS) and the map view's own (posted by its iframe) drive the "link degraded" badge.
  */
 'use strict';
 
 (() => {
   const $ = (id) => document.getElementById(id);
   const DEG = 180 / Math.PI;
+  const STATE_MAX_HZ = 10;          // most state messages a second the page asks for
+  const PANEL_RATES_HZ = { rgb: 1, depth: 0.5, bev_c: 1, bev_g: 0.5, aerial_f: 0.5, likelihood: 1 }; // defaults
+  const PANEL_CHOICES = [['0', 'off'], ['0.2', '0.2/s'], ['0.5', '0.5/s'], ['1', '1/s'], ['2', '2/s'], ['5', '5/s'],
+    ['Infinity', 'every state']];
+  const PROBE_PERIOD_MS = 2000;     // API lag probe
+  const DEGRADED_RTT_MS = 500;      // median round trip above which the link is degraded …
+  const RECOVERED_RTT_MS = 250;     // … and below which it is not any more
+  const HISTORY_GAP_REFETCH_MS = 5000; // frames skipped by the stream: fill the plots in from /api/history
 
   const ui = {
     state: null,          // the last state JSON
     params: null,         // live parameters (GET/PUT /api/params)
     changed: new Set(),   // keys that differ from the config files
     t0: 0,                // stamp of the log's first frame (history t − t0 = seconds since start)
-    history: null,
-    historyVersion: -1,
+    history: null,        // plot series: {frame, t, ess, alpha, sigma2, error_m} (arrays), for `historyKey`
+    historyKey: null,     // log path + init frame the series belong to
     historyBusy: false,
     historyTimer: null,
+    historyDue: Infinity, // when the scheduled /api/history fetch runs (ms, performance.now)
   };
 
   // ------------------------------------------------------------------------------------ REST
@@ -70,14 +85,20 @@
   let pollTimer = null;
 
   function connect() {
-    const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/api/stream`;
+    const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/api/stream?ack=1&max_rate_hz=${STATE_MAX_HZ}`;
     socket = new WebSocket(url);
     socket.onopen = () => {
       $('conn').className = 'conn live';
       $('conn').title = 'state stream: live';
       stopPolling();
     };
-    socket.onmessage = (message) => onState(JSON.parse(message.data));
+    socket.onmessage = (message) => {
+      const s = JSON.parse(message.data);
+      link.count('state', message.data.length);
+      onState(s);
+      // Flow control: the next state comes once this one is taken (the newest by then).
+      if (socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify({ ack: s.version }));
+    };
     socket.onclose = () => {
       $('conn').className = 'conn polling';
       $('conn').title = 'state stream: reconnecting (polling meanwhile)';
@@ -117,7 +138,7 @@
     renderEvents(s);
     if (!previous || previous.version !== s.version) {
       refreshPanels(s.version);
-      scheduleHistory();
+      plotState(s);
     }
     if (s.status === 'error' && s.message && (!previous || previous.version !== s.version)) toast(s.message);
   }
@@ -386,7 +407,8 @@
     for (const p of PARAMS) {
       if (p.group) continue;
       const value = paramValue(p);
-      if (document.activeElement !== p.slider) p.slider.value = String(toSlider(p, value));
+      if (document.activeElement === p.slider) continue; // being moved: its number shows the new value
+      p.slider.value = String(toSlider(p, value));
       setUnlessFocused(p.number, formatParam(p, value));
     }
     setUnlessFocused($('init-sigma-xy'), formatParam({}, ui.params.init_sigma_xy_m));
@@ -468,55 +490,151 @@
 
   // ------------------------------------------------------------------------------------ panels
 
-  const panels = [...document.querySelectorAll('img[data-panel]')];
+  // Each panel reloads when the state changed, at most at its rate and at most every twice its last
+  // download time (a slow link gets fewer, never queued, images). Rates are kept in localStorage.
+  const panels = [...document.querySelectorAll('img[data-panel]')].map((img) => ({
+    img,
+    name: img.dataset.panel,
+    rateHz: PANEL_RATES_HZ[img.dataset.panel] ?? 1,
+    started: -Infinity,  // when the last load started (ms)
+    took: 0,             // how long the last load took (ms)
+  }));
 
-  function refreshPanels(version) {
-    for (const img of panels) {
-      img.dataset.want = String(version);
-      if (!img.dataset.loading) loadPanel(img);
+  function loadPanelRates() {
+    let saved = {};
+    try {
+      saved = JSON.parse(localStorage.getItem('bevpf.panel_rates') || '{}');
+    } catch (_) { /* ignore a bad entry */ }
+    for (const p of panels) {
+      const rate = Number(saved[p.name]);
+      if (p.name in saved && (rate >= 0 || rate === Infinity)) p.rateHz = rate;
     }
   }
 
-  function loadPanel(img) {
-    const version = img.dataset.want;
-    if (version === img.dataset.shown) return;
-    img.dataset.loading = version;
-    img.src = `/api/panels/${img.dataset.panel}.png?v=${version}`;
+  function savePanelRates() {
+    const rates = Object.fromEntries(panels.map((p) => [p.name, p.rateHz === Infinity ? 'Infinity' : p.rateHz]));
+    try {
+      localStorage.setItem('bevpf.panel_rates', JSON.stringify(rates));
+    } catch (_) { /* private mode: not kept */ }
   }
 
-  for (const img of panels) {
-    const done = () => {
-      img.dataset.shown = img.dataset.loading;
-      delete img.dataset.loading;
-      if (img.dataset.want !== img.dataset.shown) loadPanel(img); // a newer state arrived meanwhile
-    };
-    img.addEventListener('load', done);
-    img.addEventListener('error', done);
+  function buildPanelRates() {
+    loadPanelRates();
+    for (const p of panels) {
+      const select = document.createElement('select');
+      select.className = 'rate';
+      select.title = 'How often this panel refreshes (fewer bytes over a slow link)';
+      select.setAttribute('aria-label', `${p.name} refresh rate`);
+      for (const [value, label] of PANEL_CHOICES) select.append(new Option(label, value));
+      select.value = String(p.rateHz);
+      select.addEventListener('change', () => {
+        p.rateHz = Number(select.value);
+        p.img.closest('.panel').classList.toggle('paused', p.rateHz === 0);
+        savePanelRates();
+        tickPanels();
+      });
+      p.img.closest('.panel').querySelector('figcaption').append(select);
+      p.img.closest('.panel').classList.toggle('paused', p.rateHz === 0);
+      p.img.addEventListener('load', () => panelDone(p));
+      p.img.addEventListener('error', () => panelDone(p));
+    }
+    setInterval(tickPanels, 100);
+  }
+
+  function refreshPanels(version) {
+    for (const p of panels) p.img.dataset.want = String(version);
+    tickPanels();
+  }
+
+  function tickPanels() {
+    const now = performance.now();
+    for (const p of panels) {
+      const { img } = p;
+      if (img.dataset.loading || !img.dataset.want || img.dataset.want === img.dataset.shown) continue;
+      if (p.rateHz === 0 && img.dataset.shown) continue; // off: keeps the image it has (or loads a first one)
+      const period = Math.max(p.rateHz === Infinity ? 0 : 1000 / p.rateHz, 2 * p.took);
+      if (now - p.started < period) continue;
+      p.started = now;
+      img.dataset.loading = img.dataset.want;
+      img.src = `/api/panels/${p.name}.png?v=${img.dataset.want}`;
+    }
+  }
+
+  function panelDone(p) {
+    p.took = performance.now() - p.started;
+    p.img.dataset.shown = p.img.dataset.loading;
+    delete p.img.dataset.loading;
+    tickPanels(); // a newer state may be due already
   }
 
   // ------------------------------------------------------------------------------------ plots
 
-  function scheduleHistory() {
-    if (ui.historyTimer) return;
-    ui.historyTimer = setTimeout(fetchHistory, 200); // at most ~5 fetches per second
+  // The plots' series grow from the readouts of each state; /api/history is fetched only when the
+  // series cannot be continued (another log or initialisation, a jump back) or to fill frames the
+  // stream skipped.
+  const SERIES = ['ess', 'alpha', 'sigma2', 'error_m'];
+
+  function plotState(s) {
+    const key = `${s.log_path}#${s.init_frame}`;
+    if (s.frame_index === null) {
+      ui.history = { frame: [], t: [], ess: [], alpha: [], sigma2: [], error_m: [] };
+      ui.historyKey = key;
+      drawPlots();
+      return;
+    }
+    const h = ui.history;
+    if (!h || ui.historyKey !== key) {
+      scheduleHistory(0);
+      return;
+    }
+    const frames = h.frame;
+    const last = frames.length ? frames[frames.length - 1] : null;
+    if (last !== null && s.frame_index <= last) {
+      const at = frames.lastIndexOf(s.frame_index);
+      if (at < 0) {
+        scheduleHistory(0);
+        return;
+      }
+      for (const name of ['frame', 't', ...SERIES]) h[name].length = at; // a step back: the history is a prefix
+    } else if (last !== null && s.frame_index > last + 1) {
+      scheduleHistory(HISTORY_GAP_REFETCH_MS); // frames skipped (a seek, or a fast playback)
+    }
+    frames.push(s.frame_index);
+    h.t.push(s.timestamp_s);
+    for (const name of SERIES) h[name].push(s[name]);
+    drawPlots();
+  }
+
+  function scheduleHistory(delayMs) {
+    const due = performance.now() + delayMs;
+    if (due >= ui.historyDue) return;
+    clearTimeout(ui.historyTimer);
+    ui.historyDue = due;
+    ui.historyTimer = setTimeout(fetchHistory, delayMs);
   }
 
   async function fetchHistory() {
     ui.historyTimer = null;
-    if (ui.historyBusy) { scheduleHistory(); return; }
-    const version = ui.state ? ui.state.version : -1;
+    ui.historyDue = Infinity;
+    if (ui.historyBusy) {
+      scheduleHistory(200);
+      return;
+    }
+    const s = ui.state;
     ui.historyBusy = true;
     try {
       const response = await fetch('/api/history');
       if (response.ok) {
-        ui.history = await response.json();
-        ui.historyVersion = version;
+        const h = await response.json();
+        ui.history = Object.fromEntries(['frame', 't', ...SERIES].map((name) => [name, h[name]]));
+        ui.historyKey = s ? `${s.log_path}#${s.init_frame}` : null;
+        // States that arrived during the fetch continue the series (or re-schedule it).
+        if (ui.state && ui.state !== s) plotState(ui.state);
         drawPlots();
       }
-    } catch (_) { /* next state change retries */ } finally {
+    } catch (_) { /* the next state retries */ } finally {
       ui.historyBusy = false;
     }
-    if (ui.state && ui.state.version !== ui.historyVersion) scheduleHistory();
   }
 
   const PLOTS = [
@@ -623,9 +741,103 @@
 
   window.addEventListener('resize', drawPlots);
 
+  // ------------------------------------------------------------------------------------ link
+
+  // What the page receives (bytes per channel over the last seconds), the API's round trip (a small GET
+  // every PROBE_PERIOD_MS), and the map view's link as its iframe reports it; together they set the
+  // "link degraded" badge.
+  const link = {
+    samples: [],          // [ms, channel, bytes]
+    rtts: [],             // the last API round trips (ms)
+    rttMs: null,          // their median
+    apiDegraded: false,
+    map: null,            // the map view's last report {degraded, rtt_ms, updates_per_s, max_rate_hz, at}
+    count(channel, bytes) {
+      this.samples.push([performance.now(), channel, bytes]);
+    },
+  };
+
+  function observeResources() {
+    if (!('PerformanceObserver' in window)) return;
+    const channelOf = (url) => {
+      const path = new URL(url, location.href).pathname;
+      if (path.startsWith('/api/panels/')) return 'panels';
+      if (path.startsWith('/api/history')) return 'plots';
+      if (path.startsWith('/api/')) return 'api';
+      return null; // the page's own files
+    };
+    new PerformanceObserver((list) => {
+      for (const entry of list.getEntries()) {
+        const channel = channelOf(entry.name);
+        if (channel) link.count(channel, entry.transferSize || entry.encodedBodySize || 0);
+      }
+    }).observe({ type: 'resource', buffered: false });
+    performance.setResourceTimingBufferSize(2000);
+    setInterval(() => performance.clearResourceTimings(), 30000);
+  }
+
+  async function probeApi() {
+    const started = performance.now();
+    try {
+      const response = await fetch('/api/health', { cache: 'no-store' });
+      await response.text();
+      link.rtts.push(performance.now() - started);
+    } catch (_) {
+      link.rtts.push(performance.now() - started); // no answer: at least this long
+    }
+    link.rtts = link.rtts.slice(-5); // the median of the last five: one slow answer (the page loading) is no trend
+    const sorted = link.rtts.slice().sort((a, b) => a - b);
+    link.rttMs = sorted[Math.floor(sorted.length / 2)];
+    if (link.rttMs > DEGRADED_RTT_MS && link.rtts.length >= 3) link.apiDegraded = true;
+    else if (link.rttMs < RECOVERED_RTT_MS) link.apiDegraded = false;
+    renderLink();
+  }
+
+  function onMapReport(event) {
+    // The map view (same origin, in the iframe) posts its link state; see app/console/scene.py.
+    if (event.origin !== location.origin || event.source !== $('map').contentWindow) return;
+    const d = event.data;
+    if (!d || d.source !== 'bevpf-map') return;
+    link.map = { ...d, at: performance.now() };
+    renderLink();
+  }
+
+  function renderLink() {
+    const now = performance.now();
+    const windowMs = 5000;
+    link.samples = link.samples.filter(([t]) => now - t <= windowMs);
+    const kb = { state: 0, panels: 0, plots: 0, api: 0 };
+    for (const [, channel, bytes] of link.samples) kb[channel] += bytes / 1000 / (windowMs / 1000);
+    const total = Object.values(kb).reduce((a, b) => a + b, 0);
+    $('link-received').textContent = `${total.toFixed(1)} KB/s`;
+    $('link-received').title = `panels ${kb.panels.toFixed(1)} · state ${kb.state.toFixed(1)} · plots ${kb.plots.toFixed(1)} · `
+      + `other API ${kb.api.toFixed(1)} KB/s, over the last ${windowMs / 1000} s (the map view's own traffic is not counted)`;
+    $('link-breakdown').textContent = `panels ${kb.panels.toFixed(0)} · state ${kb.state.toFixed(0)} · plots ${kb.plots.toFixed(0)}`;
+    $('link-rtt').textContent = link.rttMs === null ? '–' : `${link.rttMs.toFixed(0)} ms`;
+    const map = link.map && now - link.map.at < 15000 ? link.map : null;
+    $('link-map').textContent = map
+      ? `lag ${map.rtt_ms === null ? '–' : `${map.rtt_ms.toFixed(0)} ms`} · ${map.updates_per_s.toFixed(1)} of ≤ ${map.max_rate_hz} updates/s`
+        + (map.degraded ? ' · degraded' : '')
+      : '–';
+    const degraded = link.apiDegraded || Boolean(map && map.degraded);
+    for (const id of ['link-badge', 'link-card-badge']) $(id).hidden = !degraded;
+    $('link-badge').title = degraded
+      ? `slow link: API round trip ${$('link-rtt').textContent}; map ${$('link-map').textContent} — fewer updates are sent`
+      : '';
+  }
+
+  function bindLink() {
+    observeResources();
+    window.addEventListener('message', onMapReport);
+    setInterval(probeApi, PROBE_PERIOD_MS); // the first after the page has loaded
+    setInterval(renderLink, 1000);
+  }
+
   // ------------------------------------------------------------------------------------ start
 
   buildParams();
+  buildPanelRates();
+  bindLink();
   bindTransport();
   bindInit();
   bindParams();

@@ -7,6 +7,12 @@
 - `app.console.server`: `serve(...)` / `start_console(...)`, which wire viser, the map scene, the
   session and uvicorn together.
 - `app.console.demo`: the built-in demo (world generated once into a cache, shipped checkpoint).
+- `app.console.scene`, `app.console.panels`: the viser map view (per-client layers, rate caps, lag
+  probe) and the panel images (RGB, depth, C, G/F PCA, likelihood).
+- `app.console.auth`: the operator token, watch-only and private modes, request limits.
+- `app.console.journal`: the session journal and trajectory written as it runs; resume on restart.
+- `app.console.ingest`: the robot's live ingest websocket; `app.console.bandwidth`: per-client
+  latest-wins senders, the link monitor, and the bandwidth measurement (`python -m app.console.bandwidth`).
 
 Nothing is imported here: `bevpf --help` stays fast and the console's dependencies load on use.
 """

@@ -7,7 +7,8 @@ origin:
 - ``/api/...`` — the REST API (OpenAPI at ``/docs``); every command route sends one command to the
   `ConsoleSession` and answers with the state after it (the small JSON of ``GET /api/state``);
 - ``/api/stream`` — a websocket pushing that state JSON whenever the snapshot version changes (any
-  number of browsers can watch one session);
+  number of browsers can watch one session; with ``?ack=1`` flow-controlled by acknowledgements, the
+  newest state first: `app.console.bandwidth.LatestWinsSender`);
 - ``/viser/`` — the viser client and its websocket, proxied to a viser server that listens on
   loopback only.
 
@@ -22,7 +23,17 @@ itself is never reachable from outside.
 
 Errors of a command come back as 4xx with ``{"detail": "<what was wrong>"}``: 400 bad arguments
 (a pose off the map, an unknown parameter), 404 no such log / panel, 409 not possible now (stepping
-before initialising, a seek interrupted), 501 not available (global localisation without its module).
+before initialising, a seek interrupted, or not available in this session: global localisation without
+its module, a live-source reset on a log). The server never answers 5xx to a request it understood:
+those are bugs (logged with their traceback).
+
+Access (`app.console.auth`): the `ConsoleGuard` middleware checks every request against the
+`AccessPolicy` — control (every method but GET / HEAD / OPTIONS, and the ingest websocket) needs the
+operator token when there is one, watchers get the GET routes, the stream and a view-only map (the
+viser proxy drops a watcher's messages other than camera moves), a private console shows nothing
+without the token; ``/login?token=`` sets the cookie the page uses; bodies over `MAX_BODY_BYTES`
+get 413; no CORS. A live session (`ConsoleSession(live=True)`) also gets the ingest websocket
+``/api/ingest`` and ``GET /api/ingest/status`` (`app.console.ingest`).
 """
 
 from __future__ import annotations
@@ -42,15 +53,19 @@ from typing import Any, Literal
 
 import numpy as np
 from fastapi import Body, FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
+from app.console.auth import COOKIE_NAME, MAX_BODY_BYTES, AccessPolicy, ConsoleGuard
+from app.console.bandwidth import LatestWinsSender, parse_ack
 from app.console.session import (
     CommandError,
     ConsoleSession,
     GlobalLocalise,
     Initialise,
+    InitialiseFromGps,
     Interrupted,
     LoadLog,
     NotAvailable,
@@ -59,6 +74,7 @@ from app.console.session import (
     Play,
     Rerun,
     Reset,
+    ResetLiveSource,
     ResetParams,
     Seek,
     SessionSnapshot,
@@ -70,7 +86,7 @@ from app.console.session import (
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.localization.runner import CSV_COLUMNS
 
-__all__ = ["PANEL_NAMES", "create_app", "state_dict"]
+__all__ = ["INGEST_MAX_MESSAGE_BYTES", "PANEL_NAMES", "create_app", "state_dict", "viser_message_for_watcher"]
 
 logger = logging.getLogger("bevpf.console")
 
@@ -80,6 +96,26 @@ COMMAND_WAIT_S = 30.0
 _PANEL_CACHE_ENTRIES = 24
 _STREAM_MIN_INTERVAL_S = 0.03  # at most ~30 state messages per second per client
 _VISER_WS_MAX_BYTES = 64 * 2**20  # viser's own limit is 50 MB (get_render)
+INGEST_MAX_MESSAGE_BYTES = 16 << 20
+"""Largest live-ingest websocket message (an RGB-D frame's image); uvicorn's ws_max_size must exceed it."""
+STREAM_ACK_WINDOW = 1
+"""States a ``?ack=1`` stream client may have unacknowledged (one in flight: it reads the newest)."""
+STREAM_MAX_CLIENT_MESSAGE_BYTES = 4096
+"""A state-stream client sends nothing the server needs; a bigger message closes its connection (1009)."""
+VISER_WATCHER_MESSAGES = frozenset({"ViewerCameraMessage", "LocalStorageGetItemResponseMessage"})
+"""The viser messages a watcher's map view may send (moving its own camera, answering the map view's lag
+probe — a localStorage read that acts on nothing); the rest (clicks, drags, GUI input) would act on the
+shared scene and the filter, and are dropped."""
+_VISER_WATCHER_MAX_BYTES = 64 * 1024
+_LOGIN_PAGE = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>bevpf console: log in</title>
+<style>body{font:15px system-ui,sans-serif;background:#0f172a;color:#e2e8f0;display:grid;place-items:center;
+height:100vh;margin:0}form{display:flex;gap:8px}input,button{font:inherit;padding:6px 10px;border-radius:6px;
+border:1px solid #334155;background:#1e293b;color:inherit}button{background:#0369a1}</style></head>
+<body><form method="get" action="/login"><label for="token">Operator token</label>
+<input id="token" name="token" type="password" autocomplete="current-password" autofocus required>
+<button type="submit">Log in</button></form></body></html>
+"""
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -97,8 +133,8 @@ class EstimateModel(PoseModel):
     """The filter's estimate at the current frame."""
 
     cov: list[list[float | None]] = Field(description="3×3 covariance of (x, y, theta): m², m·rad, rad².")
-    lat: float = Field(description="WGS 84 latitude of (x, y), degrees.")
-    lon: float = Field(description="WGS 84 longitude of (x, y), degrees.")
+    lat: float | None = Field(description="WGS 84 latitude of (x, y), degrees (null far outside the UTM zone).")
+    lon: float | None = Field(description="WGS 84 longitude of (x, y), degrees (null far outside the UTM zone).")
 
 
 class MapInfoModel(BaseModel):
@@ -150,6 +186,25 @@ class StateModel(BaseModel):
     crop_center: list[float] | None = Field(description="UTM centre of the aerial crop scored on.")
     map: MapInfoModel
     global_localise_available: bool
+    gps: GpsModel | None = Field(None, description="The GPS fix of the frame shown, if it has one.")
+    live: bool = Field(False, description="The console runs on a live source (/api/ingest).")
+    ingest: dict[str, Any] | None = Field(
+        None, description="Live: the assembler's counters (received / accepted / rejected by reason, "
+        "frames_emitted, frames_dropped (latest wins), frames_taken, odometry_reanchors, recent_rejections, "
+        "frames_in_log, frames_released)."
+    )
+    faults: dict[str, int] = Field(
+        default_factory=dict, description="frames_skipped, estimate_recoveries, degenerate_updates, depth_cleaned."
+    )
+    resumed: str | None = Field(None, description="How the session resumed from its journal, if it did.")
+
+
+class GpsModel(BaseModel):
+    """The GPS fix of the frame shown (UTM metres; covariance in m², null entries where unknown)."""
+
+    x: float
+    y: float
+    cov: list[list[float | None]]
 
 
 class HealthModel(BaseModel):
@@ -198,14 +253,32 @@ class ParamsModel(BaseModel):
 
 
 class InitRequest(BaseModel):
-    """Initialise the filter at the current frame around a pose."""
+    """Initialise the filter at the current frame around a pose (frame=gps: at the frame's GPS fix)."""
 
-    x: float = Field(description="UTM easting (m) for frame=utm; longitude (deg) for frame=latlon.")
-    y: float = Field(description="UTM northing (m) for frame=utm; latitude (deg) for frame=latlon.")
+    x: float | None = Field(None, description="UTM easting (m) for frame=utm; longitude (deg) for frame=latlon.")
+    y: float | None = Field(None, description="UTM northing (m) for frame=utm; latitude (deg) for frame=latlon.")
     theta: float = Field(description="Heading, radians counter-clockwise from (grid) east.")
-    frame: Literal["utm", "latlon"] = "utm"
-    sigma_xy_m: float | None = Field(None, ge=0, description="Position spread (std, m); default the parameters'.")
+    frame: Literal["utm", "latlon", "gps"] = Field(
+        "utm", description="utm / latlon: x, y as above; gps: the position of the frame's GPS fix (x, y unused)."
+    )
+    sigma_xy_m: float | None = Field(None, ge=0, description="Position spread (std, m); default the parameters' "
+                                     "(gps: at least the fix's std).")
     sigma_yaw_rad: float | None = Field(None, ge=0, description="Heading spread (std, rad); default the parameters'.")
+
+    @model_validator(mode="after")
+    def _position_given(self) -> InitRequest:
+        if self.frame != "gps" and (self.x is None or self.y is None):
+            raise ValueError(f"x and y are required with frame={self.frame}")
+        return self
+
+
+class AccessModel(BaseModel):
+    """What the caller may do (the page greys out the controls of a watcher)."""
+
+    operator: bool = Field(description="The caller may control the console.")
+    token_required: bool = Field(description="Control needs the operator token.")
+    private: bool = Field(description="Watching needs the token too.")
+    live: bool
 
 
 class SeekRequest(BaseModel):
@@ -216,7 +289,7 @@ class SeekRequest(BaseModel):
 
 
 class SpeedRequest(BaseModel):
-    factor: float = Field(description="Playback speed, 1 = the log's own rate (0 < factor ≤ 100).")
+    factor: float = Field(description="Playback speed, 1 = the log's own rate (0.01 ≤ factor ≤ 100).")
 
 
 class LogRequest(BaseModel):
@@ -313,39 +386,71 @@ def state_dict(snapshot: SessionSnapshot, session: ConsoleSession) -> dict[str, 
         "map": {"west": west, "south": south, "east": east, "north": north, "epsg": geomap.epsg,
                 "origin": geomap.origin_utm.tolist(), "res_m_per_px": geomap.res_m_per_px},
         "global_localise_available": session.global_localise_available,
+        "gps": None if frame is None or frame.gps is None
+        else {"x": float(frame.gps.xy_utm[0]), "y": float(frame.gps.xy_utm[1]), "cov": frame.gps.cov_xy_m2.tolist()},
+        "live": snapshot.live,
+        "ingest": None if snapshot.ingest is None else dict(snapshot.ingest),
+        "faults": dict(snapshot.faults),
+        "resumed": snapshot.resumed,
     }
     return _clean(data)
 
 
+def viser_message_for_watcher(data: bytes | str) -> bool:
+    """A watcher's map view may send this viser message (`VISER_WATCHER_MESSAGES`, small, well formed)."""
+    if not isinstance(data, bytes) or len(data) > _VISER_WATCHER_MAX_BYTES:
+        return False
+    import msgspec
+
+    try:
+        decoded = msgspec.msgpack.decode(data)
+    except (msgspec.DecodeError, ValueError, TypeError):
+        return False
+    return isinstance(decoded, dict) and decoded.get("type") in VISER_WATCHER_MESSAGES
+
+
+def _validation_errors(errors: Any) -> list[dict[str, Any]]:
+    """Pydantic's errors as JSON: type, loc, msg, and the input where it is plain JSON data (else its repr)."""
+    out = []
+    for error in errors:
+        item = {"type": str(error.get("type")), "loc": [str(p) for p in error.get("loc", ())],
+                "msg": str(error.get("msg"))}
+        if "input" in error:
+            value = _clean(error["input"]) if isinstance(error["input"], int | float | str | bool | None) else None
+            item["input"] = value if value is not None else repr(error["input"])[:200]
+        out.append(item)
+    return out
+
+
 def _status_code(exc: BaseException) -> int:
     if isinstance(exc, NotAvailable):
-        return 501
+        return 409
     if isinstance(exc, NotReady | Interrupted):
         return 409
     if isinstance(exc, FileNotFoundError):
         return 404
-    if isinstance(exc, ValueError | IndexError | TypeError | CommandError):
-        return 400
+    if isinstance(exc, ValueError | IndexError | TypeError | ArithmeticError | CommandError):
+        return 400  # ArithmeticError: e.g. an overflow the parameters cause inside the filter
     return 500
 
 
 class _StateHub:
-    """Wakes every `/api/stream` client when the session publishes a snapshot (thread → event loop)."""
+    """Offers each new snapshot to every `/api/stream` client's sender (worker thread → event loop)."""
 
     def __init__(self) -> None:
         self.loop: asyncio.AbstractEventLoop | None = None
-        self.events: set[asyncio.Event] = set()
+        self.senders: set[LatestWinsSender] = set()
 
     def notify_threadsafe(self, snapshot: SessionSnapshot) -> None:
         loop = self.loop
         if loop is None or loop.is_closed():
             return
         with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
-            loop.call_soon_threadsafe(self._wake)
+            loop.call_soon_threadsafe(self._offer, snapshot)
 
-    def _wake(self) -> None:
-        for event in self.events:
-            event.set()
+    def _offer(self, snapshot: SessionSnapshot) -> None:
+        for sender in self.senders:
+            sender.offer(snapshot)
 
 
 class _PanelCache:
@@ -373,6 +478,9 @@ def create_app(
     viser_url: str | None,
     web_assets_dir: Path | str,
     command_wait_s: float = COMMAND_WAIT_S,
+    policy: AccessPolicy | None = None,
+    max_body_bytes: int = MAX_BODY_BYTES,
+    ingest_max_message_bytes: int = INGEST_MAX_MESSAGE_BYTES,
 ) -> FastAPI:
     """The console's FastAPI app (see the module docstring for the routes).
 
@@ -383,8 +491,13 @@ def create_app(
         web_assets_dir: the folder of the operator page (`index.html`, scripts, styles).
         command_wait_s: how long a command route waits for the session before answering 202 with the
             state so far (a long forward seek).
+        policy: who may watch and control (`app.console.auth.AccessPolicy`); default: no token (only
+            right for a console on loopback).
+        max_body_bytes: the largest HTTP request body (413 beyond).
+        ingest_max_message_bytes: live: the largest ingest message (bigger ones are refused and counted).
     """
     web_assets_dir = Path(web_assets_dir)
+    policy = policy or AccessPolicy()
     hub = _StateHub()
     panels = _PanelCache()
     started = time.monotonic()
@@ -412,6 +525,12 @@ def create_app(
         "heading in radians counter-clockwise from east).",
         lifespan=lifespan,
     )
+    app.add_middleware(ConsoleGuard, policy=policy, max_body_bytes=max_body_bytes)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes the input, which fails for NaN / inf or bytes that are not UTF-8.
+        return JSONResponse(status_code=422, content={"detail": _validation_errors(exc.errors())})
 
     async def command(cmd: Any) -> JSONResponse | dict[str, Any]:
         future: Future = session.submit(cmd)
@@ -425,6 +544,35 @@ def create_app(
                 logger.exception("console: %s failed", type(cmd).__name__)
             raise HTTPException(status_code=code, detail=str(exc)) from None
         return state_dict(snapshot, session)
+
+    # -- access --------------------------------------------------------------------------------------
+
+    @app.get("/login", include_in_schema=False)
+    def login(request: Request, token: str = Query("", max_length=512)) -> Response:
+        """Check the operator token and keep it in an HttpOnly, SameSite=Strict cookie; then the page.
+        Without a token: a small form asking for it."""
+        if policy.token is None:
+            return RedirectResponse("/", status_code=303)
+        if not token:
+            return HTMLResponse(_LOGIN_PAGE, headers={"Cache-Control": "no-store"})
+        if not policy.token_matches(token):
+            raise HTTPException(403, detail="wrong operator token")
+        response = RedirectResponse("/", status_code=303)
+        response.set_cookie(COOKIE_NAME, token, httponly=True, samesite="strict", path="/",
+                            secure=request.url.scheme == "https")
+        return response
+
+    @app.get("/logout", include_in_schema=False)
+    def logout() -> Response:
+        response = RedirectResponse("/", status_code=303)
+        response.delete_cookie(COOKIE_NAME, path="/")
+        return response
+
+    @app.get("/api/whoami", response_model=AccessModel, tags=["state"])
+    def whoami(request: Request) -> dict[str, Any]:
+        """Whether the caller may control the console (with its token or cookie) or only watch."""
+        return {"operator": request.scope.get("bevpf.role") == "operator", "token_required": policy.token is not None,
+                "private": policy.private, "live": session.live}
 
     # -- reading -----------------------------------------------------------------------------------
 
@@ -501,6 +649,9 @@ def create_app(
                 png = render_panel(name, snap, session)
             except (LookupError, ValueError) as exc:
                 raise HTTPException(404, detail=f"panel {name}: {exc}") from None
+            except Exception as exc:  # a state the panel cannot draw: say so, keep serving
+                logger.exception("console: panel %s failed at version %d", name, snap.version)
+                raise HTTPException(404, detail=f"panel {name} cannot be drawn now ({type(exc).__name__}: {exc})") from None
             panels.put(key, png)
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
@@ -544,6 +695,8 @@ def create_app(
     @app.post("/api/init", response_model=StateModel, tags=["commands"])
     async def init(body: InitRequest) -> Any:
         """Initialise the filter around a pose (UTM, or lon/lat) at the current frame."""
+        if body.frame == "gps":
+            return await command(InitialiseFromGps(body.theta, body.sigma_xy_m, body.sigma_yaw_rad))
         if body.frame == "latlon":
             if not (-90 <= body.y <= 90 and -180 <= body.x <= 180):
                 raise HTTPException(400, detail=f"lat/lon out of range: latitude y={body.y}, longitude x={body.x}")
@@ -555,7 +708,7 @@ def create_app(
 
     @app.post("/api/global_localise", response_model=StateModel, tags=["commands"])
     async def global_localise() -> Any:
-        """Initialise without a pose (global localisation); 501 while it is not available."""
+        """Initialise without a pose (global localisation); 409 while it is not available."""
         return await command(GlobalLocalise())
 
     @app.post("/api/reset", response_model=StateModel, tags=["commands"])
@@ -611,39 +764,71 @@ def create_app(
         """Open another log of the same map (under the data root); the filter starts uninitialised."""
         return await command(LoadLog(body.path))
 
+    # -- live ----------------------------------------------------------------------------------------
+
+    @app.post("/api/live/reset", response_model=StateModel, tags=["live"],
+              responses={409: {"description": "not a live console"}})
+    async def reset_live_source() -> Any:
+        """Forget the robot's streams and the live frames (after it restarted its clock or odometry)."""
+        return await command(ResetLiveSource())
+
+    if session.live:
+        from app.console.ingest import ingest_router
+
+        assert session.assembler is not None
+        app.include_router(
+            ingest_router(session.assembler, max_message_bytes=ingest_max_message_bytes,
+                          authorize=lambda conn: conn.scope.get("bevpf.role") == "operator"
+                          or conn.scope["type"] == "http"),
+            tags=["live"],
+        )
+
     # -- the state stream ------------------------------------------------------------------------------
 
     @app.websocket("/api/stream")
     async def stream(websocket: WebSocket) -> None:
+        """The state JSON whenever it changes (at most every 30 ms). ``?ack=1``: the client acknowledges
+        each state with ``{"ack": <version>}`` and gets the next one only then (one in flight: a slow
+        client reads the newest state, never a backlog); ``?max_rate_hz=R``: at most R states a second."""
+        query = websocket.query_params
+        try:
+            max_rate_hz = float(query.get("max_rate_hz", "inf"))
+        except ValueError:
+            max_rate_hz = math.inf
+        interval_s = min(max(_STREAM_MIN_INTERVAL_S, 1.0 / max_rate_hz), 10.0) if max_rate_hz > 0 \
+            else _STREAM_MIN_INTERVAL_S
+        acknowledged = query.get("ack", "").lower() in ("1", "true", "yes")
         await websocket.accept()
-        wake = asyncio.Event()
-        hub.events.add(wake)
 
-        async def drain() -> None:  # notice the client leaving even when nothing changes
+        async def send(snapshot: SessionSnapshot) -> None:
+            await websocket.send_text(json.dumps(state_dict(snapshot, session)))
+
+        sender: LatestWinsSender = LatestWinsSender(
+            send, min_interval_s=interval_s, window=STREAM_ACK_WINDOW if acknowledged else None,
+            key=lambda snapshot: snapshot.version,
+        )
+        hub.senders.add(sender)
+        sender.offer(session.snapshot())
+
+        async def drain() -> None:  # acknowledgements; notice the client leaving even when nothing changes
             with contextlib.suppress(WebSocketDisconnect):
                 while True:
                     message = await websocket.receive()
                     if message["type"] == "websocket.disconnect":
                         return
+                    data = message.get("text") or message.get("bytes") or ""
+                    if len(data) > STREAM_MAX_CLIENT_MESSAGE_BYTES:
+                        await websocket.close(code=1009, reason="the state stream takes no messages this large")
+                        return
+                    version = parse_ack(data if isinstance(data, str) else data.decode("utf-8", "replace"))
+                    if version is not None:
+                        sender.ack(version)
 
-        async def push() -> None:
-            sent = -1
-            while True:
-                snap = session.snapshot()
-                if snap.version != sent:
-                    await websocket.send_text(json.dumps(state_dict(snap, session)))
-                    sent = snap.version
-                    await asyncio.sleep(_STREAM_MIN_INTERVAL_S)
-                    if session.snapshot().version != sent:
-                        continue
-                await wake.wait()
-                wake.clear()
-
-        tasks = [asyncio.create_task(drain()), asyncio.create_task(push())]
+        tasks = [asyncio.create_task(drain()), asyncio.create_task(sender.run())]
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            hub.events.discard(wake)
+            hub.senders.discard(sender)
             for task in tasks:
                 task.cancel()
             for task in tasks:
@@ -692,6 +877,7 @@ def create_app(
             await websocket.close(code=1011, reason="the map view (viser) is not reachable")
             return
         await websocket.accept(subprotocol=upstream.subprotocol)
+        operator = websocket.scope.get("bevpf.role", "operator") == "operator"
 
         async def to_viser() -> None:
             while True:
@@ -699,7 +885,9 @@ def create_app(
                 if message["type"] == "websocket.disconnect":
                     return
                 data = message.get("bytes")
-                await upstream.send(data if data is not None else message.get("text", ""))
+                data = data if data is not None else message.get("text", "")
+                if operator or viser_message_for_watcher(data):
+                    await upstream.send(data)
 
         async def to_browser() -> None:
             with contextlib.suppress(ConnectionClosed):

@@ -26,6 +26,7 @@ __all__ = [
     "DEMO_ROUTES",
     "DEMO_SEED",
     "demo_cache_dir",
+    "demo_journal_dir",
     "demo_model_path",
     "ensure_demo_world",
 ]
@@ -43,11 +44,19 @@ DEMO_OVERRIDES = ("filter.tau_s=0.05",)
 """Config overrides for the shipped checkpoint (its learned temperature)."""
 
 
+def _cache_root() -> Path:
+    root = os.environ.get("BEVPF_CACHE")
+    return Path(root).expanduser() if root else Path.home() / ".cache" / "bevpf"
+
+
 def demo_cache_dir() -> Path:
     """Where the demo world is cached: `$BEVPF_CACHE/worlds/demo`, default `~/.cache/bevpf/worlds/demo`."""
-    root = os.environ.get("BEVPF_CACHE")
-    base = Path(root).expanduser() if root else Path.home() / ".cache" / "bevpf"
-    return base / "worlds" / DEMO_PRESET
+    return _cache_root() / "worlds" / DEMO_PRESET
+
+
+def demo_journal_dir(live: bool = False) -> Path:
+    """The demo console's journal folder: `$BEVPF_CACHE/journal/demo` (`demo-live` for the live demo)."""
+    return _cache_root() / "journal" / (f"{DEMO_PRESET}-live" if live else DEMO_PRESET)
 
 
 def demo_model_path() -> Path:

@@ -11,7 +11,8 @@ Six panels (`PANEL_NAMES`), each a pure function of the session's current snapsh
   particles (coloured by weight), the estimate and the ground truth drawn on it.
 - ``likelihood``: the relative likelihood exp(α·(s − s_max)/τ_s) of a grid of positions over the crop
   at the estimate's heading, scored with `BevPatchNet.score` exactly as the filter scores particles,
-  with the estimate and the ground truth marked.
+  drawn as its grid cells (no interpolation: what was scored is what is shown), with the estimate and
+  the ground truth marked.
 
 G and F are projected with ONE PCA basis fitted on the unit-normalised aerial features (the score is a
 cosine), so a BEV patch and the aerial patch it matches show the same colours.
@@ -145,9 +146,13 @@ def _local_pose(pose_utm: np.ndarray, geomap: Any) -> np.ndarray:
 
 
 def encode_png(image_rgb: np.ndarray) -> bytes:
-    """(H, W, 3) uint8 RGB → PNG bytes (fast compression: panels are re-rendered every frame)."""
+    """(H, W, 3) uint8 RGB → PNG bytes.
+
+    zlib level 6: ~10 % smaller than level 1 for ~7 ms more per camera panel; the panels cross the
+    robot's Wi-Fi, which is scarcer than the CPU (level 9 saves 2 % more for 4× the time).
+    """
     image = np.ascontiguousarray(np.asarray(image_rgb, dtype=np.uint8)[..., ::-1])
-    ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:  # OpenCV reports failure without a reason; the shape is the only thing that can be wrong
         raise ValueError(f"could not encode a panel of shape {image.shape} as PNG")
     return data.tobytes()
@@ -289,10 +294,14 @@ def feature_basis(features: Tensor, valid: Tensor | None = None, *, max_samples:
     step = max(1, math.ceil(rows.shape[0] / max_samples))
     rows = rows[::step]
     mean = rows.mean(axis=0)
-    _, _, vt = np.linalg.svd(rows - mean, full_matrices=False)
+    # The principal directions as eigenvectors of the D × D scatter matrix: the same as the SVD of the
+    # (M, D) rows, in microseconds instead of the 0.2–0.5 s OpenBLAS's threaded SVD of a 4096 × 16
+    # matrix takes on a busy two-core machine (time the filter would lose).
+    centred = (rows - mean).astype(np.float64)
+    _, vectors = np.linalg.eigh(centred.T @ centred)  # eigenvalues ascending
     components = np.zeros((3, rows.shape[1]), dtype=np.float32)
-    k = min(3, vt.shape[0])
-    components[:k] = vt[:k]
+    k = min(3, vectors.shape[1])
+    components[:k] = vectors[:, ::-1][:, :k].T
     flip = np.sign(components[np.arange(3), np.abs(components).argmax(axis=1)])
     components *= np.where(flip == 0, 1.0, flip)[:, None]
     projected = (rows - mean) @ components.T
@@ -456,6 +465,9 @@ def likelihood_panel(
 ) -> np.ndarray:
     """The relative likelihood exp(α·(s − s_max)/τ_s) over the crop (inferno), north-up, with marks.
 
+    One flat cell per grid position (nearest-neighbour): honest about the grid's resolution, and ~10×
+    smaller as PNG than a smooth upsampling.
+
     Args:
         grid: the scored grid (`likelihood_grid`).
         aerial: the crop it was scored on (for the pixel mapping).
@@ -469,7 +481,7 @@ def likelihood_panel(
     scores = grid.scores.astype(np.float64)
     relative = np.exp(alpha * (scores - scores.max()) / max(tau_s, 1e-9))
     side = PANEL_SIDE_PX
-    image = _colormap(cv2.resize(relative.astype(np.float32), (side, side), interpolation=cv2.INTER_LINEAR), cv2.COLORMAP_INFERNO)
+    image = _colormap(cv2.resize(relative.astype(np.float32), (side, side), interpolation=cv2.INTER_NEAREST), cv2.COLORMAP_INFERNO)
     crop_px = aerial.crop.size_px
     crop_to_panel = side / crop_px
     T_crop_local = aerial.crop.T_crop_local

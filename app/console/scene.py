@@ -3,18 +3,31 @@
 `MapScene(server, session)` draws, in the map-local frame (UTM − `GeoMap.origin_utm`; x east, y north,
 z up, metres):
 
-- the orthophoto north-up on the ground (z = 0), as JPEG tiles of at most 4096 px (sent once);
-- the particles as ONE point cloud coloured by weight (`panels.weight_colors`), updated in place, and
-  heading ticks for the heaviest ones (one line-segments node);
-- the estimate with its heading and its 2σ position-covariance ellipse; the ground-truth pose;
-- the tracks of the estimate, the ground truth, dead reckoning (odometry from the init pose) and the
-  GPS fixes, in distinct colours; the outline of the aerial crop the particles were scored on;
-- per browser: a scale bar at the bottom-left of its view; a map panel (viser GUI) with the
-  "2D Pose Estimate" tool, fit-map / follow-robot views, layer switches, a legend and the UTM and
-  latitude / longitude of the last click.
+- the orthophoto north-up on the ground (z = 0), as JPEG tiles of at most 4096 px: a static layer of
+  the shared scene, sent once to each browser when it connects;
+- per browser (viser's client-scoped scene, so each browser gets only what it shows, at its own
+  rate): the particles as ONE point cloud coloured by weight (`panels.weight_colors`) and heading
+  ticks for the heaviest ones (one line-segments node); the estimate with its heading and its 2σ
+  position-covariance ellipse; the ground-truth pose; the tracks of the estimate, the ground truth,
+  dead reckoning (odometry from the init pose) and the GPS fixes; the outline of the aerial crop the
+  particles were scored on; a scale bar at the bottom-left of its view;
+- a map panel (viser GUI) with the "2D Pose Estimate" tool, fit-map view, the UTM and latitude /
+  longitude of the last click, a legend, and per browser a "View" folder: the link readout, the
+  most map updates a second it wants, follow-robot, and the layer switches.
 
-Updates come from `session.subscribe` snapshots, applied by one render thread at most `max_rate_hz`
-times a second; when several snapshots arrive in between only the newest is drawn.
+Bandwidth (the robot's Wi-Fi, see `app.console.bandwidth`): a browser gets an update only when its
+previous one has arrived: after each update the scene sends a lag probe (a localStorage read the
+browser answers once it has handled everything before it) and waits for the answer (or
+`probe_timeout_s`) before the next. Updates are at most the browser's chosen rate, and at most one
+per twice the smoothed round trip (`LinkMonitor.period_s`): a slow link gets fewer, newer updates
+instead of a growing backlog. A smoothed round trip over `LinkMonitor.degraded_rtt_s` shows "link
+degraded" in the browser's View folder and in the operator page (a `postMessage` from the map's
+iframe to the page). Layers switched off are not sent at all; tracks are sent in chunks of
+`track_chunk_frames` frames, of which only the chunks that changed (normally the last, growing one)
+go out again; unchanged properties are never re-sent (viser compares them).
+
+One render thread draws: snapshots from `session.subscribe` replace each other (only the newest is
+drawn), each browser's view when it is due; one probe thread per browser waits for its answers.
 
 Operator initialisation works as RViz's "2D Pose Estimate": arm the tool, press on the map where the
 robot is (the position) and drag towards where it faces (the heading); a preview arrow with the 2σ
@@ -33,23 +46,31 @@ Convention:
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import viser
+from viser import _messages as _viser_messages  # RunJavascriptMessage (see `_report_to_page`)
 
+from app.console.bandwidth import LINK_PROBE_KEY, LinkMonitor
 from app.console.panels import weight_colors, weight_ramp
 from app.console.session import Initialise
 
 __all__ = [
     "COLORS",
+    "LAYERS",
     "ClickInfo",
+    "ClientView",
     "MapScene",
+    "chunk_slices",
     "ground_to_screen",
     "meters_per_pixel",
     "nice_length_m",
@@ -79,9 +100,24 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "tool": (196, 181, 253),
     "click": (56, 189, 248),
 }
+LAYERS: dict[str, str] = {
+    "particles": "Particles",
+    "headings": "Particle headings",
+    "estimate": "Estimate + 2σ",
+    "ground_truth": "Ground truth",
+    "dead_reckoning": "Dead reckoning",
+    "gps": "GPS fixes",
+    "estimate_track": "Estimate track",
+    "crop": "Aerial crop",
+}
+"""The layer switches of a browser's view (key → label); all on by default."""
+_TRACK_LAYER = {"estimate": "estimate_track", "ground_truth": "ground_truth", "dead_reckoning": "dead_reckoning"}
 _ESTIMATE_ARROW_COLOR = (255, 255, 255)
 _TOP_VIEW_SOUTH_OFFSET = 1e-4  # fraction of the height the camera sits south of its target
-_MAX_TRACK_POINTS = 4000
+_DEFAULT_M_PER_PX = 0.5  # marker sizes for a browser whose camera has not reported yet
+_IDLE_PROBE_S = 5.0  # an idle browser's link is probed this often (the badge recovers while paused)
+_PAGE_REPORT_S = 2.0  # the operator page hears about the link at most this often (and on a change)
+_RATE_WINDOW_S = 5.0  # updates per second are counted over this window
 _POSE_TOOL_HINT = "Then press on the map at the robot's position and drag towards its heading."
 
 
@@ -185,16 +221,12 @@ def nice_length_m(max_m: float) -> float:
             return mantissa * 10**exponent
     return 10 ** (exponent - 1) * 5.0
 
-
 # ------------------------------------------------------------------------------------------ geometry helpers
 
 
 def _polyline_segments(xy: np.ndarray, z: float) -> np.ndarray:
     """(M, 2) points (NaN rows break the line) → (K, 2, 3) float32 segments between consecutive finite points."""
     xy = np.asarray(xy, dtype=np.float64)
-    if len(xy) > _MAX_TRACK_POINTS:  # long tracks: draw every k-th point (the last one always)
-        keep = np.unique(np.r_[np.arange(0, len(xy), math.ceil(len(xy) / _MAX_TRACK_POINTS)), len(xy) - 1])
-        xy = xy[keep]
     finite = np.isfinite(xy).all(axis=1)
     pair = finite[:-1] & finite[1:]
     a, b = xy[:-1][pair], xy[1:][pair]
@@ -202,6 +234,27 @@ def _polyline_segments(xy: np.ndarray, z: float) -> np.ndarray:
     out[:, 0, :2], out[:, 1, :2] = a, b
     out[:, :, 2] = z
     return out
+
+
+def chunk_slices(num_points: int, chunk: int, *, overlap: int = 1) -> list[slice]:
+    """The chunks a track of `num_points` points is drawn in: point ranges of `chunk` steps each.
+
+    Chunk i covers points ``[i·chunk, (i+1)·chunk + overlap)`` (clipped to the track), so with
+    ``overlap=1`` consecutive chunks share their end point and the line has no gaps; a track that
+    grows changes only its last chunk (or adds one).
+
+    Args:
+        num_points: points in the track (M ≥ 0).
+        chunk: steps per chunk (≥ 1).
+        overlap: points a chunk repeats from the next (1 for lines, 0 for point sets).
+
+    Returns:
+        The slices, in order.
+    """
+    if chunk < 1 or overlap < 0:
+        raise ValueError(f"chunk must be ≥ 1 and overlap ≥ 0, got {chunk}, {overlap}")
+    count = math.ceil((num_points - overlap) / chunk) if num_points > overlap else 0
+    return [slice(i * chunk, min((i + 1) * chunk + overlap, num_points)) for i in range(count)]
 
 
 def _arrow_segments(xy: np.ndarray, yaw_rad: float, length_m: float, z: float) -> np.ndarray:
@@ -235,6 +288,80 @@ def _square_segments(corners_xy: np.ndarray, z: float) -> np.ndarray:
     return _polyline_segments(closed, z)
 
 
+@dataclass(frozen=True)
+class _Geometry:
+    """What a snapshot draws, in map-local metres, computed once per snapshot for every browser.
+
+    Attributes:
+        version, frame_index: the snapshot's.
+        particles: (N, 3) float32 ground points, or None; colors: (N, 3) uint8.
+        top_xy, top_yaw, top_colors: the heaviest particles (heaviest last): (K, 2), (K,), (K, 3).
+        estimate: (x, y, θ) or None; cov_xy: (2, 2) or None (not finite). gt: (x, y, θ) or None.
+        tracks: track key → (M, 2) float64 points (NaN where unknown), or None before initialisation.
+        gps: (M, 2) float64 fixes (NaN rows: none that frame), or None.
+        crop: (4, 2) corners of the aerial crop, or None.
+    """
+
+    version: int | None
+    frame_index: int | None
+    particles: np.ndarray | None
+    colors: np.ndarray | None
+    top_xy: np.ndarray | None
+    top_yaw: np.ndarray | None
+    top_colors: np.ndarray | None
+    estimate: np.ndarray | None
+    cov_xy: np.ndarray | None
+    gt: np.ndarray | None
+    tracks: dict[str, np.ndarray | None]
+    gps: np.ndarray | None
+    crop: np.ndarray | None
+
+
+def _geometry(snapshot: Any, origin_utm: np.ndarray, top_particles: int) -> _Geometry:
+    result = None if snapshot is None else snapshot.result
+    particles = colors = top_xy = top_yaw = top_colors = None
+    if result is not None and result.particles is not None:
+        poses = result.particles.poses.detach().cpu().double().numpy()  # (N, 3) map-local
+        log_w = result.particles.log_weights.detach().cpu().double().numpy()
+        particles = np.concatenate([poses[:, :2], np.full((len(poses), 1), _Z_PARTICLES)], axis=1).astype(np.float32)
+        colors = weight_colors(log_w)
+        top = np.argsort(log_w)[-top_particles:]
+        top_xy, top_yaw, top_colors = poses[top, :2], poses[top, 2], colors[top]
+    estimate = cov_xy = None
+    if result is not None:
+        pose = np.asarray(result.pose_utm, dtype=np.float64)
+        estimate = np.array([*(pose[:2] - origin_utm), pose[2]])
+        cov = np.asarray(result.covariance, dtype=np.float64)[:2, :2]
+        cov_xy = cov if np.isfinite(cov).all() else None
+    frame = None if snapshot is None else snapshot.frame
+    gt_utm = result.gt_pose_utm if result is not None else getattr(frame, "gt_pose_utm", None)
+    gt = None
+    if gt_utm is not None:
+        g = np.asarray(gt_utm, dtype=np.float64)
+        gt = np.array([*(g[:2] - origin_utm), g[2]])
+    history = None if snapshot is None else snapshot.history
+    tracks: dict[str, np.ndarray | None] = dict.fromkeys(_TRACK_LAYER)
+    gps = None
+    if history is not None and len(history.t):
+        tracks = {
+            "estimate": np.asarray(history.est_utm)[:, :2] - origin_utm,
+            "ground_truth": np.asarray(history.gt_utm)[:, :2] - origin_utm,
+            "dead_reckoning": np.asarray(history.odom_utm)[:, :2] - origin_utm,
+        }
+        gps = np.asarray(history.gps_utm)[:, :2] - origin_utm
+    crop = None
+    aerial = None if snapshot is None else snapshot.aerial
+    if aerial is not None:
+        s = float(aerial.crop.size_px)
+        crop = aerial.crop.crop_to_local(np.array([[0.0, 0.0], [s, 0.0], [s, s], [0.0, s]]))
+    return _Geometry(
+        version=None if snapshot is None else snapshot.version,
+        frame_index=None if snapshot is None else snapshot.frame_index,
+        particles=particles, colors=colors, top_xy=top_xy, top_yaw=top_yaw, top_colors=top_colors,
+        estimate=estimate, cov_xy=cov_xy, gt=gt, tracks=tracks, gps=gps, crop=crop,
+    )
+
+
 # ------------------------------------------------------------------------------------------ the scene
 
 
@@ -265,12 +392,56 @@ class ClickInfo:
         )
 
 
-@dataclass
-class _ClientView:
-    """What the scene keeps per browser: its metres per pixel and its scale bar."""
+class ClientView:
+    """One browser's map view: what it asked for, the scene nodes it has, and its link.
 
-    m_per_px: float = math.nan
-    bar_key: tuple[float, float, float, float] | None = None
+    Created by `MapScene` when a browser connects (read it with `MapScene.view`; change its settings
+    with `MapScene.set_view`). Its mutable state belongs to the scene's render thread and the
+    browser's probe thread, under the scene's lock.
+
+    Attributes:
+        client: viser's handle of the browser.
+        link: the `LinkMonitor` of its lag probes.
+        layers: layer key (`LAYERS`) → shown. Hidden layers are not sent.
+        max_rate_hz: the most map updates a second it asked for.
+        follow: its camera follows the estimate.
+        drawn_version: version of the snapshot it was last sent (None: none yet).
+        draws: updates sent to it.
+        m_per_px: ground metres per screen pixel of its view (NaN until its camera reports).
+        nodes: its client-scoped scene nodes by role (particles, headings, estimate, ellipse, gt,
+            crop, and the track groups track_<key>, gps).
+        chunks: track key (and "gps") → the chunk nodes drawn so far, in order.
+    """
+
+    def __init__(self, client: viser.ClientHandle, link: LinkMonitor, *, max_rate_hz: float) -> None:
+        self.client = client
+        self.link = link
+        self.layers: dict[str, bool] = dict.fromkeys(LAYERS, True)
+        self.max_rate_hz = float(max_rate_hz)
+        self.follow = False
+        self.drawn_version: int | None = None
+        self.draws = 0
+        self.m_per_px = math.nan
+        self.nodes: dict[str, Any] = {}
+        self.chunks: dict[str, list[Any]] = {key: [] for key in (*_TRACK_LAYER, "gps")}
+        self.closed = False
+        self.dirty = True  # draw even if the snapshot did not change (settings, zoom, link state)
+        self.in_flight = False  # an update (or idle probe) is waiting for its probe's answer
+        self.next_due = 0.0
+        self.probe_sent_at = 0.0
+        self.last_probe = -math.inf
+        self.probe_wanted = threading.Event()
+        self.draw_times: deque[float] = deque(maxlen=256)
+        self.drawn_m_per_px = math.nan
+        self.bar_key: tuple[float, float, float, float] | None = None
+        self.page_report: tuple[float, bool] = (-math.inf, False)  # (when, degraded) last told the page
+        self.gui: dict[str, Any] = {}
+
+    @property
+    def updates_per_s(self) -> float:
+        """Updates sent over the last few seconds, per second."""
+        now = time.monotonic()
+        return sum(now - t <= _RATE_WINDOW_S for t in self.draw_times) / _RATE_WINDOW_S
 
 
 class MapScene:
@@ -279,18 +450,18 @@ class MapScene:
     Args:
         server: the console's viser server.
         session: the `ConsoleSession`: `geomap`, `snapshot()`, `subscribe(callback)`, `submit(command)`.
-        max_rate_hz: most scene updates per second.
+        max_rate_hz: the most map updates a second a browser can ask for.
+        default_rate_hz: what a browser gets until it asks otherwise.
         tile_px: side of the orthophoto tiles (≤ 4096, the texture limit of common GPUs).
         max_display_px: the orthophoto is downsampled for display when its longer side exceeds this.
         top_particles: particles that get a heading tick (the heaviest).
+        track_chunk_frames: frames per track chunk (see `chunk_slices`).
+        probe_timeout_s: how long an update waits for its lag probe's answer before the next may go.
+        degraded_rtt_s, recovered_rtt_s: the `LinkMonitor` thresholds of "link degraded".
 
     Attributes:
         last_click: the last click on the map (`ClickInfo`), or None.
         pose_tool_armed: the "2D Pose Estimate" tool waits for a drag.
-        layers: the map panel's layer switches (viser checkboxes) by name: particles, headings,
-            estimate, ground_truth, dead_reckoning, gps, estimate_track, crop.
-        applied_version: the version of the snapshot drawn last (None before the first).
-        draws: how many times the scene was drawn (at most `max_rate_hz` per second).
     """
 
     def __init__(
@@ -299,33 +470,43 @@ class MapScene:
         session: Any,
         *,
         max_rate_hz: float = 10.0,
+        default_rate_hz: float = 5.0,
         tile_px: int = 2048,
         max_display_px: int = 8192,
         top_particles: int = 20,
+        track_chunk_frames: int = 32,
+        probe_timeout_s: float = 3.0,
+        degraded_rtt_s: float = 0.5,
+        recovered_rtt_s: float = 0.25,
     ) -> None:
         if not 0 < tile_px <= 4096:
             raise ValueError(f"tile_px must be in (0, 4096], got {tile_px}")
-        if not max_rate_hz > 0:
-            raise ValueError(f"max_rate_hz must be positive, got {max_rate_hz}")
+        if not 0 < default_rate_hz <= max_rate_hz:
+            raise ValueError(f"need 0 < default_rate_hz ≤ max_rate_hz, got {default_rate_hz}, {max_rate_hz}")
+        if track_chunk_frames < 1 or not probe_timeout_s > 0:
+            raise ValueError(f"track_chunk_frames must be ≥ 1 and probe_timeout_s > 0, got {track_chunk_frames}, "
+                             f"{probe_timeout_s}")
+        LinkMonitor(degraded_rtt_s=degraded_rtt_s, recovered_rtt_s=recovered_rtt_s)  # check the thresholds now
         self.server = server
         self.session = session
-        self.period_s = 1.0 / float(max_rate_hz)
+        self.max_rate_hz = float(max_rate_hz)
+        self.default_rate_hz = float(default_rate_hz)
         self.tile_px = int(tile_px)
         self.max_display_px = int(max_display_px)
         self.top_particles = int(top_particles)
+        self.track_chunk_frames = int(track_chunk_frames)
+        self.probe_timeout_s = float(probe_timeout_s)
+        self._link_thresholds = (float(degraded_rtt_s), float(recovered_rtt_s))
         self.last_click: ClickInfo | None = None
         self.pose_tool_armed = False
-        self.applied_version: int | None = None
-        self.draws = 0
 
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
-        self._pending: Any = None
-        self._redraw = False
+        self._latest: Any = None
         self._stopped = False
-        self._views: dict[int, _ClientView] = {}
-        self._m_per_px = 0.5
-        self._drawn_m_per_px = math.nan
+        self._views: dict[int, ClientView] = {}
+        self._probe_threads: list[threading.Thread] = []
+        self._geometry_cache: _Geometry | None = None
         self._drag_start: np.ndarray | None = None
         self._geomap: Any = None
         self._tiles: list[viser.ImageHandle] = []
@@ -333,67 +514,217 @@ class MapScene:
         server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False, brand_color=(56, 189, 248))
         server.scene.set_up_direction("+z")
         server.scene.world_axes.visible = False
-        self._make_nodes()
+        self._make_tool_nodes()
         self._make_gui()
         self._load_map(session.geomap)
-        server.on_client_connect(self._on_client_connect)
-        server.on_client_disconnect(lambda client: self._views.pop(client.client_id, None))
-        for client in server.get_clients().values():
-            self._on_client_connect(client)
 
         self._unsubscribe = session.subscribe(self._on_snapshot)
         self._on_snapshot(session.snapshot())  # after subscribing: no snapshot can slip between the two
         self._thread = threading.Thread(target=self._run, name="map-scene", daemon=True)
         self._thread.start()
+        server.on_client_connect(self._on_client_connect)  # also runs for browsers connected already
+        server.on_client_disconnect(self._on_client_disconnect)
 
     # ------------------------------------------------------------------------------------ lifecycle
 
     def close(self) -> None:
-        """Stop following the session (unsubscribe, stop the render thread)."""
+        """Stop following the session (unsubscribe, stop the render and probe threads)."""
         self._unsubscribe()
         with self._wake:
             self._stopped = True
+            for view in self._views.values():
+                view.probe_wanted.set()
             self._wake.notify_all()
         self._thread.join(timeout=5.0)
+        for thread in self._probe_threads:
+            thread.join(timeout=1.0)
+
+    def view(self, client_id: int) -> ClientView | None:
+        """The view of a connected browser (by viser client id), or None."""
+        with self._lock:
+            return self._views.get(client_id)
+
+    @property
+    def views(self) -> dict[int, ClientView]:
+        """The views of the connected browsers by viser client id (a copy of the mapping)."""
+        with self._lock:
+            return dict(self._views)
+
+    @property
+    def applied_version(self) -> int | None:
+        """The newest snapshot version drawn to any browser (None before the first)."""
+        versions = [v.drawn_version for v in self.views.values() if v.drawn_version is not None]
+        return max(versions) if versions else None
+
+    def set_view(
+        self,
+        client_id: int,
+        *,
+        layers: dict[str, bool] | None = None,
+        max_rate_hz: float | None = None,
+        follow: bool | None = None,
+    ) -> None:
+        """Change what one browser's view shows (as its View folder does).
+
+        Args:
+            client_id: the browser (viser client id).
+            layers: layer key (`LAYERS`) → shown, for the layers to change.
+            max_rate_hz: its most map updates a second (0 < rate ≤ `max_rate_hz`).
+            follow: its camera follows the estimate.
+
+        Raises:
+            KeyError: no such browser, or an unknown layer. ValueError: a rate out of range.
+        """
+        if max_rate_hz is not None and not 0 < max_rate_hz <= self.max_rate_hz:
+            raise ValueError(f"max_rate_hz must be in (0, {self.max_rate_hz:g}], got {max_rate_hz}")
+        unknown = set(layers or ()) - set(LAYERS)
+        if unknown:
+            raise KeyError(f"unknown layers {sorted(unknown)}; layers: {', '.join(LAYERS)}")
+        with self._wake:
+            view = self._views.get(client_id)
+            if view is None:
+                raise KeyError(f"no browser with client id {client_id}")
+            view.layers.update({k: bool(v) for k, v in (layers or {}).items()})
+            if max_rate_hz is not None:
+                view.max_rate_hz = float(max_rate_hz)
+                view.next_due = min(view.next_due, time.monotonic() + 1.0 / view.max_rate_hz)
+            if follow is not None:
+                view.follow = bool(follow)
+            view.dirty = True
+            self._wake.notify_all()
+        gui = view.gui  # keep its widgets in step (no-ops when the change came from them)
+        for key, on in (layers or {}).items():
+            gui[f"layer_{key}"].value = bool(on)
+        if max_rate_hz is not None:
+            gui["rate"].value = float(max_rate_hz)
+        if follow is not None:
+            gui["follow"].value = bool(follow)
 
     def _on_snapshot(self, snapshot: Any) -> None:
         """Subscriber (the session's worker thread): keep only the newest snapshot and wake the renderer."""
         with self._wake:
-            if self._pending is None or snapshot.version >= self._pending.version:
-                self._pending = snapshot
+            if self._latest is None or snapshot.version >= self._latest.version:
+                self._latest = snapshot
             self._wake.notify_all()
 
-    def _request_redraw(self) -> None:
+    def _mark_dirty(self, view: ClientView) -> None:
         with self._wake:
-            self._redraw = True
+            view.dirty = True
             self._wake.notify_all()
+
+    # ------------------------------------------------------------------------------------ scheduling
 
     def _run(self) -> None:
-        last = -math.inf
-        current = None
         while True:
             with self._wake:
-                while not self._stopped and self._pending is None and not self._redraw:
-                    self._wake.wait()
                 if self._stopped:
                     return
-            delay = last + self.period_s - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)  # throttle; snapshots arriving meanwhile replace the pending one
-            with self._wake:
-                if self._pending is not None:
-                    current, self._pending = self._pending, None
-                self._redraw = False
-            last = time.monotonic()
+                draws, probes, wait_s = self._schedule(time.monotonic())
+                if not draws and not probes:
+                    self._wake.wait(wait_s)
+                    continue
+                snapshot = self._latest
+            for view in probes:
+                view.probe_sent_at = time.monotonic()
+                view.probe_wanted.set()
+            if not draws:
+                continue
             try:
-                self._apply(current)
+                if self.session.geomap is not self._geomap:
+                    self._load_map(self.session.geomap)
+                geometry = self._geometry_of(snapshot)
             except Exception:  # the view must survive a bad snapshot; the session reports its own errors
-                _log.exception("map scene: drawing snapshot %s failed", getattr(current, "version", None))
+                _log.exception("map scene: snapshot %s could not be drawn", getattr(snapshot, "version", None))
+                geometry = None
+            for view in draws:
+                try:
+                    if geometry is not None:
+                        self._draw(view, geometry)
+                except Exception:  # a browser that left mid-draw, or a bad snapshot
+                    if not view.closed:
+                        _log.exception("map scene: drawing version %s failed", geometry.version)
+                finally:
+                    view.probe_sent_at = time.monotonic()
+                    view.probe_wanted.set()  # the probe thread clears `in_flight` on its answer
 
-    # ------------------------------------------------------------------------------------ static layers
+    def _schedule(self, now: float) -> tuple[list[ClientView], list[ClientView], float | None]:
+        """(views to draw now, idle views to probe now, seconds until the next is due or None); under the lock.
 
-    def _make_nodes(self) -> None:
-        scene = self.server.scene
+        Views returned are marked in flight: nothing more is sent to them until their probe answers.
+        """
+        latest = None if self._latest is None else self._latest.version
+        draws, probes, wait_s = [], [], None
+        for view in self._views.values():
+            if view.in_flight or view.closed:
+                continue
+            if view.dirty or view.drawn_version != latest:
+                at, target = view.next_due, draws
+            else:
+                at, target = view.last_probe + _IDLE_PROBE_S, probes
+            if at <= now:
+                view.in_flight = True
+                if target is draws:
+                    view.dirty = False
+                    view.next_due = now + view.link.period_s(view.max_rate_hz)
+                target.append(view)
+            else:
+                wait_s = at - now if wait_s is None else min(wait_s, at - now)
+        return draws, probes, wait_s
+
+    def _probe_loop(self, view: ClientView) -> None:
+        """One browser's probe thread: answer each update's probe, feed its `LinkMonitor`."""
+        client = view.client
+        while True:
+            view.probe_wanted.wait()
+            view.probe_wanted.clear()
+            if self._stopped or view.closed or client.client_id not in self.server.get_clients():
+                return
+            timed_out = False
+            try:
+                client.local_storage.get_item(LINK_PROBE_KEY, timeout=self.probe_timeout_s)
+            except TimeoutError:
+                timed_out = True
+            except RuntimeError:  # left (or its browser refuses localStorage: it still answered)
+                if client.client_id not in self.server.get_clients():
+                    return
+            now = time.monotonic()
+            with self._wake:
+                if view.link.record(now - view.probe_sent_at, timed_out=timed_out):
+                    view.dirty = True  # show the new link state
+                view.last_probe = now
+                view.in_flight = False
+                self._wake.notify_all()
+
+    # ------------------------------------------------------------------------------------ browsers
+
+    def _on_client_connect(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            if client.client_id in self._views or self._stopped:
+                return
+        degraded, recovered = self._link_thresholds
+        view = ClientView(client, LinkMonitor(degraded_rtt_s=degraded, recovered_rtt_s=recovered),
+                          max_rate_hz=self.default_rate_hz)
+        self._make_view_nodes(view)
+        self._make_view_gui(view)
+        client.camera.on_update(self._on_camera_update)
+        thread = threading.Thread(target=self._probe_loop, args=(view,), name=f"map-probe-{client.client_id}",
+                                  daemon=True)
+        with self._wake:
+            self._views[client.client_id] = view
+            self._probe_threads = [t for t in self._probe_threads if t.is_alive()] + [thread]
+            self._wake.notify_all()
+        thread.start()
+
+    def _on_client_disconnect(self, client: viser.ClientHandle) -> None:
+        with self._wake:
+            view = self._views.pop(client.client_id, None)
+            if view is not None:
+                view.closed = True
+                view.probe_wanted.set()
+
+    def _make_view_nodes(self, view: ClientView) -> None:
+        """The browser's own (client-scoped) nodes, hidden until the first update."""
+        scene = view.client.scene
         empty_segments = np.zeros((1, 2, 3), dtype=np.float32)
         empty_points = np.zeros((1, 3), dtype=np.float32)
 
@@ -402,33 +733,66 @@ class MapScene:
                 name, empty_segments, color, thickness=thickness, thickness_units="screen", visible=False
             )
 
-        self._crop = lines("/overlay/crop", COLORS["crop"], 1.5)
-        self._tracks = {
-            key: lines(f"/overlay/tracks/{key}", COLORS[key], 2.0)
-            for key in ("dead_reckoning", "ground_truth", "estimate")
-        }
-        self._gps = scene.add_point_cloud(
-            "/overlay/tracks/gps", empty_points, COLORS["gps"], point_size=0.6, point_shape="circle",
-            precision="float32", point_shading="flat", visible=False,
-        )
-        self._particles = scene.add_point_cloud(
+        nodes = view.nodes
+        nodes["crop"] = lines("/overlay/crop", COLORS["crop"], 1.5)
+        for key in ("dead_reckoning", "ground_truth", "estimate"):
+            nodes[f"track_{key}"] = scene.add_frame(f"/overlay/tracks/{key}", show_axes=False, visible=False)
+        nodes["gps"] = scene.add_frame("/overlay/tracks/gps", show_axes=False, visible=False)
+        nodes["particles"] = scene.add_point_cloud(
             "/overlay/particles", empty_points, (255, 255, 255), point_size=0.4, point_shape="circle",
             precision="float32", point_shading="flat", visible=False,
         )
-        self._headings = lines("/overlay/particle_headings", (255, 255, 255), 1.2)
-        self._gt_pose = lines("/overlay/gt_pose", COLORS["ground_truth"], 3.0)
-        self._ellipse = lines("/overlay/estimate_2sigma", _ESTIMATE_ARROW_COLOR, 2.0)
-        self._estimate = lines("/overlay/estimate_pose", _ESTIMATE_ARROW_COLOR, 3.5)
+        nodes["headings"] = lines("/overlay/particle_headings", (255, 255, 255), 1.2)
+        nodes["gt"] = lines("/overlay/gt_pose", COLORS["ground_truth"], 3.0)
+        nodes["ellipse"] = lines("/overlay/estimate_2sigma", _ESTIMATE_ARROW_COLOR, 2.0)
+        nodes["estimate"] = lines("/overlay/estimate_pose", _ESTIMATE_ARROW_COLOR, 3.5)
+
+    def _make_view_gui(self, view: ClientView) -> None:
+        """The browser's own widgets in the View folder: link readout, rate, follow, layers."""
+        gui = view.client.gui
+        cid = view.client.client_id
+        with self._view_folder:
+            view.gui["status"] = gui.add_html(_status_html(view, None, None))
+            rate = gui.add_slider("Map updates /s", min=0.5, max=self.max_rate_hz, step=0.5,
+                                  initial_value=self.default_rate_hz,
+                                  hint="The most map updates a second this browser gets (fewer on a slow link).")
+            rate.on_update(lambda _: self._from_widget(cid, max_rate_hz=float(rate.value)))
+            view.gui["rate"] = rate
+            follow = gui.add_checkbox("Follow robot", False, hint="Keep the estimate in the centre of the view.")
+            follow.on_update(lambda _: self._from_widget(cid, follow=bool(follow.value)))
+            view.gui["follow"] = follow
+            with gui.add_folder("Layers", expand_by_default=False):
+                for key, label in LAYERS.items():
+                    box = gui.add_checkbox(label, True, hint="Hidden layers are not sent to this browser.")
+                    box.on_update(lambda _, key=key, box=box: self._from_widget(cid, layers={key: bool(box.value)}))
+                    view.gui[f"layer_{key}"] = box
+
+    def _from_widget(self, client_id: int, **change: Any) -> None:
+        with contextlib.suppress(KeyError):  # the browser left meanwhile
+            self.set_view(client_id, **change)
+
+    # ------------------------------------------------------------------------------------ static layers
+
+    def _make_tool_nodes(self) -> None:
+        """The shared nodes of the pose tool and the click mark (seen by every browser)."""
+        scene = self.server.scene
+        empty = np.zeros((1, 2, 3), dtype=np.float32)
+
+        def lines(name: str, color, thickness: float) -> viser.LineSegmentsHandle:
+            return scene.add_line_segments(name, empty, color, thickness=thickness, thickness_units="screen",
+                                           visible=False)
+
         self._preview = lines("/tool/preview", COLORS["tool"], 3.0)
         self._preview_ring = lines("/tool/preview_spread", COLORS["tool"], 1.5)
         self._click_mark = lines("/tool/click", COLORS["click"], 2.0)
 
     def _load_map(self, geomap: Any) -> None:
-        """(Re)send the orthophoto tiles (once per map)."""
+        """(Re)send the orthophoto tiles (once per map; viser replays them to each browser that connects)."""
         for tile in self._tiles:
             tile.remove()
         self._tiles = []
         self._geomap = geomap
+        self._geometry_cache = None
         image = np.asarray(geomap.image)
         height, width = image.shape[:2]
         step = max(1, math.ceil(max(height, width) / self.max_display_px))  # display decimation
@@ -472,7 +836,7 @@ class MapScene:
         tan_half = math.tan(fov_rad / 2.0)
         return 1.05 * max((north - south) / 2.0 / tan_half, (east - west) / 2.0 / (tan_half * max(aspect, 1e-3)))
 
-    # ------------------------------------------------------------------------------------ GUI
+    # ------------------------------------------------------------------------------------ shared GUI
 
     def _make_gui(self) -> None:
         gui = self.server.gui
@@ -483,26 +847,9 @@ class MapScene:
             self._pose_button.on_click(lambda _: self.arm_pose_tool(not self.pose_tool_armed))
             fit = gui.add_button("Fit map", icon=viser.Icon.ARROWS_MAXIMIZE, hint="Top-down view of the whole map.")
             fit.on_click(lambda event: self.fit_map(event.client))
-            self._follow = gui.add_checkbox("Follow robot", False, hint="Keep the estimate in the centre of the view.")
-            self._follow.on_update(lambda _: self._request_redraw())
             self._click_text = gui.add_markdown("**Last click** — click on the map")
-        with gui.add_folder("Layers", expand_by_default=False):
-            self.layers = {
-                key: gui.add_checkbox(label, True)
-                for key, label in (
-                    ("particles", "Particles"),
-                    ("headings", "Particle headings"),
-                    ("estimate", "Estimate + 2σ"),
-                    ("ground_truth", "Ground truth"),
-                    ("dead_reckoning", "Dead reckoning"),
-                    ("gps", "GPS fixes"),
-                    ("estimate_track", "Estimate track"),
-                    ("crop", "Aerial crop"),
-                )
-            }
-            for checkbox in self.layers.values():
-                checkbox.on_update(lambda _: self._request_redraw())
-        with gui.add_folder("Legend", expand_by_default=True):
+        self._view_folder = gui.add_folder("View", expand_by_default=True)  # filled per browser
+        with gui.add_folder("Legend", expand_by_default=False):
             gui.add_html(_legend_html())
 
     def arm_pose_tool(self, armed: bool = True) -> None:
@@ -533,24 +880,7 @@ class MapScene:
 
     def _ready_clients(self) -> list[viser.ClientHandle]:
         """The browsers whose camera state has arrived (a new one reports it shortly after connecting)."""
-        return [
-            c for c in self.server.get_clients().values()
-            if math.isfinite(self._views.get(c.client_id, _ClientView()).m_per_px)
-        ]
-
-    @property
-    def following(self) -> bool:
-        """The views follow the estimate."""
-        return bool(self._follow.value)
-
-    @following.setter
-    def following(self, value: bool) -> None:
-        self._follow.value = bool(value)
-        self._request_redraw()
-
-    def _on_client_connect(self, client: viser.ClientHandle) -> None:
-        self._views[client.client_id] = _ClientView()
-        client.camera.on_update(self._on_camera_update)
+        return [v.client for v in self.views.values() if math.isfinite(v.m_per_px)]
 
     # ------------------------------------------------------------------------------------ pointer
 
@@ -563,7 +893,9 @@ class MapScene:
         info = ClickInfo(ground, geomap.local_to_utm(ground), float(lat), float(lon), geomap.zone)
         self.last_click = info
         self._click_text.content = info.markdown()
-        r = 6.0 * self._m_per_px
+        view = self.view(event.client.client_id) if event.client is not None else None
+        m_px = view.m_per_px if view is not None and math.isfinite(view.m_per_px) else _DEFAULT_M_PER_PX
+        r = 6.0 * m_px
         cross = np.array(
             [[[ground[0] - r, ground[1], _Z_TOOL], [ground[0] + r, ground[1], _Z_TOOL]],
              [[ground[0], ground[1] - r, _Z_TOOL], [ground[0], ground[1] + r, _Z_TOOL]]],
@@ -633,7 +965,7 @@ class MapScene:
     # ------------------------------------------------------------------------------------ camera
 
     def _on_camera_update(self, camera: viser.CameraHandle) -> None:
-        view = self._views.get(camera.client.client_id)
+        view = self.view(camera.client.client_id)
         if view is None or not camera.image_height:
             return
         if not math.isfinite(view.m_per_px):  # the first report of a new browser: show it the whole map
@@ -645,13 +977,12 @@ class MapScene:
         if not 0.5 < camera.near / near < 2.0:
             camera.near = near
         view.m_per_px = meters_per_pixel(distance, camera.fov, camera.image_height)
-        self._m_per_px = view.m_per_px
         self._update_scale_bar(camera, view)
-        drawn = self._drawn_m_per_px
+        drawn = view.drawn_m_per_px
         if not math.isfinite(drawn) or abs(math.log(view.m_per_px / drawn)) > math.log(1.3):
-            self._request_redraw()  # marker sizes follow the zoom
+            self._mark_dirty(view)  # marker sizes follow the zoom
 
-    def _update_scale_bar(self, camera: viser.CameraHandle, view: _ClientView) -> None:
+    def _update_scale_bar(self, camera: viser.CameraHandle, view: ClientView) -> None:
         """A bar of a round length at the bottom-left of this browser's view (its own scene nodes)."""
         position, wxyz, fov, aspect = np.asarray(camera.position), np.asarray(camera.wxyz), camera.fov, camera.aspect
         left = screen_to_ground(position, wxyz, fov, aspect, np.array([0.04, 0.95]))
@@ -682,116 +1013,169 @@ class MapScene:
 
     # ------------------------------------------------------------------------------------ drawing
 
-    def _apply(self, snapshot: Any) -> None:
-        """Draw one snapshot (the render thread), as one atomic update of the browsers' scenes."""
-        if self.session.geomap is not self._geomap:
-            self._load_map(self.session.geomap)
-        origin = np.asarray(self._geomap.origin_utm, dtype=np.float64)
-        m_px = self._m_per_px
-        self._drawn_m_per_px = m_px
-        on = {key: bool(box.value) for key, box in self.layers.items()}
-        result = None if snapshot is None else snapshot.result
-        with self.server.atomic():
-            self._draw_particles(result, on, m_px)
-            self._draw_poses(result, None if snapshot is None else snapshot.frame, origin, on, m_px)
-            self._draw_tracks(None if snapshot is None else snapshot.history, origin, on, m_px)
-            self._draw_crop(None if snapshot is None else snapshot.aerial, on)
-        if result is not None and self.following:
-            estimate = np.asarray(result.pose_utm[:2], dtype=np.float64) - origin
-            for client in self._ready_clients():
+    def _geometry_of(self, snapshot: Any) -> _Geometry:
+        cached = self._geometry_cache
+        version = None if snapshot is None else snapshot.version
+        if cached is None or cached.version != version:
+            cached = _geometry(snapshot, np.asarray(self._geomap.origin_utm, dtype=np.float64), self.top_particles)
+            self._geometry_cache = cached
+        return cached
+
+    def _draw(self, view: ClientView, g: _Geometry) -> None:
+        """Send one browser the snapshot's geometry, as one atomic update (the render thread)."""
+        with self._lock:
+            layers = dict(view.layers)
+            follow = view.follow
+        m_px = view.m_per_px if math.isfinite(view.m_per_px) else _DEFAULT_M_PER_PX
+        client = view.client
+        with client.atomic():
+            self._draw_particles(view, g, layers, m_px)
+            self._draw_poses(view, g, layers, m_px)
+            self._draw_tracks(view, g, layers, m_px)
+            self._draw_crop(view, g, layers)
+            if follow and g.estimate is not None and math.isfinite(view.m_per_px):
                 camera = client.camera
+                target = np.array([g.estimate[0], g.estimate[1], 0.0])
                 offset = np.asarray(camera.position) - np.asarray(camera.look_at)
-                _set_camera(camera, np.array([*estimate, 0.0]) + offset, np.array([*estimate, 0.0]))
-        self.applied_version = None if snapshot is None else snapshot.version
-        self.draws += 1
+                _set_camera(camera, target + offset, target)
+            view.draw_times.append(time.monotonic())
+            view.gui["status"].content = _status_html(view, g.version, g.frame_index)
+            self._report_to_page(view)
+        view.drawn_version = g.version
+        view.drawn_m_per_px = m_px
+        view.draws += 1
 
-    def _draw_particles(self, result: Any, on: dict[str, bool], m_px: float) -> None:
-        particles = None if result is None else result.particles
-        if particles is None:
-            self._particles.visible = self._headings.visible = False
-            return
-        poses = particles.poses.detach().cpu().double().numpy()  # (N, 3) map-local
-        log_w = particles.log_weights.detach().cpu().double().numpy()
-        points = np.concatenate([poses[:, :2], np.full((len(poses), 1), _Z_PARTICLES)], axis=1).astype(np.float32)
-        self._particles.points = points
-        self._particles.colors = weight_colors(log_w)
-        self._particles.point_size = max(0.25, 4.0 * m_px)
-        self._particles.visible = on["particles"]
-        top = np.argsort(log_w)[-self.top_particles :]
-        length = max(1.0, 14.0 * m_px)
-        starts = poses[top, :2]
-        ends = starts + length * np.stack([np.cos(poses[top, 2]), np.sin(poses[top, 2])], axis=1)
-        segments = np.zeros((len(top), 2, 3), dtype=np.float32)
-        segments[:, 0, :2], segments[:, 1, :2], segments[:, :, 2] = starts, ends, _Z_PARTICLES
-        colors = np.repeat(weight_colors(log_w)[top][:, None, :], 2, axis=1)
-        self._headings.points = segments
-        self._headings.colors = colors
-        self._headings.visible = on["headings"] and on["particles"]
+    def _draw_particles(self, view: ClientView, g: _Geometry, on: dict[str, bool], m_px: float) -> None:
+        cloud, ticks = view.nodes["particles"], view.nodes["headings"]
+        shown = on["particles"] and g.particles is not None
+        if shown:
+            cloud.points = g.particles
+            cloud.colors = g.colors
+            cloud.point_size = max(0.25, 4.0 * m_px)
+        cloud.visible = shown
+        shown = shown and on["headings"]
+        if shown:
+            length = max(1.0, 14.0 * m_px)
+            ends = g.top_xy + length * np.stack([np.cos(g.top_yaw), np.sin(g.top_yaw)], axis=1)
+            segments = np.zeros((len(g.top_xy), 2, 3), dtype=np.float32)
+            segments[:, 0, :2], segments[:, 1, :2], segments[:, :, 2] = g.top_xy, ends, _Z_PARTICLES
+            ticks.points = segments
+            ticks.colors = np.repeat(g.top_colors[:, None, :], 2, axis=1)
+        ticks.visible = shown
 
-    def _draw_poses(self, result: Any, frame: Any, origin: np.ndarray, on: dict[str, bool], m_px: float) -> None:
+    def _draw_poses(self, view: ClientView, g: _Geometry, on: dict[str, bool], m_px: float) -> None:
         """The estimate (arrow, 2σ ellipse) and the ground truth of the frame shown (also before initialisation)."""
-        if result is None:
-            self._estimate.visible = self._ellipse.visible = False
-        else:
-            estimate = np.asarray(result.pose_utm, dtype=np.float64)
-            xy = estimate[:2] - origin
-            self._estimate.points = _arrow_segments(xy, float(estimate[2]), max(3.0, 36.0 * m_px), _Z_POSES)
-            self._estimate.visible = on["estimate"]
-            cov = np.asarray(result.covariance, dtype=np.float64)[:2, :2]
-            if np.isfinite(cov).all():
-                self._ellipse.points = _ring_segments(xy, cov, 2.0, _Z_POSES)
-                self._ellipse.visible = on["estimate"]
-            else:
-                self._ellipse.visible = False
-        gt_utm = result.gt_pose_utm if result is not None else getattr(frame, "gt_pose_utm", None)
-        if gt_utm is None:
-            self._gt_pose.visible = False
-            return
-        gt = np.asarray(gt_utm, dtype=np.float64)
-        gt_xy = gt[:2] - origin
-        size = max(2.0, 22.0 * m_px)
-        ring = _ring_segments(gt_xy, np.eye(2) * (0.3 * size) ** 2, 1.0, _Z_GT, n=24)
-        self._gt_pose.points = np.concatenate([ring, _arrow_segments(gt_xy, float(gt[2]), size, _Z_GT)])
-        self._gt_pose.visible = on["ground_truth"]
+        estimate, ellipse, gt = view.nodes["estimate"], view.nodes["ellipse"], view.nodes["gt"]
+        shown = on["estimate"] and g.estimate is not None
+        if shown:
+            estimate.points = _arrow_segments(g.estimate[:2], float(g.estimate[2]), max(3.0, 36.0 * m_px), _Z_POSES)
+        estimate.visible = shown
+        shown = shown and g.cov_xy is not None
+        if shown:
+            ellipse.points = _ring_segments(g.estimate[:2], g.cov_xy, 2.0, _Z_POSES)
+        ellipse.visible = shown
+        shown = on["ground_truth"] and g.gt is not None
+        if shown:
+            size = max(2.0, 22.0 * m_px)
+            ring = _ring_segments(g.gt[:2], np.eye(2) * (0.3 * size) ** 2, 1.0, _Z_GT, n=24)
+            gt.points = np.concatenate([ring, _arrow_segments(g.gt[:2], float(g.gt[2]), size, _Z_GT)])
+        gt.visible = shown
 
-    def _draw_tracks(self, history: Any, origin: np.ndarray, on: dict[str, bool], m_px: float) -> None:
-        tracks = {"estimate": None, "ground_truth": None, "dead_reckoning": None}
-        gps = None
-        if history is not None and len(history.t):
-            tracks = {
-                "estimate": np.asarray(history.est_utm)[:, :2] - origin,
-                "ground_truth": np.asarray(history.gt_utm)[:, :2] - origin,
-                "dead_reckoning": np.asarray(history.odom_utm)[:, :2] - origin,
-            }
-            gps = np.asarray(history.gps_utm)[:, :2] - origin
-        layer = {"estimate": "estimate_track", "ground_truth": "ground_truth", "dead_reckoning": "dead_reckoning"}
-        for key, xy in tracks.items():
-            handle = self._tracks[key]
-            segments = None if xy is None else _polyline_segments(xy, _Z_TRACKS)
-            if segments is None or len(segments) == 0:
-                handle.visible = False
+    def _draw_tracks(self, view: ClientView, g: _Geometry, on: dict[str, bool], m_px: float) -> None:
+        """The tracks in chunks: only chunks whose points changed go out (viser skips equal arrays)."""
+        scene = view.client.scene
+        k = self.track_chunk_frames
+        for key, layer in _TRACK_LAYER.items():
+            group, chunks, xy = view.nodes[f"track_{key}"], view.chunks[key], g.tracks[key]
+            shown = on[layer] and xy is not None
+            group.visible = shown
+            if not shown:
+                continue  # not sent while hidden: the next update with the layer on catches up
+            slices = chunk_slices(len(xy), k, overlap=1)
+            for i, part in enumerate(slices):
+                segments = _polyline_segments(xy[part], _Z_TRACKS)
+                if i == len(chunks):
+                    placeholder = segments if len(segments) else np.zeros((1, 2, 3), np.float32)
+                    chunks.append(scene.add_line_segments(
+                        f"/overlay/tracks/{key}/c{i:05d}", placeholder, COLORS[key], thickness=2.0,
+                        thickness_units="screen", visible=bool(len(segments))))
+                    continue
+                if len(segments):
+                    chunks[i].points = segments
+                chunks[i].visible = bool(len(segments))
+            for handle in chunks[len(slices):]:
+                handle.remove()
+            del chunks[len(slices):]
+        group, chunks, gps = view.nodes["gps"], view.chunks["gps"], g.gps
+        shown = on["gps"] and gps is not None
+        group.visible = shown
+        if not shown:
+            return
+        size = max(0.25, 2.5 * m_px)
+        slices = chunk_slices(len(gps), k, overlap=0)
+        for i, part in enumerate(slices):
+            fixes = gps[part][np.isfinite(gps[part]).all(axis=1)]
+            points = np.concatenate([fixes, np.full((len(fixes), 1), _Z_GPS)], axis=1).astype(np.float32)
+            if i == len(chunks):
+                chunks.append(scene.add_point_cloud(
+                    f"/overlay/tracks/gps/c{i:05d}", points if len(points) else np.zeros((1, 3), np.float32),
+                    COLORS["gps"], point_size=size, point_shape="circle", precision="float32", point_shading="flat",
+                    visible=bool(len(points))))
                 continue
-            handle.points = segments
-            handle.visible = on[layer[key]]
-        if gps is None or not np.isfinite(gps).all(axis=1).any():
-            self._gps.visible = False
-            return
-        fixes = gps[np.isfinite(gps).all(axis=1)]
-        points = np.concatenate([fixes, np.full((len(fixes), 1), _Z_GPS)], axis=1).astype(np.float32)
-        self._gps.points = points
-        self._gps.colors = np.asarray(COLORS["gps"], dtype=np.uint8)
-        self._gps.point_size = max(0.25, 2.5 * m_px)
-        self._gps.visible = on["gps"]
+            if len(points):
+                chunks[i].points = points
+                chunks[i].colors = np.asarray(COLORS["gps"], dtype=np.uint8)
+                chunks[i].point_size = size
+            chunks[i].visible = bool(len(points))
+        for handle in chunks[len(slices):]:
+            handle.remove()
+        del chunks[len(slices):]
 
-    def _draw_crop(self, aerial: Any, on: dict[str, bool]) -> None:
-        if aerial is None:
-            self._crop.visible = False
+    def _draw_crop(self, view: ClientView, g: _Geometry, on: dict[str, bool]) -> None:
+        crop = view.nodes["crop"]
+        shown = on["crop"] and g.crop is not None
+        if shown:
+            crop.points = _square_segments(g.crop, _Z_CROP)
+        crop.visible = shown
+
+    def _report_to_page(self, view: ClientView) -> None:
+        """Tell the operator page (the map's parent window) about this browser's link: on a change, and
+        every few seconds (for its readout)."""
+        link = view.link
+        now = time.monotonic()
+        last_time, last_degraded = view.page_report
+        if link.degraded == last_degraded and now - last_time < _PAGE_REPORT_S:
             return
-        crop = aerial.crop
-        s = float(crop.size_px)
-        corners = crop.crop_to_local(np.array([[0.0, 0.0], [s, 0.0], [s, s], [0.0, s]]))
-        self._crop.points = _square_segments(corners, _Z_CROP)
-        self._crop.visible = on["crop"]
+        view.page_report = (now, link.degraded)
+        payload = {
+            "source": "bevpf-map",
+            "degraded": link.degraded,
+            "rtt_ms": None if link.rtt_s is None else round(1000.0 * link.rtt_s, 1),
+            "updates_per_s": round(view.updates_per_s, 2),
+            "max_rate_hz": view.max_rate_hz,
+        }
+        # viser 1.1.1 has no public call to run JavaScript in one browser; its RunJavascriptMessage is
+        # what viser itself sends for Plotly. The script only posts this JSON to the parent page.
+        script = ("if (window.parent !== window) window.parent.postMessage("
+                  f"{json.dumps(payload)}, window.location.origin);")
+        view.client._websock_connection.queue_message(_viser_messages.RunJavascriptMessage(source=script))
+
+
+def _status_html(view: ClientView, version: int | None, frame_index: int | None) -> str:
+    """The link readout of a browser's View folder; its data attributes name the state it shows
+    (`app.console.bandwidth.VERSION_MARKER`)."""
+    link = view.link
+    lag = "–" if link.rtt_s is None else (f"{1000 * link.rtt_s:.0f} ms" if link.rtt_s < 1 else f"{link.rtt_s:.1f} s")
+    rate = f"{view.updates_per_s:.1f}/s of ≤ {view.max_rate_hz:g}/s"
+    if link.degraded:
+        badge = ('<span style="background:#451414;color:#fca5a5;border-radius:3px;padding:1px 6px;'
+                 'font-weight:600">link degraded</span>')
+    else:
+        badge = '<span style="color:#22c55e">●</span> link ok'
+    shown = ("" if version is None else version, "" if frame_index is None else frame_index)
+    marker = f'data-bevpf-version="{shown[0]}" data-bevpf-frame="{shown[1]}"'
+    return (f'<div {marker} style="font-size:12px;line-height:18px">{badge} · lag {lag}<br>'
+            f'<span style="color:#8791a0">map updates {rate}</span></div>')
 
 
 def _set_camera(camera: viser.CameraHandle, position: np.ndarray, look_at: np.ndarray) -> None:

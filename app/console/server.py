@@ -7,12 +7,15 @@ SIGTERM (uvicorn's handlers), then stops the map view and viser and closes the s
 
 Long-lived objects (the session with its network, the viser server, the scene) are created here, at
 start-up, never at import.
+
+Both take the access policy (`app.console.auth.AccessPolicy`): a console on any address but
+loopback needs an operator token (`ValueError` without one); `bevpf console` resolves it with
+`resolve_token` (a file, ``$BEVPF_TOKEN``, or a generated one it prints).
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import io
 import logging
 import signal
@@ -24,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from app.console.auth import AccessPolicy, is_loopback
 from app.console.session import ConsoleSession
 
 __all__ = ["RunningConsole", "bind_socket", "serve", "start_console"]
@@ -38,7 +42,9 @@ def bind_socket(host: str, port: int) -> socket.socket:
         OSError: the address is in use or cannot be bound (the message names it).
     """
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # IPPROTO_TCP explicitly: asyncio sets TCP_NODELAY only on sockets whose `proto` says TCP (accepted
+    # sockets inherit it); with proto 0, Nagle + delayed ACKs add ~40 ms to every small response.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
@@ -62,10 +68,7 @@ def _start_viser() -> Any:
 
 
 def _start_scene(viser_server: Any, session: ConsoleSession) -> Any:
-    """The map view (`app.console.scene.MapScene`), or None while that module does not exist yet."""
-    if importlib.util.find_spec("app.console.scene") is None:
-        logger.warning("console: app/console/scene.py is not installed yet: the map view stays empty")
-        return None
+    """The map view (`app.console.scene.MapScene`) on the viser server."""
     from app.console.scene import MapScene
 
     return MapScene(viser_server, session)
@@ -80,15 +83,27 @@ def _default_assets() -> Path:
 def _uvicorn_server(app: Any) -> Any:
     import uvicorn
 
+    from app.console.api import INGEST_MAX_MESSAGE_BYTES
+
     config = uvicorn.Config(
         app,
         log_level="warning",
         ws="websockets-sansio",
-        ws_max_size=64 * 2**20,  # viser's client sends renders of up to 50 MB
+        # Any websocket message over this closes its connection (1009). Above the ingest limit, so a
+        # too-large frame is refused and counted rather than dropping the robot's link.
+        ws_max_size=INGEST_MAX_MESSAGE_BYTES + (128 << 10),
         lifespan="on",
         timeout_graceful_shutdown=3,
     )
     return uvicorn.Server(config)
+
+
+def _check_policy(host: str, policy: AccessPolicy | None) -> AccessPolicy:
+    policy = policy or AccessPolicy()
+    if policy.token is None and not is_loopback(host):
+        raise ValueError(f"--host {host}: a console on any address but loopback needs an operator token "
+                         "(--token-file, $BEVPF_TOKEN, or let bevpf console generate one)")
+    return policy
 
 
 def _stop_scene(scene: Any) -> None:
@@ -141,6 +156,7 @@ def start_console(
     port: int = 0,
     web_assets_dir: Path | str | None = None,
     startup_timeout_s: float = 30.0,
+    policy: AccessPolicy | None = None,
 ) -> RunningConsole:
     """Start viser, the map scene and the web app (uvicorn in a background thread) for a session.
 
@@ -149,19 +165,23 @@ def start_console(
         host, port: where the console listens (port 0: a free port, see `RunningConsole.url`).
         web_assets_dir: the operator page's folder (default: the repository's `web_assets/`).
         startup_timeout_s: how long to wait for uvicorn to accept connections.
+        policy: who may watch and control; default: no token (loopback only).
 
     Raises:
-        OSError: host:port cannot be bound. RuntimeError: uvicorn did not start in time.
+        ValueError: a host other than loopback without a token. OSError: host:port cannot be bound.
+        RuntimeError: uvicorn did not start in time.
     """
     from app.console.api import create_app
 
+    policy = _check_policy(host, policy)
     sock = bind_socket(host, port)
     viser_server = _start_viser()
     scene = None
     try:
         scene = _start_scene(viser_server, session)
         viser_url = f"http://127.0.0.1:{viser_server.get_port()}"
-        app = create_app(session, viser_url=viser_url, web_assets_dir=web_assets_dir or _default_assets())
+        app = create_app(session, viser_url=viser_url, web_assets_dir=web_assets_dir or _default_assets(),
+                         policy=policy)
         server = _uvicorn_server(app)
         thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="bevpf-console-http",
                                   daemon=True)
@@ -180,7 +200,7 @@ def start_console(
     return RunningConsole(
         url=_url(host, sock.getsockname()[1]),
         session=session,
-        token=None,
+        token=policy.token,
         viser_server=viser_server,
         viser_url=viser_url,
         scene=scene,
@@ -196,17 +216,19 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8080,
     web_assets_dir: Path | str | None = None,
+    policy: AccessPolicy | None = None,
 ) -> None:
     """Run the console in this thread until SIGINT / SIGTERM; then stop everything and close the session.
 
     Raises:
-        OSError: host:port cannot be bound (e.g. in use).
+        ValueError: a host other than loopback without a token. OSError: host:port cannot be bound (e.g. in use).
     """
     from app.console.api import create_app
 
     try:
+        policy = _check_policy(host, policy)
         sock = bind_socket(host, port)
-    except OSError:
+    except (OSError, ValueError):
         session.close()
         raise
     viser_server = _start_viser()
@@ -214,7 +236,7 @@ def serve(
     try:
         scene = _start_scene(viser_server, session)
         app = create_app(session, viser_url=f"http://127.0.0.1:{viser_server.get_port()}",
-                         web_assets_dir=web_assets_dir or _default_assets())
+                         web_assets_dir=web_assets_dir or _default_assets(), policy=policy)
         server = _uvicorn_server(app)
         print(f"bevpf console: {_url(host, sock.getsockname()[1])} (Ctrl+C to stop)", flush=True)
         with _quiet_stop_signals():

@@ -26,6 +26,39 @@ current frame and processes it again with the current parameters. A command that
 the map, an unknown parameter, stepping before initialising) raises through its Future and shows in
 the next snapshot's `message` with `status == "error"`; the worker keeps running.
 
+Bad frames never stop the session. Every frame is checked before the filter sees it (`BadFrame`:
+an image of the wrong shape or type, a non-finite stamp, odometry, K or extrinsic); NaN, ±inf and
+negative depth become 0 (invalid, the `Frame` convention). A frame that cannot be read or processed
+is skipped: the filter state is exactly what it was before it (the stepper is restored), the next
+frame's odometry increment spans the skipped one, the snapshot's `faults` counts it and its `events`
+and `message` say why. Degenerate observations (NaN / +inf scores, no valid likelihood: the filter
+ignores them, `StepInfo.degenerate`) are events too. An estimate that is not finite re-initialises
+the filter around the last finite estimate (carried to the frame by its odometry increment, with
+the parameters' initial spread) and is an event.
+
+**Live mode** (`live=True`, no log): the session owns a `FrameAssembler` (`session.assembler`, fed by
+the ingest websocket `/api/ingest`, see docs/live.md) and steps over a `LiveLog` on its frame slot.
+Before the first initialisation the cursor follows the newest frame (that is where an `Initialise`
+starts); after it the worker follows the stream ("playing"): it waits for the next frame, processes
+it, and frames that arrive meanwhile are dropped in the slot (latest wins, counted). `Pause` stops
+following (frames are dropped in the slot), `Play` resumes at the newest frame; step back and seek
+work over the frames processed so far (`LiveLog`'s memory budget releases the oldest images: their
+states stay restorable, their panels are gone). `ResetLiveSource` forgets the robot's streams and
+the live frames (after the robot restarted its clock or odometry). The snapshot's `ingest` holds
+the assembler's counters (frames assembled, dropped, refusals by reason).
+
+**Journal** (`journal_dir`): `app.console.journal.SessionJournal` writes the trajectory CSV and a
+JSON-lines journal (commands, events, and every change of the filter state as an operation:
+``load``, ``fresh``, ``cursor``, ``params``, ``speed``, ``start``, ``step``, ``skip``, ``restore``,
+``live_reset``), each line flushed. A session started on a folder that holds a journal **resumes**:
+it replays the operations since the last fresh state (the last ``load`` / ``fresh`` / ``live_reset``)
+with the parameters in effect there, on the worker thread before any command. With the same seed,
+network and log the replay is deterministic, so the session continues from the journal's last frame
+with identical estimates (every replayed estimate is compared with the journal's; a difference is
+reported as an event). Replaying costs one filter step per journaled frame. A live session cannot
+replay frames: it restores the parameters and re-initialises around the journal's last estimate
+(with its covariance's spread, at least the parameters' initial spread) at the first live frame.
+
 Convention:
     Poses in commands, snapshots and files are absolute UTM (easting, northing in metres, θ in radians
     counter-clockwise from east, wrapped to [-π, π)); the filter's tensors are map-local
@@ -56,11 +89,15 @@ import torch
 import yaml
 from pydantic import ValidationError
 
+from app.console.journal import JOURNAL_NAME, JOURNAL_VERSION, SessionJournal, read_journal
 from bevpf_core.config.schema import BevpfConfig, FilterConfig
 from bevpf_core.data.frame import Frame, Log
 from bevpf_core.filter.dead_reckoning import dead_reckoning
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.geo.geomap import GeoMap
+from bevpf_core.geometry import se2
+from bevpf_core.live.assembler import AssemblerConfig, FrameAssembler
+from bevpf_core.live.live_log import LiveLog
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     FrameResult,
@@ -69,15 +106,19 @@ from bevpf_core.localization.runner import (
     RunStepper,
     StepperCheckpoint,
     build_localizer,
+    odometry_increment,
 )
 
 __all__ = [
     "COMMANDS",
+    "MAX_PARTICLES",
+    "BadFrame",
     "CommandError",
     "ConsoleSession",
     "GlobalInit",
     "GlobalLocalise",
     "Initialise",
+    "InitialiseFromGps",
     "Interrupted",
     "InvalidCommand",
     "LoadLog",
@@ -87,6 +128,7 @@ __all__ = [
     "Play",
     "Rerun",
     "Reset",
+    "ResetLiveSource",
     "ResetParams",
     "Seek",
     "SessionSnapshot",
@@ -102,8 +144,19 @@ logger = logging.getLogger("bevpf.console")
 
 MAX_SPEED = 100.0
 """Largest playback speed factor."""
+MIN_SPEED = 0.01
+"""Smallest playback speed factor."""
+_MAX_WAIT_S = 1.0  # the worker looks at its state at least this often
 MAX_EVENTS = 50
 """Recent events kept in the snapshot."""
+MAX_PARTICLES = 65_536
+"""Largest particle count `SetParams` accepts (the filter and its scoring scale linearly with it)."""
+LIVE_WAIT_S = 0.05
+"""How long the live worker waits for a frame before it looks at the command queue again."""
+LIVE_IDLE_S = 0.5
+"""How often a paused live session refreshes its ingest counters."""
+LIVE_STEP_WAIT_S = 1.0
+"""How long `StepForward` at the live edge waits for a new frame."""
 GLOBAL_INIT_UNAVAILABLE = (
     "global localisation is not available yet: initialise with a pose (click and drag on the map, "
     "or POST /api/init with x, y, theta)"
@@ -123,6 +176,22 @@ class Initialise:
     """
 
     pose_utm: tuple[float, float, float]
+    sigma_xy_m: float | None = None
+    sigma_yaw_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class InitialiseFromGps:
+    """(Re)initialise around the GPS fix of the frame the initialisation starts at (GPS gives no heading).
+
+    Attributes:
+        theta: heading in radians counter-clockwise from east.
+        sigma_xy_m: std of the position spread; None: the larger of the parameters' `init_sigma_xy_m`
+            and the fix's own std (the square root of its covariance's larger eigenvalue).
+        sigma_yaw_rad: std of the heading spread; None: `init_sigma_yaw_rad`.
+    """
+
+    theta: float
     sigma_xy_m: float | None = None
     sigma_yaw_rad: float | None = None
 
@@ -214,13 +283,19 @@ class LoadLog:
     path: str | Path
 
 
+@dataclass(frozen=True)
+class ResetLiveSource:
+    """Live mode: forget the robot's streams and the live frames (after the robot restarted its clock or
+    odometry); the filter is uninitialised, the ingest counters are kept."""
+
+
 Command = (
-    Initialise | GlobalLocalise | Reset | Play | Pause | StepForward | StepBack | Seek | SetSpeed | SetParams
-    | ResetParams | Rerun | LoadLog
+    Initialise | InitialiseFromGps | GlobalLocalise | Reset | Play | Pause | StepForward | StepBack | Seek
+    | SetSpeed | SetParams | ResetParams | Rerun | LoadLog | ResetLiveSource
 )
 COMMANDS: tuple[type, ...] = (
-    Initialise, GlobalLocalise, Reset, Play, Pause, StepForward, StepBack, Seek, SetSpeed, SetParams,
-    ResetParams, Rerun, LoadLog,
+    Initialise, InitialiseFromGps, GlobalLocalise, Reset, Play, Pause, StepForward, StepBack, Seek, SetSpeed,
+    SetParams, ResetParams, Rerun, LoadLog, ResetLiveSource,
 )
 
 GlobalInit = Callable[[Frame, FilterConfig, torch.Generator], ParticleSet]
@@ -247,6 +322,14 @@ class Interrupted(CommandError):
     """A seek was stopped by another command before it reached its target."""
 
 
+class BadFrame(ValueError):
+    """A frame the filter cannot use (the message names the frame and the field)."""
+
+
+class _NonFiniteEstimate(ArithmeticError):
+    """A processed frame gave an estimate that is not finite (the session re-initialises)."""
+
+
 # ----------------------------------------------------------------------------------------- snapshots
 
 
@@ -259,7 +342,7 @@ def _frozen(array: np.ndarray) -> np.ndarray:
 class TrackHistory:
     """The processed frames up to the current one (the contiguous run that ends there), host numpy.
 
-    Arrays are read-only; M rows, one per frame, in frame order.
+    Arrays are read-only; M rows, one per processed frame, in frame order (a skipped frame has no row).
 
     Attributes:
         frame: (M,) int64 frame indices.
@@ -314,13 +397,15 @@ class SessionSnapshot:
         log_name, log_path: the open log.
         num_frames: frames in the log.
         frame_index: the last processed frame, None before initialisation.
-        timestamp_s: the stamp of `frame` (seconds, the log's clock).
+        timestamp_s: the stamp of the frame shown (seconds, the log's clock), None before any frame.
         playing: playback is running.
         speed: the playback speed factor.
         params: the live filter parameters (a copy owned by this and later snapshots: do not modify).
         config_params: the filter parameters of the config files.
-        result: the current frame's `FrameResult` (estimate, particles, observation), or None.
-        frame: the current frame (before initialisation: the cursor frame, `frame.index`), or None.
+        result: the current frame's `FrameResult` (estimate, particles, observation), or None. After
+            a skipped frame it is the last processed frame's (`result.index` says which).
+        frame: the current frame (before initialisation: the cursor frame, `frame.index`), or None
+            (no frame yet, live; a frame that cannot be read; a live frame whose images were released).
         aerial: the aerial features the current frame was scored on, or None.
         history: the processed frames up to the current one.
         status: "idle" (not initialised), "ready", "playing", "at_end", or "error" right after a
@@ -334,6 +419,16 @@ class SessionSnapshot:
         earliest_frame: the earliest frame whose state is still kept (step back reaches it), or None.
         cursor_frame: the frame an `Initialise` starts at (the current frame once initialised).
         log_start_s: the stamp of the log's first frame (`Seek.time_s` counts from it).
+        live: the session runs on a live source (`num_frames` grows; `log_rate_hz` is the rate
+            frames arrive at).
+        ingest: live mode: the assembler's counters (`AssemblerStats.to_dict()`: messages received,
+            accepted and refused by reason, frames emitted, dropped (latest wins) and taken,
+            odometry re-anchors, recent refusals); None otherwise.
+        faults: counters since the session started: "frames_skipped" (frames that could not be read
+            or processed), "estimate_recoveries" (re-initialisations after a non-finite estimate),
+            "degenerate_updates" (observations the filter ignored in part or whole), "depth_cleaned"
+            (processed frames whose depth had NaN / inf / negative values, set to 0 = invalid).
+        resumed: a short account of the resume from the journal, or None.
     """
 
     version: int
@@ -360,6 +455,13 @@ class SessionSnapshot:
     earliest_frame: int | None = None
     cursor_frame: int = 0
     log_start_s: float = 0.0
+    live: bool = False
+    ingest: Mapping[str, Any] | None = None
+    faults: Mapping[str, int] = dataclasses.field(default_factory=lambda: MappingProxyType({}))
+    resumed: str | None = None
+
+
+FAULT_KEYS = ("frames_skipped", "estimate_recoveries", "degenerate_updates", "depth_cleaned")
 
 
 # ------------------------------------------------------------------------------------------ internals
@@ -374,6 +476,7 @@ class _Init:
     anchor_utm: np.ndarray  # (3,) dead reckoning's anchor: the pose, or the first estimate (global)
     sigma_xy_m: float | None = None
     sigma_yaw_rad: float | None = None
+    anchor_odom: np.ndarray | None = None  # (3,) the odometry pose at `frame` (set once processed)
 
 
 @dataclass(frozen=True)
@@ -392,31 +495,173 @@ class _SeekJob:
 
 
 class _Rows:
-    """Per-frame rows of everything the history and the CSV need (index = frame)."""
+    """Per-frame rows of everything the history and the CSV need, by frame index; grows with a live log.
 
-    def __init__(self, n: int) -> None:
-        self.valid = np.zeros(n, dtype=bool)
-        self.csv = np.full((n, len(CSV_COLUMNS)), np.nan)
-        self.gt = np.full((n, 3), np.nan)
-        self.odom = np.full((n, 3), np.nan)
-        self.gps = np.full((n, 2), np.nan)
+    A row is valid (the frame was processed), skipped (the frame could not be processed: the chain of
+    states goes on across it), or neither. With `keep`, only the newest `keep` frames' rows are held
+    (a live session runs for hours): older indices read as neither.
+    """
+
+    def __init__(self, n: int, keep: int | None = None) -> None:
+        self.keep = keep
+        self.offset = 0  # the frame index of row 0
+        self.valid = np.zeros(0, dtype=bool)
+        self.skipped = np.zeros(0, dtype=bool)
+        self.csv = np.full((0, len(CSV_COLUMNS)), np.nan)
+        self.gt = np.full((0, 3), np.nan)
+        self.odom = np.full((0, 3), np.nan)
+        self.gps = np.full((0, 2), np.nan)
+        self.ensure(n)
+
+    def _arrays(self) -> tuple[str, ...]:
+        return ("valid", "skipped", "csv", "gt", "odom", "gps")
+
+    def ensure(self, n: int) -> None:
+        """Room for frames up to n − 1 (capacity doubles; with `keep`, the oldest rows are let go)."""
+        size = self.valid.shape[0]
+        if n - self.offset <= size:
+            return
+        if self.keep is not None and n - self.offset > 2 * self.keep:
+            shift = n - self.offset - self.keep
+            m = max(size - shift, 0)  # rows that stay
+            for name in self._arrays():
+                a = getattr(self, name)
+                a[:m] = a[size - m : size].copy()
+                a[m:] = False if a.dtype == bool else np.nan
+            self.offset += shift
+            if n - self.offset <= size:
+                return
+        grow = max(n - self.offset, 2 * size, 64) - size
+        for name in self._arrays():
+            a = getattr(self, name)
+            fill = False if a.dtype == bool else np.nan
+            setattr(self, name, np.concatenate([a, np.full((grow, *a.shape[1:]), fill, dtype=a.dtype)]))
 
     def write(self, result: FrameResult, frame: Frame) -> None:
-        k = result.index
+        self.ensure(result.index + 1)
+        k = result.index - self.offset
         self.csv[k] = result.csv_row()
         self.gt[k] = np.nan if result.gt_pose_utm is None else result.gt_pose_utm
         self.odom[k] = result.odom_pose
         self.gps[k] = np.nan if frame.gps is None else frame.gps.xy_utm
         self.valid[k] = True
+        self.skipped[k] = False
+
+    def skip(self, k: int) -> None:
+        self.ensure(k + 1)
+        self.valid[k - self.offset] = False
+        self.skipped[k - self.offset] = True
+
+    def clear_after(self, k: int) -> None:
+        i = max(k + 1 - self.offset, 0)
+        self.valid[i:] = False
+        self.skipped[i:] = False
+
+    def in_chain(self, k: int) -> bool:
+        i = k - self.offset
+        return 0 <= i < self.valid.shape[0] and bool(self.valid[i] or self.skipped[i])
 
     def run_start(self, k: int) -> int:
-        """First index of the run of valid rows that ends at k."""
-        invalid = np.flatnonzero(~self.valid[: k + 1])
-        return 0 if invalid.size == 0 else int(invalid[-1]) + 1
+        """First frame of the run of valid or skipped rows held that ends at k."""
+        i = k - self.offset
+        invalid = np.flatnonzero(~(self.valid[: i + 1] | self.skipped[: i + 1]))
+        return self.offset + (0 if invalid.size == 0 else int(invalid[-1]) + 1)
+
+    def processed(self, lo: int, k: int) -> np.ndarray:
+        """(M,) int64 the processed (valid) frames in lo … k."""
+        a, b = lo - self.offset, k - self.offset
+        return self.offset + a + np.flatnonzero(self.valid[a : b + 1])
+
+    def take(self, name: str, frames: np.ndarray) -> np.ndarray:
+        """Rows of one array (`csv`, `gt`, `odom`, `gps`) at held frames (a copy)."""
+        return getattr(self, name)[frames - self.offset].copy()
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
     return (np.asarray(angle) + math.pi) % (2 * math.pi) - math.pi
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return f"{value.dtype} array of shape {value.shape}"
+    return type(value).__name__
+
+
+def _checked_frame(frame: Frame, index: int) -> tuple[Frame, bool]:
+    """The frame as the filter may use it, and whether its depth needed cleaning.
+
+    NaN, ±inf and negative depth become 0 (invalid); a ground truth or GPS fix that is not finite is
+    dropped (the frame is still usable).
+
+    Raises:
+        BadFrame: the stamp, an image, K, the extrinsic or the odometry cannot be used (the message
+            names the frame and the field).
+    """
+
+    def bad(what: str) -> BadFrame:
+        return BadFrame(f"frame {index}: {what}")
+
+    stamp = frame.timestamp_s
+    if isinstance(stamp, bool) or not isinstance(stamp, int | float | np.number) or not math.isfinite(float(stamp)):
+        raise bad(f"timestamp_s is not a finite number ({stamp!r})")
+    rgb = frame.rgb
+    if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.size == 0:
+        raise bad(f"rgb must be a non-empty (H, W, 3) uint8 image, got {_describe(rgb)}")
+    depth = frame.depth_m
+    if not isinstance(depth, np.ndarray) or depth.shape != rgb.shape[:2] or depth.dtype.kind != "f":
+        raise bad(f"depth_m must be a float (H, W) = {rgb.shape[:2]} image in metres, got {_describe(depth)}")
+    for name, shape in (("K", (3, 3)), ("T_robot_camera", (4, 4)), ("odom_pose", (3,))):
+        raw = getattr(frame, name)
+        try:
+            value = np.asarray(raw, dtype=np.float64)
+        except (TypeError, ValueError):
+            value = None
+        if value is None or value.shape != shape or not np.isfinite(value).all():
+            raise bad(f"{name} must be a finite {shape} array, got {_describe(raw)}")
+        if name == "K" and not (value[0, 0] > 0 and value[1, 1] > 0):
+            raise bad(f"K has focal lengths fx = {value[0, 0]}, fy = {value[1, 1]}: both must be positive")
+    changes: dict[str, Any] = {}
+    depth32 = depth.astype(np.float32, copy=False)
+    invalid = ~np.isfinite(depth32) | (depth32 < 0)
+    cleaned = bool(invalid.any())
+    if cleaned:
+        depth32 = np.where(invalid, np.float32(0.0), depth32)
+    if depth32 is not depth:
+        changes["depth_m"] = depth32
+    gt = frame.gt_pose_utm
+    if gt is not None and (np.shape(gt) != (3,) or not np.isfinite(np.asarray(gt, dtype=np.float64)).all()):
+        changes["gt_pose_utm"] = None
+    if frame.gps is not None and not np.isfinite(np.asarray(frame.gps.xy_utm, dtype=np.float64)).all():
+        changes["gps"] = None
+    return (dataclasses.replace(frame, **changes) if changes else frame), cleaned
+
+
+class _CheckedLog:
+    """The session's view of its log: every frame is checked (`_checked_frame`) as it is read."""
+
+    def __init__(self, log: Log) -> None:
+        self.log = log
+        self.metadata = log.metadata
+        self.last: tuple[int, Frame, bool] | None = None  # the frame read last, and whether its depth was cleaned
+
+    @property
+    def timestamps_s(self) -> np.ndarray:
+        return self.log.timestamps_s
+
+    def __len__(self) -> int:
+        return len(self.log)
+
+    def __getitem__(self, index: int) -> Frame:
+        last = self.last
+        if last is not None and last[0] == index:
+            return last[1]
+        frame, cleaned = _checked_frame(self.log[index], int(index))
+        self.last = (int(index), frame, cleaned)
+        return frame
+
+    def cleaned(self, index: int) -> bool:
+        """Frame `index` was the last read and its depth needed cleaning."""
+        return self.last is not None and self.last[0] == index and self.last[2]
 
 
 def _format_validation(err: ValidationError) -> str:
@@ -461,6 +706,20 @@ def _nbytes(roots: list[Any]) -> int:
     return total
 
 
+def _check_attenuation(params: FilterConfig) -> None:
+    """Refuse τ_α and γ for which α = 1 / (1 + (σ²/τ_α)^γ) overflows at plausible σ² (1e-6 … 1e6)."""
+    from bevpf_core.filter.observation import attenuation
+
+    for sigma2 in (1e-6, 1.0, params.sigma_ema_init, 1e6):
+        try:
+            attenuation(sigma2, params.tau_alpha, params.gamma)
+        except ArithmeticError:
+            raise InvalidCommand(
+                f"parameters 'tau_alpha' = {params.tau_alpha!r} and 'gamma' = {params.gamma!r}: the attenuation "
+                f"1 / (1 + (sigma2/tau_alpha)^gamma) overflows at sigma2 = {sigma2:g}"
+            ) from None
+
+
 def load_network(model_path: Path | str, config: BevpfConfig, device: str = "cpu") -> tuple[Any, BevpfConfig]:
     """Load a checkpoint as `localize` does: the architecture is the checkpoint's, the config's
     inference-only settings (`score_normalization`, `score_memory_budget_mib`) apply.
@@ -491,19 +750,22 @@ _DEFERRED = object()
 
 # Commands that leave a running seek / playback alone; every other command stops them first.
 _KEEPS_SEEK = (SetParams, ResetParams, SetSpeed)
-_KEEPS_PLAYING = (Initialise, GlobalLocalise, Rerun, SetParams, ResetParams, SetSpeed, Play)
+_KEEPS_PLAYING = (Initialise, InitialiseFromGps, GlobalLocalise, Rerun, SetParams, ResetParams, SetSpeed, Play)
+# Settings of the console a journal must have been written with to be replayed exactly.
+_JOURNAL_MUST_MATCH = ("mode", "map", "method", "seed", "aerial_cache", "history_limit", "model")
 
 
 # ------------------------------------------------------------------------------------------- session
 
 
 class ConsoleSession:
-    """The runtime behind the console: a log, the map, the filter, on one worker thread.
+    """The runtime behind the console: a log (or a live source), the map, the filter, on one worker thread.
 
     Args:
         config: the resolved config (`map.path` set; `filter` is where the parameters start and what
-            `ResetParams` returns to; `source` says how to read logs).
-        log_path: the log to open first.
+            `ResetParams` returns to; `source` says how to read logs and, live, the stream's tolerances).
+        log_path: the log to open first: a path, or an open `Log` (e.g. a `FrameList`; its
+            `metadata["name"]` names it); None with `live=True`.
         net: the trained network (`BevPatchNet`) for "bevpf" / "retrieval" (see `load_network`).
         method: "bevpf" (the learned BEV-patch observation model) or "retrieval".
         device: where the network and the particles live.
@@ -513,19 +775,30 @@ class ConsoleSession:
         history_limit: kept states for stepping back (the oldest are dropped first).
         observation_keep: kept frames that also keep their BEV observation (older ones recompute it).
         global_init: the global initialisation `GlobalLocalise` uses, or None (then it is refused).
+        live: run on a live source (see the module docstring) instead of a log.
+        assembler_config: live mode: the assembler's plausibility limits and buffers.
+        live_memory_budget_bytes: live mode: the images the `LiveLog` keeps for stepping back.
+        journal_dir: write the journal and the trajectory CSV there, and resume from a journal found
+            there (see the module docstring); None: no journal.
+        model_path: the checkpoint `net` came from (recorded in the journal; a journal written with
+            another checkpoint is refused).
 
     Attributes:
         config, geomap, net, model: static for the session's life (`model`: the observation model,
             e.g. `LearnedObservationModel`; read its tensors only through snapshots).
+        live: the session runs on a live source.
+        assembler: live mode: the `FrameAssembler` the ingest endpoint feeds (thread-safe); else None.
+        journal_dir: the journal folder, or None.
 
     Raises:
-        FileNotFoundError: no such log or map. ValueError: a bad method, a log not on the map.
+        FileNotFoundError: no such log or map. ValueError: a bad method, a log not on the map, a
+        journal written by a differently configured console (the message names the difference).
     """
 
     def __init__(
         self,
         config: BevpfConfig,
-        log_path: Path | str,
+        log_path: Path | str | Log | None = None,
         *,
         net: Any = None,
         method: Literal["bevpf", "retrieval"] = "bevpf",
@@ -536,6 +809,11 @@ class ConsoleSession:
         history_limit: int = 2000,
         observation_keep: int = 16,
         global_init: GlobalInit | None = None,
+        live: bool = False,
+        assembler_config: AssemblerConfig | None = None,
+        live_memory_budget_bytes: int = 1 << 30,
+        journal_dir: Path | str | None = None,
+        model_path: Path | str | None = None,
     ) -> None:
         if method not in ("bevpf", "retrieval"):
             raise ValueError(f"the console runs the particle filter: method must be 'bevpf' or 'retrieval', got {method!r}")
@@ -543,6 +821,10 @@ class ConsoleSession:
             raise ValueError(f"history_limit must be ≥ 2 and observation_keep ≥ 1, got {history_limit}, {observation_keep}")
         if config.map.path is None:
             raise ValueError("the config has no map: set map.path (--map)")
+        if live and log_path is not None:
+            raise ValueError("a live session has no log: give log_path=None with live=True")
+        if not live and log_path is None:
+            raise ValueError("give the log to open (log_path), or live=True for a live source")
         self.config = config
         self.net = net
         self.method = method
@@ -552,8 +834,11 @@ class ConsoleSession:
         self.data_root = None if data_root is None else Path(data_root).resolve()
         self.history_limit = int(history_limit)
         self.observation_keep = int(observation_keep)
+        self.live = bool(live)
+        self.model_path = None if model_path is None else Path(model_path)
         self.geomap = GeoMap.from_config(config.map)
-        spec = RunSpec(log_path=Path(log_path), method=method, device=self.device, seed=self.seed,
+        name = "live" if live else (log_path if isinstance(log_path, str | Path) else "log")
+        spec = RunSpec(log_path=Path(name), method=method, device=self.device, seed=self.seed,
                        aerial_cache=aerial_cache)
         localizer, self.model = build_localizer(spec, config, self.geomap, net)
         assert isinstance(localizer, ParticleFilterLocalizer)
@@ -562,8 +847,25 @@ class ConsoleSession:
         self._params = config.filter.model_copy(deep=True)
         self._params_view = self._params.model_copy(deep=True)
         self._config_params = config.filter.model_copy(deep=True)
-        self._log: Log = self._open_log(Path(log_path))
-        self._log_path = Path(log_path)
+        self.assembler: FrameAssembler | None = None
+        if live:
+            self.assembler = FrameAssembler(config.source, config=assembler_config, utm_epsg=self.geomap.epsg,
+                                            bounds_utm=self.geomap.bounds_utm)
+            if live_memory_budget_bytes <= 0:
+                raise ValueError(f"live_memory_budget_bytes must be positive, got {live_memory_budget_bytes}")
+            self._live_budget = int(live_memory_budget_bytes)
+            self._log: Log = self._new_live_log()
+            self._log_path = Path("live")
+        elif isinstance(log_path, str | Path):
+            self._log = self._open_log(Path(log_path))
+            self._log_path = Path(log_path)
+        else:
+            if not isinstance(log_path, Log):
+                raise TypeError(f"log_path must be a path or a Log, got {type(log_path).__name__}")
+            if len(log_path) == 0:
+                raise ValueError("the log has no frames")
+            self._log = log_path
+            self._log_path = Path(str(log_path.metadata.get("name", "log")))
 
         self._queue: queue.Queue = queue.Queue()
         self._subscribers: list[Callable[[SessionSnapshot], None]] = []
@@ -571,15 +873,38 @@ class ConsoleSession:
         self._closed = False
         self._version = 0
         self._events: deque[str] = deque(maxlen=MAX_EVENTS)
+        self._faults = dict.fromkeys(FAULT_KEYS, 0)
         self._speed = 1.0
         self._playing = False
         self._play_anchor: tuple[float, float] = (0.0, 0.0)  # (wall clock, log stamp)
         self._play_times: deque[float] = deque(maxlen=20)
         self._seek: _SeekJob | None = None
-        self._frame_cache: tuple[int, Frame] | None = None
         self._observed: tuple[int, FrameResult] | None = None
+        self._auto_init: _Init | None = None  # live resume: initialise at the first frame
+        self._ingest_seen: tuple[int, ...] | None = None
+        self._ingest_rates: deque[tuple[float, int]] = deque(maxlen=50)
+        self._last_publish = 0.0
+        self._replaying = False
+        self._resumed: str | None = None
+        self._resume_progress: tuple[int, int] | None = None
         self._fresh_log_state()
-        self._snapshot = self._build_snapshot(message=f"opened {self._log_path.name} ({len(self._log)} frames)")
+
+        self.journal_dir = None if journal_dir is None else Path(journal_dir)
+        self._journal: SessionJournal | None = None
+        self._pending_resume: list[dict[str, Any]] = []
+        if self.journal_dir is not None:
+            records = read_journal(self.journal_dir)
+            self._check_journal(records)
+            self._journal = SessionJournal(self.journal_dir)
+            self._pending_resume = [r for r in records if r.get("type") == "op"]
+            self._journal_write("session", **self._session_record(resumed=bool(self._pending_resume)))
+            if not self._pending_resume:
+                self._journal_op("load", log=self._journal_log_name())
+                self._journal_op("params", values=self._params.model_dump(mode="json"))
+        first = "waiting for the live stream" if live else f"opened {self._log_path.name} ({len(self._log)} frames)"
+        if self._pending_resume:
+            first = f"resuming from the journal {self.journal_dir} …"
+        self._snapshot = self._build_snapshot(message=first)
         self._thread = threading.Thread(target=self._run, name="bevpf-console-session", daemon=True)
         self._thread.start()
 
@@ -587,13 +912,13 @@ class ConsoleSession:
     def open(
         cls,
         config: BevpfConfig,
-        log_path: Path | str,
+        log_path: Path | str | Log | None,
         model_path: Path | str,
         **kwargs: Any,
     ) -> ConsoleSession:
         """Load the checkpoint (`load_network`) and start a session on it (keyword arguments as `__init__`)."""
         net, config = load_network(model_path, config, kwargs.get("device", "cpu"))
-        return cls(config, log_path, net=net, **kwargs)
+        return cls(config, log_path, net=net, model_path=model_path, **kwargs)
 
     # -- the public, thread-safe interface ---------------------------------------------------------
 
@@ -658,6 +983,8 @@ class ConsoleSession:
                 future.set_exception(RuntimeError("the console session closed before the command ran"))
         if hasattr(self._log, "close"):
             self._log.close()
+        if self._journal is not None and not self._thread.is_alive():
+            self._journal.close()
 
     def __enter__(self) -> ConsoleSession:
         return self
@@ -671,6 +998,7 @@ class ConsoleSession:
         A recording is a ROS 2 bag folder (with `metadata.yaml`), a `.bag` / `.mcap` file, or for the
         TartanDrive source kinds a folder of that layout. Each entry: `path` (relative to the data
         root), `name`, `kind`, `size_bytes`, and the sidecar's `split` / `route` where present.
+        Symbolic links that lead outside the data root are not followed (nor listed).
         """
         if self.data_root is None or not self.data_root.is_dir():
             return []
@@ -678,9 +1006,17 @@ class ConsoleSession:
 
         kind = self.config.source.kind
         entries: list[dict[str, Any]] = []
+        root = self.data_root
+
+        def inside(path: Path) -> bool:
+            try:
+                return path.resolve().is_relative_to(root)
+            except (OSError, RuntimeError):  # a symlink loop, an unreadable folder
+                return False
 
         def add(path: Path, what: str) -> None:
-            size = sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
+            size = (sum(p.stat().st_size for p in path.rglob("*") if p.is_file() and inside(p))
+                    if path.is_dir() else path.stat().st_size)
             entry: dict[str, Any] = {"path": str(path.relative_to(self.data_root)), "name": path.name, "kind": what,
                                      "size_bytes": int(size)}
             try:
@@ -695,8 +1031,12 @@ class ConsoleSession:
         def walk(folder: Path, depth: int) -> None:
             if depth > 4 or len(entries) >= max_entries:
                 return
-            for child in sorted(folder.iterdir()):
-                if len(entries) >= max_entries or child.name.startswith("."):
+            try:
+                children = sorted(folder.iterdir())
+            except OSError:
+                return
+            for child in children:
+                if len(entries) >= max_entries or child.name.startswith(".") or not inside(child):
                     continue
                 if child.is_dir():
                     if kind == "rosbag" and (child / "metadata.yaml").is_file():
@@ -788,6 +1128,15 @@ class ConsoleSession:
             live, conf = getattr(snap.params, key), getattr(snap.config_params, key)
             mark = " **(changed)**" if live != conf else ""
             lines.append(f"| {key} | {live}{mark} | {conf} |")
+        lines += ["", "## Faults", ""]
+        lines += [f"- {key.replace('_', ' ')}: {snap.faults.get(key, 0)}" for key in FAULT_KEYS]
+        if snap.ingest is not None:
+            ingest = snap.ingest
+            refused = ", ".join(f"{k} {v}" for k, v in sorted(ingest["rejected"].items())) or "none"
+            lines += [f"- live: {ingest['frames_emitted']} frames assembled, {ingest['frames_taken']} taken, "
+                      f"{ingest['frames_dropped']} dropped (latest wins); refused: {refused}"]
+        if self.journal_dir is not None:
+            lines.append(f"- journal: `{self.journal_dir}`" + (f" ({snap.resumed})" if snap.resumed else ""))
         lines += ["", "## Events", ""]
         lines += [f"- {e}" for e in snap.events] or ["- none"]
         if snap.earliest_frame is not None:
@@ -803,25 +1152,39 @@ class ConsoleSession:
     # -- the worker --------------------------------------------------------------------------------
 
     def _run(self) -> None:
+        if self._pending_resume:
+            self._resume()
         while True:
-            timeout = self._wait_s()
             try:
+                timeout = self._wait_s()
                 item = self._queue.get(timeout=timeout) if timeout is None or timeout > 0 else self._queue.get_nowait()
             except queue.Empty:
                 item = None
+            except Exception:  # noqa: BLE001 - the worker must not die: wait a little and look again
+                logger.exception("console: the worker's wait failed")
+                item, self._playing = None, False
             if item is not None:
                 command, future = item
                 if command is _STOP:
                     self._cancel_background("the session closed")
+                    if self._journal is not None:
+                        self._journal.close()
                     return
-                self._execute(command, future)
+                try:
+                    self._execute(command, future)
+                except Exception as exc:  # noqa: BLE001 - a failure outside the handler (publishing, the journal)
+                    logger.exception("console: %s failed outside its handler", type(command).__name__)
+                    if not future.done():
+                        future.set_exception(exc)
                 continue
             try:
                 if self._seek is not None:
                     self._advance_seek()
+                elif self.live:
+                    self._advance_live()
                 elif self._playing:
                     self._advance_play()
-            except Exception as exc:  # a broken frame, a failing network: stop, report, keep serving
+            except Exception as exc:  # a failure outside a frame (frames are skipped in `_advance`): report it
                 logger.exception("console: a %s step failed", "seek" if self._seek else "playback")
                 if self._playing:
                     self._stop_playing("failed")
@@ -833,12 +1196,18 @@ class ConsoleSession:
                     job.future.set_exception(exc)
 
     def _wait_s(self) -> float | None:
-        """How long the worker may wait for a command: None (no background work), 0, or until the next frame is due."""
+        """How long the worker may wait for a command: None (no background work), 0, or until the next frame is due.
+
+        Live, while following the stream or before the first initialisation, it does not wait here:
+        it waits up to `LIVE_WAIT_S` for a frame on the slot instead.
+        """
         if self._seek is not None:
             return 0.0
+        if self.live:
+            return 0.0 if self._playing or self._stepper.index is None else LIVE_IDLE_S
         if not self._playing:
             return None
-        return max(0.0, self._due_wall() - time.monotonic())
+        return min(_MAX_WAIT_S, max(0.0, self._due_wall() - time.monotonic()))
 
     def _execute(self, command: Any, future: Future) -> None:
         name = type(command).__name__
@@ -850,10 +1219,12 @@ class ConsoleSession:
             if not isinstance(exc, CommandError | ValueError | IndexError | RuntimeError | FileNotFoundError):
                 logger.exception("console: %s failed", name)
             text = f"{name}: {exc}"
+            self._journal_command(command, exc)
             self._add_event(text)
             self._publish(message=text, error=True)
             future.set_exception(exc)
             return
+        self._journal_command(command, None)
         if outcome is _DEFERRED:
             self._publish(message=self._snapshot.message)
             return
@@ -872,6 +1243,7 @@ class ConsoleSession:
     def _handlers(self) -> dict[type, Callable[[Any, Future], Any]]:
         return {
             Initialise: self._on_initialise,
+            InitialiseFromGps: self._on_initialise_from_gps,
             GlobalLocalise: self._on_global_localise,
             Reset: self._on_reset,
             Play: self._on_play,
@@ -884,6 +1256,7 @@ class ConsoleSession:
             ResetParams: self._on_reset_params,
             Rerun: self._on_rerun,
             LoadLog: self._on_load_log,
+            ResetLiveSource: self._on_reset_live_source,
         }
 
     # -- command handlers (worker thread) -------------------------------------------------------------
@@ -893,58 +1266,94 @@ class ConsoleSession:
             pose = np.asarray(command.pose_utm, dtype=np.float64)
         except (TypeError, ValueError):
             raise InvalidCommand(f"pose_utm must be three numbers (x, y, theta), got {command.pose_utm!r}") from None
+        return self._initialise(pose, command.sigma_xy_m, command.sigma_yaw_rad, "initialised")
+
+    def _on_initialise_from_gps(self, command: InitialiseFromGps, future: Future) -> str:
+        index = self._init_index()
+        frame = self._frame(index)
+        if frame.gps is None:
+            raise NotReady(f"frame {index} has no GPS fix: initialise with a pose (click and drag on the map)")
+        sigma_xy = command.sigma_xy_m
+        if sigma_xy is None:
+            cov = np.asarray(frame.gps.cov_xy_m2, dtype=np.float64)
+            std = math.sqrt(max(float(np.linalg.eigvalsh(cov).max()), 0.0)) if np.isfinite(cov).all() else 0.0
+            sigma_xy = max(self._params.init_sigma_xy_m, std)
+        try:
+            theta = float(command.theta)
+        except (TypeError, ValueError):
+            raise InvalidCommand(f"theta must be a number, got {command.theta!r}") from None
+        pose = np.array([*np.asarray(frame.gps.xy_utm, dtype=np.float64), theta])
+        return self._initialise(pose, sigma_xy, command.sigma_yaw_rad, "initialised at the GPS fix")
+
+    def _initialise(self, pose: np.ndarray, sigma_xy_m: float | None, sigma_yaw_rad: float | None, what: str) -> str:
         if pose.shape != (3,) or not np.isfinite(pose).all():
             raise InvalidCommand(f"pose_utm must be a finite (x, y, theta), got {pose.tolist()}")
-        for name in ("sigma_xy_m", "sigma_yaw_rad"):
-            value = getattr(command, name)
-            if value is not None and not (math.isfinite(value) and value >= 0):
+        for name, value in (("sigma_xy_m", sigma_xy_m), ("sigma_yaw_rad", sigma_yaw_rad)):
+            if value is not None and not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise InvalidCommand(f"{name} must be a finite number ≥ 0, got {value!r}")
-        index = self._cursor if self._stepper.index is None else self._stepper.index
-        init = _Init(index, "pose", pose.copy(), command.sigma_xy_m, command.sigma_yaw_rad)
-        self._start(init)
-        sx = self._params.init_sigma_xy_m if command.sigma_xy_m is None else command.sigma_xy_m
-        sy = self._params.init_sigma_yaw_rad if command.sigma_yaw_rad is None else command.sigma_yaw_rad
-        text = (f"initialised at frame {index}: ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.3f} rad), "
+        index = self._init_index()
+        init = _Init(index, "pose", pose.copy(), sigma_xy_m, sigma_yaw_rad)
+        self._transaction(lambda: self._start(init))
+        sx = self._params.init_sigma_xy_m if sigma_xy_m is None else sigma_xy_m
+        sy = self._params.init_sigma_yaw_rad if sigma_yaw_rad is None else sigma_yaw_rad
+        text = (f"{what} at frame {index}: ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.3f} rad), "
                 f"spread {sx:g} m / {math.degrees(sy):.1f} deg")
+        if self.live:
+            self._start_following()
+            text += "; following the live stream"
         self._add_event(text)
         return text
 
     def _on_global_localise(self, command: GlobalLocalise, future: Future) -> str:
         if self._global_init is None:
             raise NotAvailable(GLOBAL_INIT_UNAVAILABLE)
-        index = self._cursor if self._stepper.index is None else self._stepper.index
-        self._start(_Init(index, "global", np.full(3, np.nan)))
+        index = self._init_index()
+        init = _Init(index, "global", np.full(3, np.nan))
+        self._transaction(lambda: self._start(init))
         text = f"global localisation at frame {index}: {self._params.num_particles} particles"
+        if self.live:
+            self._start_following()
         self._add_event(text)
         return text
 
     def _on_reset(self, command: Reset, future: Future) -> str:
         cursor = self._cursor if self._stepper.index is None else self._stepper.index
         self._fresh_log_state(cursor)
+        self._journal_op("fresh", cursor=cursor)
         text = f"reset: not initialised; the next initialisation starts at frame {cursor}"
+        if self.live:
+            text = "reset: not initialised; the next initialisation starts at the newest live frame"
         self._add_event(text)
         return text
 
     def _on_play(self, command: Play, future: Future) -> str | None:
         self._require_started()
+        if self.live:
+            if not self._playing:
+                self._start_following()
+            return f"following the live stream from frame {self._stepper.index}"
         if self._stepper.at_end:
             raise NotReady(f"frame {self._stepper.index} is the last of the log: seek or step back first")
         if not self._playing:
-            self._playing = True
-            self._play_times.clear()
+            self._start_following()
             self._rebase_play()
         return f"playing from frame {self._stepper.index} at {self._speed:g}x"
 
     def _on_pause(self, command: Pause, future: Future) -> str:
         # The seek or the playback was stopped in `_execute`.
         where = self._stepper.index if self._stepper.index is not None else self._cursor
+        if self.live and self._stepper.index is not None:
+            return f"paused at frame {where}: live frames are dropped until Play"
         return f"paused at frame {where}"
 
-    def _on_step_forward(self, command: StepForward, future: Future) -> None:
+    def _on_step_forward(self, command: StepForward, future: Future) -> str | None:
         self._require_started()
         if self._stepper.at_end:
-            raise NotReady(f"frame {self._stepper.index} is the last of the log")
-        self._process(self._stepper.step)
+            if not self.live:
+                raise NotReady(f"frame {self._stepper.index} is the last of the log")
+            if not self._take_live(self._stepper.index + 1, LIVE_STEP_WAIT_S):
+                raise NotReady(f"no new live frame within {LIVE_STEP_WAIT_S:g} s (frame {self._stepper.index} is the newest)")
+        return self._advance()
 
     def _on_step_back(self, command: StepBack, future: Future) -> str:
         self._require_started()
@@ -955,8 +1364,10 @@ class ConsoleSession:
     def _on_seek(self, command: Seek, future: Future) -> Any:
         target = self._seek_target(command)
         if self._stepper.index is None:
+            if self.live:
+                raise NotReady("live: before the first initialisation the cursor follows the newest frame")
             self._cursor = target
-            self._frame_cache = None
+            self._journal_op("cursor", frame=target)
             return f"at frame {target} (not initialised: an initialisation starts here)"
         current = self._stepper.index
         if target == current:
@@ -974,10 +1385,12 @@ class ConsoleSession:
 
     def _on_set_speed(self, command: SetSpeed, future: Future) -> str:
         factor = command.factor
-        if not (isinstance(factor, int | float) and math.isfinite(factor) and 0 < factor <= MAX_SPEED):
-            raise InvalidCommand(f"speed factor must be in (0, {MAX_SPEED:g}], got {factor!r}")
+        if isinstance(factor, bool) or not (isinstance(factor, int | float) and math.isfinite(factor)
+                                            and MIN_SPEED <= factor <= MAX_SPEED):
+            raise InvalidCommand(f"speed factor must be in [{MIN_SPEED:g}, {MAX_SPEED:g}], got {factor!r}")
         self._speed = float(factor)
-        if self._playing:
+        self._journal_op("speed", factor=self._speed)
+        if self._playing and not self.live:
             self._rebase_play()
         return f"speed {self._speed:g}x"
 
@@ -986,6 +1399,16 @@ class ConsoleSession:
             params = FilterConfig.model_validate({**self._params.model_dump(), **dict(command.values)})
         except ValidationError as err:
             raise InvalidCommand(_format_validation(err)) from None
+        except TypeError as err:  # keys that are not strings
+            raise InvalidCommand(f"parameters must map names to values: {err}") from None
+        if params.num_particles > MAX_PARTICLES:
+            raise InvalidCommand(f"parameter 'num_particles': at most {MAX_PARTICLES} in the console, "
+                                 f"got {params.num_particles}")
+        for key, value in params.model_dump().items():
+            numbers = value if isinstance(value, tuple | list) else (value,)
+            if any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
+                raise InvalidCommand(f"parameter '{key}' must be finite, got {value!r}")
+        _check_attenuation(params)
         return self._apply_params(params, "params")
 
     def _on_reset_params(self, command: ResetParams, future: Future) -> str:
@@ -997,30 +1420,50 @@ class ConsoleSession:
         entry = self._kept.get(k)
         if entry is None:
             raise NotReady(f"frame {k}'s state is no longer kept")
+        message = None
         if entry.init.frame == k:
-            self._start(entry.init)
+            self._transaction(lambda: self._start(entry.init))
         else:
             self._restore(k - 1, "re-run")
-            self._process(self._stepper.step)
-        text = f"re-ran frame {k} with the current parameters"
+            message = self._advance()
+        text = f"re-ran frame {k} with the current parameters" + (f" ({message})" if message else "")
         self._add_event(text)
         return text
 
     def _on_load_log(self, command: LoadLog, future: Future) -> str:
+        if self.live:
+            raise InvalidCommand("this console runs on a live source: it opens no logs")
         if self.data_root is None:
             raise InvalidCommand("no data root: start the console with --data-root DIR to open other logs")
-        path = Path(command.path)
-        path = (path if path.is_absolute() else self.data_root / path).resolve()
-        if not path.is_relative_to(self.data_root):
-            raise InvalidCommand(f"{command.path}: outside the data root {self.data_root}")
-        if not path.exists():
-            raise FileNotFoundError(f"{command.path}: no such log under the data root {self.data_root}")
-        log = self._open_log(path)
-        if hasattr(self._log, "close"):
-            self._log.close()
-        self._log, self._log_path = log, path
-        self._fresh_log_state()
-        text = f"opened {path.name} ({len(log)} frames)"
+        raw = command.path
+        if not isinstance(raw, str | Path) or not str(raw) or len(str(raw)) > 4096 or "\x00" in str(raw):
+            raise InvalidCommand(f"log path must be a non-empty path of at most 4096 characters, got {str(raw)[:80]!r}")
+        try:
+            path = Path(raw)
+            path = (path if path.is_absolute() else self.data_root / path).resolve()
+            inside = path.is_relative_to(self.data_root)
+            exists = inside and path.exists()
+        except (OSError, RuntimeError, ValueError) as exc:  # too long, a symlink loop
+            raise InvalidCommand(f"{str(raw)[:200]}: not a usable path ({exc})") from None
+        if not inside:
+            raise InvalidCommand(f"{raw}: outside the data root {self.data_root}")
+        if not exists:
+            raise FileNotFoundError(f"{raw}: no such log under the data root {self.data_root}")
+        self._switch_log(path)
+        self._journal_op("load", log=str(path))
+        text = f"opened {path.name} ({len(self._log)} frames)"
+        self._add_event(text)
+        return text
+
+    def _on_reset_live_source(self, command: ResetLiveSource, future: Future) -> str:
+        if not self.live or self.assembler is None:
+            raise NotAvailable("this console has no live source")
+        self.assembler.reset()
+        self._log = self._new_live_log()
+        self.assembler.slot.take(timeout=0)  # a frame of the old stream
+        self._fresh_log_state(0)
+        self._journal_op("live_reset")
+        text = "live source reset: the robot's streams and the live frames are forgotten; initialise again"
         self._add_event(text)
         return text
 
@@ -1053,24 +1496,74 @@ class ConsoleSession:
             raise InvalidCommand(f"{path}: the log has no frames")
         return log
 
+    def _switch_log(self, path: Path) -> None:
+        """Open another log and start fresh on it (the current one stays open if it cannot be opened)."""
+        try:
+            log = self._open_log(path)
+        except (FileNotFoundError, CommandError):
+            raise
+        except Exception as exc:  # not a recording the source config can read
+            raise InvalidCommand(f"{path}: cannot be opened as a log ({type(exc).__name__}: {exc})") from None
+        if hasattr(self._log, "close"):
+            self._log.close()
+        self._log, self._log_path = log, path
+        self._fresh_log_state()
+
+    def _new_live_log(self) -> LiveLog:
+        assert self.assembler is not None
+        return LiveLog(self.assembler.slot, metadata={"name": "live", "utm_epsg": self.geomap.epsg},
+                       memory_budget_bytes=self._live_budget)
+
     def _fresh_log_state(self, cursor: int = 0) -> None:
         """A new stepper on the current log, nothing kept, the generator reseeded."""
         self._localizer.generator.manual_seed(self.seed)
-        self._stepper = RunStepper(self._log, self.geomap, self._localizer)
+        self._view = _CheckedLog(self._log)
+        self._stepper = RunStepper(self._view, self.geomap, self._localizer)
         self._kept: dict[int, _Kept] = {}
-        self._rows = _Rows(len(self._log))
+        self._rows = _Rows(len(self._log), keep=2 * self.history_limit if self.live else None)
         self._init: _Init | None = None
         self._cursor = int(cursor)
-        self._frame_cache = None
         self._observed = None
         stamps = np.asarray(self._log.timestamps_s, dtype=np.float64)
         self._stamps = stamps
-        self._log_rate_hz = float(1.0 / np.median(np.diff(stamps))) if len(stamps) > 1 else None
+        self._stamp_buffer, self._num_stamps = stamps.copy(), stamps.shape[0]  # live: grows in `_sync_log`
+        period = float(np.median(np.diff(stamps))) if len(stamps) > 1 and not self.live else math.nan
+        self._log_rate_hz = 1.0 / period if math.isfinite(period) and period > 0 else None
+
+    def _sync_log(self) -> None:
+        """After a live log grew by the frames the worker took: their stamps (appended, amortised)."""
+        n, have = len(self._log), self._num_stamps
+        if n == have:
+            return
+        if n > self._stamp_buffer.shape[0]:
+            self._stamp_buffer = np.concatenate([self._stamp_buffer, np.zeros(max(n, self._stamp_buffer.shape[0]))])
+        for i in range(have, n):
+            self._stamp_buffer[i] = self._log[i].timestamp_s  # in memory (a live frame): no decoding
+        self._num_stamps = n
+        self._stamps = self._stamp_buffer[:n]
+
+    def _take_live(self, index: int, timeout: float = LIVE_WAIT_S) -> bool:
+        """Live: make frame `index` available, waiting up to `timeout` for the slot."""
+        try:
+            got = self._log.wait_for(index, timeout=timeout)
+        except ValueError as exc:  # a frame not after the last (the robot's clock went back): reset the source
+            self._faults["frames_skipped"] += 1
+            self._add_event(f"live frame refused: {exc} (if the robot restarted, reset the live source)")
+            return False
+        self._sync_log()
+        return got
 
     def _require_started(self) -> None:
         if self._stepper.index is None:
             raise NotReady("the filter is not initialised: initialise the pose first (click and drag on the map, "
                            "or POST /api/init)")
+
+    def _init_index(self) -> int:
+        """The frame an initialisation starts at (the cursor before the first, else the current frame)."""
+        if len(self._log) == 0:
+            raise NotReady("no live frame has arrived yet: start the robot's stream (the ROS 2 bridge, or "
+                           "bevpf replay) and initialise then")
+        return self._cursor if self._stepper.index is None else self._stepper.index
 
     def _next_index(self) -> int:
         return self._cursor if self._stepper.index is None else self._stepper.index + 1
@@ -1079,6 +1572,8 @@ class ConsoleSession:
         n = len(self._log)
         if (command.frame is None) == (command.time_s is None):
             raise InvalidCommand("seek: give exactly one of frame and time_s")
+        if n == 0:
+            raise NotReady("seek: no frame yet")
         if command.frame is not None:
             if isinstance(command.frame, bool) or not isinstance(command.frame, int | np.integer):
                 raise InvalidCommand(f"seek: frame must be an integer, got {command.frame!r}")
@@ -1087,11 +1582,29 @@ class ConsoleSession:
             return int(command.frame)
         t = command.time_s
         duration = float(self._stamps[-1] - self._stamps[0])
-        if not (isinstance(t, int | float) and math.isfinite(t)) or not -1e-6 <= t <= duration + 1e-6:
+        if (isinstance(t, bool) or not (isinstance(t, int | float) and math.isfinite(t))
+                or not -1e-6 <= t <= duration + 1e-6):
             raise InvalidCommand(f"seek: time_s {t!r} is outside the log's 0 … {duration:.3f} s")
         return int(np.argmin(np.abs(self._stamps - (self._stamps[0] + float(t)))))
 
-    def _start(self, init: _Init) -> None:
+    def _transaction(self, run: Callable[[], Any]) -> Any:
+        """Run a change of the filter state; if it raises, the stepper is exactly where it was."""
+        before = self._stepper.checkpoint() if self._stepper.index is not None else None
+        generator = self._localizer.generator.get_state()
+        init = self._init
+        try:
+            return run()
+        except BaseException:
+            if before is not None:
+                self._stepper.restore(before)
+            else:
+                self._stepper = RunStepper(self._view, self.geomap, self._localizer)
+                self._localizer.state = None
+                self._localizer.generator.set_state(generator)
+            self._init = init
+            raise
+
+    def _start(self, init: _Init, *, recovery: bool = False) -> None:
         """Initialise the stepper at `init.frame` (a pose or the global initialisation) and keep the state."""
         if init.kind == "pose":
             self._process(
@@ -1099,33 +1612,110 @@ class ConsoleSession:
                                             sigma_yaw_rad=init.sigma_yaw_rad),
                 init,
             )
-            return
-        assert self._global_init is not None
-        particles = self._global_init(self._frame(init.frame), self._params, self._localizer.generator)
-        # Dead reckoning is anchored at the first estimate: the record is completed once it exists.
-        self._process(lambda: self._stepper.start_from_particles(init.frame, particles), init, anchor_from_result=True)
+        else:
+            assert self._global_init is not None
+            particles = self._global_init(self._frame(init.frame), self._params, self._localizer.generator)
+            # Dead reckoning is anchored at the first estimate: the record is completed once it exists.
+            self._process(lambda: self._stepper.start_from_particles(init.frame, particles), init,
+                          anchor_from_result=True)
+        self._journal_op("start", frame=init.frame, kind=init.kind,
+                         pose=None if init.kind == "global" else init.anchor_utm.tolist(),
+                         sigma_xy_m=init.sigma_xy_m, sigma_yaw_rad=init.sigma_yaw_rad, recovery=recovery,
+                         **self._estimate_fields())
 
     def _process(self, run: Callable[[], FrameResult | None], init: _Init | None = None, *,
-                 anchor_from_result: bool = False) -> None:
-        """Process one frame with the stepper, then drop the states ahead of it and keep its state."""
+                 anchor_from_result: bool = False) -> FrameResult | None:
+        """Process one frame with the stepper, then drop the states ahead of it and keep its state.
+
+        Raises:
+            _NonFiniteEstimate: the estimate is not finite (nothing was recorded; the caller restores).
+        """
         result = run()
+        if result is not None and not np.isfinite(result.pose_utm).all():
+            raise _NonFiniteEstimate(f"the estimate {np.round(result.pose_utm, 3).tolist()} is not finite")
         k = self._stepper.index
         if init is not None:
             if anchor_from_result:
                 anchor = result.pose_utm.copy() if result is not None else np.full(3, np.nan)
                 init = dataclasses.replace(init, anchor_utm=anchor)
-            self._init = init
+            odom = None if result is None else np.asarray(result.odom_pose, dtype=np.float64).copy()
+            self._init = init = dataclasses.replace(init, anchor_odom=odom)
         assert self._init is not None
         self._drop_after(k)
-        frame = self._frame(k)
         if result is not None:
-            self._rows.write(result, frame)
+            self._rows.write(result, self._frame(k))
             info = result.step_info
             if info is not None and info.degenerate:
+                self._faults["degenerate_updates"] += 1
                 self._add_event(f"frame {k}: {info.reason}")
+            if self._view.cleaned(k):
+                self._faults["depth_cleaned"] += 1
+            self._journal_row(result)
         self._keep(k)
         if self._seek is None and self._playing:
             self._play_times.append(time.monotonic())
+        return result
+
+    def _advance(self) -> str | None:
+        """Process the next frame; returns a message when it had to be skipped or recovered.
+
+        A frame that cannot be read or processed is skipped (the filter state is what it was, the
+        next increment spans it); an estimate that is not finite re-initialises around the last one.
+        """
+        k = self._stepper.index
+        before = self._stepper.checkpoint()
+        try:
+            self._transaction(lambda: self._process(self._stepper.step))
+        except _NonFiniteEstimate as exc:
+            return self._recover(before, k + 1, str(exc))
+        except Exception as exc:  # a frame that cannot be read (corrupt), checked (BadFrame) or processed
+            if isinstance(exc, ValueError | IndexError):  # the data's fault: the message says what was wrong
+                logger.warning("console: frame %d skipped: %s", k + 1, exc)
+            else:
+                logger.exception("console: frame %d could not be processed", k + 1)
+            return self._skip(before, k + 1, f"{type(exc).__name__}: {exc}")
+        self._journal_op("step", frame=k + 1, **self._estimate_fields())
+        return None
+
+    def _skip(self, before: StepperCheckpoint, j: int, why: str) -> str:
+        """Go past frame j without processing it: the state of frame j − 1, with frame j as the last one."""
+        self._stepper.restore(dataclasses.replace(before, index=j))
+        self._drop_after(j - 1)
+        self._rows.skip(j)
+        self._kept[j] = _Kept(self._stepper.checkpoint(), self._init)
+        self._faults["frames_skipped"] += 1
+        text = f"frame {j} skipped: {why}"
+        self._add_event(text)
+        self._journal_op("skip", frame=j, error=why)
+        if self._seek is None and self._playing:
+            self._play_times.append(time.monotonic())
+        return text
+
+    def _recover(self, before: StepperCheckpoint, j: int, why: str) -> str:
+        """Re-initialise at frame j around the last finite estimate, carried there by the odometry."""
+        last = before.result
+        anchor = last.pose_utm if last is not None else (None if self._init is None else self._init.anchor_utm)
+        if anchor is None or not np.isfinite(anchor).all():
+            return self._skip(before, j, f"{why}; no finite estimate to re-initialise around")
+        pose = np.asarray(anchor, dtype=np.float64)
+        try:
+            increment = odometry_increment(before.previous_odom, self._frame(j).odom_pose)
+            carried = se2.compose(torch.as_tensor(pose), torch.as_tensor(increment)).numpy()
+            if np.isfinite(carried).all():
+                pose = carried
+        except Exception:  # noqa: BLE001 - the frame itself is unusable: stay at the last estimate
+            pass
+        init = _Init(j, "pose", pose.copy())
+        try:
+            self._transaction(lambda: self._start(init, recovery=True))
+        except Exception as exc:
+            return self._skip(before, j, f"{why}; re-initialising around the last finite estimate failed: {exc}")
+        self._faults["estimate_recoveries"] += 1
+        origin = f" (frame {last.index})" if last is not None else ""
+        text = (f"frame {j}: {why}: re-initialised around the last finite estimate{origin}, carried by the "
+                f"odometry to ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.3f} rad)")
+        self._add_event(text)
+        return text
 
     def _keep(self, k: int) -> None:
         self._kept[k] = _Kept(self._stepper.checkpoint(), self._init)
@@ -1148,7 +1738,7 @@ class ConsoleSession:
     def _drop_after(self, k: int) -> None:
         for i in [i for i in self._kept if i > k]:
             del self._kept[i]
-        self._rows.valid[k + 1 :] = False
+        self._rows.clear_after(k)
 
     def _restore(self, target: int, what: str) -> None:
         entry = self._kept.get(target)
@@ -1165,6 +1755,7 @@ class ConsoleSession:
         state = self._localizer.state
         if state is not None and state.particles.num_particles != self._params.num_particles:
             self._localizer.set_filter_config(self._params)  # the live particle count applies from here
+        self._journal_op("restore", frame=target)
 
     def _apply_params(self, params: FilterConfig, what: str) -> str:
         old = self._params
@@ -1179,10 +1770,15 @@ class ConsoleSession:
             # resampled to a new particle count: keep what the next step starts from.
             self._drop_after(k)
             self._kept[k] = _Kept(self._stepper.checkpoint(), self._init)
+        self._journal_op("params", values=params.model_dump(mode="json"))
         text = f"{what}: {', '.join(changes) if changes else 'no change'}"
         if changes:
             self._add_event(text + (f" (from frame {k + 1})" if k is not None else ""))
         return text
+
+    def _start_following(self) -> None:
+        self._playing = True
+        self._play_times.clear()
 
     def _rebase_play(self) -> None:
         k = self._stepper.index
@@ -1199,42 +1795,104 @@ class ConsoleSession:
             return None
         return (len(times) - 1) / (times[-1] - times[0])
 
+    def _live_rate_hz(self, frames_emitted: int) -> float | None:
+        """Live: frames assembled per second over the last ~5 s."""
+        now = time.monotonic()
+        rates = self._ingest_rates
+        rates.append((now, frames_emitted))
+        while len(rates) > 2 and now - rates[0][0] > 5.0:
+            rates.popleft()
+        span = rates[-1][0] - rates[0][0]
+        return (rates[-1][1] - rates[0][1]) / span if span >= 0.5 else None
+
     def _stop_playing(self, why: str) -> None:
         """Stop playback; the event records the achieved rate against the log's."""
         rate = self._play_rate_hz()
         self._playing = False
         self._play_times.clear()
-        text = f"playback {why} at frame {self._stepper.index}"
+        text = f"{'following the live stream' if self.live else 'playback'} {why} at frame {self._stepper.index}"
         if rate is not None and self._log_rate_hz:
             text += (f": {rate:.2f} frames/s achieved for {self._log_rate_hz * self._speed:.2f} wanted "
                      f"({self._log_rate_hz:.2f} Hz × {self._speed:g})")
+        elif rate is not None:
+            text += f": {rate:.2f} frames/s"
         self._add_event(text)
 
     def _advance_play(self) -> None:
         if time.monotonic() - self._due_wall() > 0.25:  # slower than the log: run as fast as the filter allows
             self._play_anchor = (time.monotonic(), float(self._stamps[self._stepper.index + 1]))
-        self._process(self._stepper.step)
+        message = self._advance()
         if self._stepper.at_end:
             self._stop_playing("reached the end of the log")
-            self._publish(message=f"reached the end of the log (frame {self._stepper.index})")
+            self._publish(message=message or f"reached the end of the log (frame {self._stepper.index})")
             return
-        self._publish(message=None)
+        self._publish(message=message)
 
     def _advance_seek(self) -> None:
         job = self._seek
         assert job is not None
-        self._process(self._stepper.step)
+        message = self._advance()
         if self._stepper.index >= job.target or self._stepper.at_end:
             self._seek = None
-            self._publish(message=f"reached frame {self._stepper.index}")
+            self._publish(message=message or f"reached frame {self._stepper.index}")
             job.future.set_result(self._snapshot)
         else:
-            self._publish(message=f"seeking to frame {job.target}")
+            self._publish(message=message or f"seeking to frame {job.target}")
+
+    def _advance_live(self) -> None:
+        """Live: before the first initialisation, move the cursor to the newest frame; while following,
+        process the next frame when it is there; otherwise refresh the ingest counters."""
+        k = self._stepper.index
+        if k is None:
+            if not self._take_live(len(self._log)):
+                self._refresh_ingest()
+                return
+            self._cursor = len(self._log) - 1
+            if self._auto_init is None:
+                self._publish(message=None)
+                return
+            init, self._auto_init = dataclasses.replace(self._auto_init, frame=self._cursor), None
+            try:
+                self._transaction(lambda: self._start(init))
+            except Exception as exc:  # noqa: BLE001 - the operator initialises by hand then
+                text = f"resume: re-initialising around the journal's last estimate failed: {exc}"
+                self._add_event(text)
+                self._publish(message=text, error=True)
+                return
+            self._start_following()
+            text = (f"resumed: initialised at frame {self._cursor} around the journal's last estimate "
+                    f"({init.anchor_utm[0]:.2f}, {init.anchor_utm[1]:.2f}, {init.anchor_utm[2]:.3f} rad); "
+                    "following the live stream")
+            self._add_event(text)
+            self._publish(message=text)
+            return
+        if not self._playing:
+            self._refresh_ingest()
+            return
+        if k + 1 >= len(self._log) and not self._take_live(k + 1):
+            self._refresh_ingest()
+            return
+        self._publish(message=self._advance())
+
+    def _refresh_ingest(self) -> None:
+        """Live: publish when the ingest counters changed (at most twice a second)."""
+        assert self.assembler is not None
+        stats = self.assembler.stats()
+        seen = (sum(stats.received.values()), stats.frames_dropped, stats.frames_emitted)
+        if seen != self._ingest_seen and time.monotonic() - self._last_publish >= 0.5:
+            self._ingest_seen = seen
+            self._publish(message=self._snapshot.message)
 
     def _frame(self, k: int) -> Frame:
-        if self._frame_cache is None or self._frame_cache[0] != k:
-            self._frame_cache = (k, self._log[k])
-        return self._frame_cache[1]
+        return self._view[k]
+
+    def _frame_or_none(self, k: int) -> Frame | None:
+        if not 0 <= k < len(self._log):
+            return None
+        try:
+            return self._frame(k)
+        except Exception:  # noqa: BLE001 - a corrupt or released frame: the snapshot shows none
+            return None
 
     def _result_with_observation(self) -> FrameResult | None:
         """The current result; a kept one that lost its observation gets it recomputed (deterministic)."""
@@ -1243,7 +1901,10 @@ class ConsoleSession:
             return result
         if self._observed is not None and self._observed[0] == id(result):
             return self._observed[1]
-        observation = self.model.observe(self._frame(result.index))
+        try:
+            observation = self.model.observe(self._frame(result.index))
+        except Exception:  # noqa: BLE001 - a released live frame: no observation to show
+            return result
         full = dataclasses.replace(result, observation=observation)
         self._observed = (id(result), full)
         return full
@@ -1251,34 +1912,37 @@ class ConsoleSession:
     def _add_event(self, text: str) -> None:
         stamp = datetime.datetime.now().strftime("%H:%M:%S")
         self._events.append(f"{stamp} {text}")
+        self._journal_write("event", text=text)
 
     def _history(self) -> TrackHistory:
         k = self._stepper.index
-        if k is None or not self._rows.valid[k]:
-            return TrackHistory.empty()
         rows = self._rows
+        if k is None or not rows.in_chain(k):
+            return TrackHistory.empty()
         lo = rows.run_start(k)
-        sl = slice(lo, k + 1)
-        csv = rows.csv[sl].copy()
+        sel = rows.processed(lo, k)  # the processed frames (skipped ones have no row)
+        if sel.size == 0:
+            return TrackHistory.empty()
+        csv = rows.take("csv", sel)
         est = csv[:, 1:4].copy()
-        gt = rows.gt[sl].copy()
+        gt = rows.take("gt", sel)
         odom = np.full_like(est, np.nan)
         init = self._init
-        if init is not None and np.isfinite(init.anchor_utm).all() and rows.valid[init.frame]:
+        if init is not None and np.isfinite(init.anchor_utm).all() and init.anchor_odom is not None:
             anchor = init.anchor_utm
-            seq = torch.as_tensor(np.vstack([rows.odom[init.frame], rows.odom[sl]]))
+            seq = torch.as_tensor(np.vstack([init.anchor_odom, rows.take("odom", sel)]))
             odom = dead_reckoning(seq, torch.tensor([0.0, 0.0, float(anchor[2])], dtype=torch.float64)).numpy()[1:]
             odom[:, :2] += anchor[:2]
             odom[:, 2] = _wrap(odom[:, 2])
         error = np.hypot(est[:, 0] - gt[:, 0], est[:, 1] - gt[:, 1])
         col = CSV_COLUMNS.index
         return TrackHistory(
-            frame=_frozen(np.arange(lo, k + 1, dtype=np.int64)),
+            frame=_frozen(sel.astype(np.int64)),
             t=_frozen(csv[:, col("t")].copy()),
             est_utm=_frozen(est),
             gt_utm=_frozen(gt),
             odom_utm=_frozen(odom),
-            gps_utm=_frozen(rows.gps[sl].copy()),
+            gps_utm=_frozen(rows.take("gps", sel)),
             ess=_frozen(csv[:, col("ess")].copy()),
             alpha=_frozen(csv[:, col("alpha")].copy()),
             sigma2=_frozen(csv[:, col("sigma2")].copy()),
@@ -1290,27 +1954,41 @@ class ConsoleSession:
         stepper = self._stepper
         k = stepper.index
         shown = self._cursor if k is None else k
-        frame = self._frame(shown)
+        frame = self._frame_or_none(shown)
         if error:
             status: Status = "error"
         elif k is None:
             status = "idle"
         elif self._playing:
             status = "playing"
-        elif stepper.at_end:
+        elif stepper.at_end and not self.live:
             status = "at_end"
         else:
             status = "ready"
         rate = self._play_rate_hz() if self._playing else None
         job = self._seek
         cache = getattr(self.model, "cache", None)
+        stamp = None
+        if frame is not None:
+            stamp = float(frame.timestamp_s)
+        elif 0 <= shown < self._stamps.shape[0]:
+            stamp = float(self._stamps[shown])
+        ingest = log_rate = None
+        if self.assembler is not None:
+            stats = self.assembler.stats()
+            ingest = MappingProxyType({**stats.to_dict(), "frames_in_log": len(self._log),
+                                       "frames_released": getattr(self._log, "released", 0)})
+            log_rate = self._live_rate_hz(stats.frames_emitted)
+        else:
+            log_rate = self._log_rate_hz
+        progress = None if job is None else (k - job.start, job.target - job.start)
         return SessionSnapshot(
             version=self._version,
             log_name=self._log_path.name,
             log_path=str(self._log_path),
             num_frames=len(self._log),
             frame_index=k,
-            timestamp_s=float(frame.timestamp_s),
+            timestamp_s=stamp,
             playing=self._playing,
             speed=self._speed,
             params=self._params_view,
@@ -1322,17 +2000,22 @@ class ConsoleSession:
             status=status,
             message=message,
             events=tuple(self._events),
-            progress=None if job is None else (k - job.start, job.target - job.start),
+            progress=self._resume_progress if progress is None else progress,
             achieved_rate_hz=rate,
-            log_rate_hz=self._log_rate_hz,
+            log_rate_hz=log_rate,
             init_frame=None if self._init is None or k is None else self._init.frame,
             earliest_frame=min(self._kept) if self._kept else None,
             cursor_frame=shown,
-            log_start_s=float(self._stamps[0]),
+            log_start_s=float(self._stamps[0]) if self._stamps.shape[0] else 0.0,
+            live=self.live,
+            ingest=ingest,
+            faults=MappingProxyType(dict(self._faults)),
+            resumed=self._resumed,
         )
 
     def _publish(self, message: str | None, error: bool = False) -> None:
         self._version += 1
+        self._last_publish = time.monotonic()
         self._snapshot = self._build_snapshot(message, error)
         with self._subscribers_lock:
             callbacks = list(self._subscribers)
@@ -1341,3 +2024,217 @@ class ConsoleSession:
                 callback(self._snapshot)
             except Exception:
                 logger.exception("console: a snapshot subscriber failed")
+
+    # -- the journal (worker thread) -----------------------------------------------------------------
+
+    def _journal_log_name(self) -> str:
+        """The current log as the journal names it: "live", or the log's absolute path."""
+        return "live" if self.live else str(self._log_path.resolve())
+
+    def _session_record(self, resumed: bool) -> dict[str, Any]:
+        return {
+            "v": JOURNAL_VERSION,
+            "mode": "live" if self.live else "log",
+            "log": self._journal_log_name(),
+            "map": str(Path(self.config.map.path).resolve()),
+            "method": self.method,
+            "seed": self.seed,
+            "aerial_cache": self.aerial_cache,
+            "history_limit": self.history_limit,
+            "model": None if self.model_path is None else str(self.model_path.resolve()),
+            "device": self.device,
+            "config_params": self._config_params.model_dump(mode="json"),
+            "resumed": resumed,
+        }
+
+    def _check_journal(self, records: list[dict[str, Any]]) -> None:
+        """Refuse a journal written by a console that would not replay it the same way."""
+        sessions = [r for r in records if r.get("type") == "session"]
+        if not sessions:
+            if records:
+                raise ValueError(f"--journal {self.journal_dir}: {JOURNAL_NAME} has no session record")
+            return
+        written, mine = sessions[-1], self._session_record(False)
+        if written.get("v") != JOURNAL_VERSION:
+            raise ValueError(f"--journal {self.journal_dir}: journal version {written.get('v')!r}, "
+                             f"this console writes version {JOURNAL_VERSION}")
+        for key in _JOURNAL_MUST_MATCH:
+            if written.get(key) != mine[key]:
+                raise ValueError(
+                    f"--journal {self.journal_dir}: written by a console with {key} = {written.get(key)!r}, this "
+                    f"one has {mine[key]!r}: a resume would not reproduce its state (use another journal folder, "
+                    "or remove this one)"
+                )
+
+    def _journal_write(self, type: str, **fields: Any) -> None:
+        if self._journal is None or self._replaying:
+            return
+        try:
+            self._journal.write(type, **fields)
+        except (OSError, ValueError) as exc:
+            self._journal_failed(exc)
+
+    def _journal_op(self, op: str, **fields: Any) -> None:
+        self._journal_write("op", op=op, **fields)
+        if op in ("load", "fresh", "live_reset") and self._journal is not None and not self._replaying:
+            try:
+                self._journal.new_trajectory()
+            except OSError as exc:
+                self._journal_failed(exc)
+
+    def _journal_row(self, result: FrameResult) -> None:
+        if self._journal is None or self._replaying:
+            return
+        try:
+            self._journal.write_row(result)
+        except OSError as exc:
+            self._journal_failed(exc)
+
+    def _journal_failed(self, exc: Exception) -> None:
+        logger.error("console: the journal %s cannot be written (%s): journaling stopped", self.journal_dir, exc)
+        journal, self._journal = self._journal, None
+        if journal is not None:
+            journal.close()
+        self._add_event(f"journal {self.journal_dir}: cannot be written ({exc}): journaling stopped")
+
+    def _journal_command(self, command: Any, error: BaseException | None) -> None:
+        if self._journal is None:
+            return
+        args = {f.name: getattr(command, f.name) for f in dataclasses.fields(command)}
+        self._journal_write("command", command=type(command).__name__, args=args, ok=error is None,
+                            error=None if error is None else f"{type(error).__name__}: {error}")
+
+    def _estimate_fields(self) -> dict[str, Any]:
+        """The journal's record of the current estimate: its stamp, pose (UTM) and std per axis."""
+        last = self._stepper.last
+        if last is None:
+            return {"t": None, "estimate": None, "sigma": None}
+        sigma = np.sqrt(np.clip(np.diag(last.covariance), 0.0, None))
+        return {"t": float(last.timestamp_s), "estimate": last.pose_utm.tolist(), "sigma": sigma.tolist()}
+
+    def _resume(self) -> None:
+        """Reach the journal's state (worker thread, before any command); see the module docstring."""
+        ops, self._pending_resume = self._pending_resume, []
+        self._replaying = True
+        try:
+            text = self._resume_live(ops) if self.live else self._replay(ops)
+        except Exception as exc:  # noqa: BLE001 - start fresh, and say so
+            logger.exception("console: resuming from the journal %s failed", self.journal_dir)
+            self._replaying = False
+            self._resume_progress = None
+            if not self.live:
+                self._fresh_log_state()
+            self._journal_op("load", log=self._journal_log_name())
+            self._journal_op("params", values=self._params.model_dump(mode="json"))
+            text = (f"resuming from the journal {self.journal_dir} failed ({type(exc).__name__}: {exc}): "
+                    f"started fresh on {self._log_path.name}")
+            self._resumed = text
+            self._add_event(text)
+            self._publish(message=text, error=True)
+            return
+        finally:
+            self._replaying = False
+            self._resume_progress = None
+        self._resumed = text
+        self._add_event(text)
+        self._publish(message=text)
+
+    def _replay(self, ops: list[dict[str, Any]]) -> str:
+        kinds = [op.get("op") for op in ops]
+        cuts = [i for i, kind in enumerate(kinds) if kind in ("load", "fresh")]
+        if not cuts:
+            raise ValueError("the journal has no 'load' operation to start from")
+        cut = cuts[-1]
+        log = next(op["log"] for op in reversed(ops[: cut + 1]) if op.get("op") == "load")
+        params = next((op for op in reversed(ops[:cut]) if op.get("op") == "params"), None)
+        speed = next((op for op in reversed(ops[:cut]) if op.get("op") == "speed"), None)
+        if log != self._journal_log_name():
+            self._switch_log(Path(log))
+        if params is not None:
+            self._apply_params(FilterConfig.model_validate(params["values"]), "resume")
+        if speed is not None:
+            self._speed = float(speed["factor"])
+        self._fresh_log_state(int(ops[cut].get("cursor", 0)) if kinds[cut] == "fresh" else 0)
+        todo = ops[cut + 1 :]
+        frames = 0
+        differ: list[tuple[int, float]] = []
+        shown = time.monotonic()
+        for i, op in enumerate(todo):
+            if self._closed:
+                return f"resume stopped after {i} of {len(todo)} operations: the session closed"
+            diff = self._replay_op(op)
+            if op.get("op") in ("start", "step"):
+                frames += 1
+                if diff is not None:
+                    differ.append((self._stepper.index, diff))
+            if time.monotonic() - shown > 0.5:
+                shown = time.monotonic()
+                self._resume_progress = (i + 1, len(todo))
+                self._publish(message=f"resuming from the journal: operation {i + 1} of {len(todo)}")
+        where = "not initialised" if self._stepper.index is None else f"at frame {self._stepper.index}"
+        text = (f"resumed from the journal {self.journal_dir}: {len(todo)} operations replayed on "
+                f"{self._log_path.name} ({frames} frames processed), {where}")
+        if differ:
+            k, d = differ[0]
+            text += f"; {len(differ)} estimates differ from the journal's, first at frame {k} by {d:.3g} m"
+        else:
+            text += "; every estimate identical to the journal's"
+        return text
+
+    def _replay_op(self, op: dict[str, Any]) -> float | None:
+        """Apply one journaled operation; for start / step, the distance of the estimate from the journal's
+        (None when identical)."""
+        kind = op.get("op")
+        if kind == "params":
+            self._apply_params(FilterConfig.model_validate(op["values"]), "resume")
+        elif kind == "speed":
+            self._speed = float(op["factor"])
+        elif kind == "cursor":
+            self._cursor = int(op["frame"])
+        elif kind == "restore":
+            self._restore(int(op["frame"]), "resume")
+        elif kind == "skip":
+            self._skip(self._stepper.checkpoint(), int(op["frame"]), str(op.get("error", "skipped")))
+        elif kind in ("start", "step"):
+            if kind == "start":
+                pose = np.full(3, np.nan) if op["kind"] == "global" else np.asarray(op["pose"], dtype=np.float64)
+                init = _Init(int(op["frame"]), op["kind"], pose, op.get("sigma_xy_m"), op.get("sigma_yaw_rad"))
+                self._transaction(lambda: self._start(init))
+                if op.get("recovery"):
+                    self._faults["estimate_recoveries"] += 1
+            else:
+                if self._stepper.index is None or self._stepper.index + 1 != int(op["frame"]):
+                    raise ValueError(f"the journal steps to frame {op['frame']} from frame {self._stepper.index}")
+                self._advance()
+            want, last = op.get("estimate"), self._stepper.last
+            got = None if last is None else last.pose_utm.tolist()
+            if want == got:
+                return None
+            if want is None or got is None:
+                return math.inf
+            return float(math.hypot(want[0] - got[0], want[1] - got[1])) or 0.0
+        else:
+            raise ValueError(f"unknown journal operation {kind!r}")
+        return None
+
+    def _resume_live(self, ops: list[dict[str, Any]]) -> str:
+        cuts = [i for i, op in enumerate(ops) if op.get("op") in ("load", "live_reset")]
+        cut = cuts[-1] if cuts else 0
+        params = next((op for op in reversed(ops) if op.get("op") == "params"), None)
+        speed = next((op for op in reversed(ops) if op.get("op") == "speed"), None)
+        if params is not None:
+            self._apply_params(FilterConfig.model_validate(params["values"]), "resume")
+        if speed is not None:
+            self._speed = float(speed["factor"])
+        last = next((op for op in reversed(ops[cut:]) if op.get("op") in ("start", "step")
+                     and op.get("estimate") is not None and all(v is not None for v in op["estimate"])), None)
+        if last is None:
+            return f"resumed the live session from the journal {self.journal_dir}: parameters restored"
+        pose = np.asarray(last["estimate"], dtype=np.float64)
+        sigma = [s if s is not None and math.isfinite(s) else 0.0 for s in (last.get("sigma") or (0.0, 0.0, 0.0))]
+        sx = max(self._params.init_sigma_xy_m, sigma[0], sigma[1])
+        sy = max(self._params.init_sigma_yaw_rad, sigma[2])
+        self._auto_init = _Init(0, "pose", pose, sx, sy)
+        return (f"resumed the live session from the journal {self.journal_dir}: parameters restored; the filter "
+                f"re-initialises around the last estimate ({pose[0]:.2f}, {pose[1]:.2f}, {pose[2]:.3f} rad, "
+                f"spread {sx:.2g} m / {math.degrees(sy):.1f} deg) at the first live frame")

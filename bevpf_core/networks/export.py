@@ -55,7 +55,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from bevpf_core.config.model import ModelConfig
 from bevpf_core.networks.aerial_encoder import AERIAL_FEATURE_STRIDE
 from bevpf_core.networks.bev_grid import bev_index_to_robot, robot_to_bev_index
 from bevpf_core.networks.bev_mapper import lift_feature_pixels

@@ -3,11 +3,16 @@ running console (viser + FastAPI on loopback).
 
 `console_server` (module scope) is shared with the browser tests: it yields a `RunningConsole` with
 `.url` (``http://127.0.0.1:<free port>``), `.session` (its `ConsoleSession`) and `.token` (None: no
-authentication yet). Tests that need a known state start with `Reset` (and `ResetParams`).
+authentication on loopback). Tests that need a known state start with `Reset` (and `ResetParams`).
+`serve_console(session, **start_console_kwargs)` runs a console for one test (a context manager);
+`wait_until(predicate)` polls.
 """
 
 from __future__ import annotations
 
+import contextlib
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -18,6 +23,31 @@ from bevpf_core.config import BevpfConfig, FilterConfig, MapConfig, load_section
 from bevpf_core.networks.model import seeded_model
 
 NUM_PARTICLES = 32
+
+
+def wait_until(predicate: Callable[[], object], timeout_s: float = 60.0, what: str = "the condition") -> object:
+    """Poll `predicate` every 20 ms until it returns something true; that value (AssertionError on timeout)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+@contextlib.contextmanager
+def serve_console(session, **kwargs) -> Iterator:
+    """A running console (`start_console(session, host="127.0.0.1", port=0, **kwargs)`); stopped, and the
+    session closed, afterwards."""
+    from app.console.server import start_console
+
+    running = start_console(session, host="127.0.0.1", port=0, **kwargs)
+    try:
+        yield running
+    finally:
+        running.stop()
+        session.close()
 
 
 def two_route_world(out: Path) -> Path:
@@ -103,3 +133,48 @@ def console_server(console_config, console_world, console_checkpoint):
     yield running
     running.stop()
     session.close()
+
+
+@pytest.fixture
+def make_live_session(console_config, console_checkpoint):
+    """A factory of live `ConsoleSession`s on the test world's map (keyword arguments as `ConsoleSession.open`)."""
+    from app.console.session import ConsoleSession
+
+    sessions = []
+
+    def make(**kwargs):
+        session = ConsoleSession.open(console_config, None, console_checkpoint, live=True, **kwargs)
+        sessions.append(session)
+        return session
+
+    yield make
+    for session in sessions:
+        session.close()
+
+
+def feed_frame(assembler, frame, *, t_offset_s: float = 0.0) -> None:
+    """Hand one frame to a live session's assembler as the robot would stream it (camera info, odometry,
+    GPS, JPEG RGB, 16-bit PNG depth); every message must be accepted or pending."""
+    from bevpf_core.geo.utm import utm_to_latlon
+    from bevpf_core.live import IngestMessage, codec
+    from bevpf_core.live.schema import CameraInfoHeader, DepthHeader, GpsHeader, OdometryHeader, RgbHeader
+
+    t = round((frame.timestamp_s + t_offset_s) * 1e9)
+    h, w = frame.rgb.shape[:2]
+    messages = [
+        IngestMessage(CameraInfoHeader(stamp_ns=t, width=w, height=h, K=frame.K.tolist(),
+                                       T_robot_camera=frame.T_robot_camera.tolist())),
+        IngestMessage(OdometryHeader(stamp_ns=t, x=frame.odom_pose[0], y=frame.odom_pose[1], yaw=frame.odom_pose[2])),
+    ]
+    if frame.gps is not None:
+        lat, lon = utm_to_latlon(frame.gps.xy_utm[0], frame.gps.xy_utm[1], frame.gps.epsg)
+        messages.append(IngestMessage(GpsHeader(stamp_ns=t, latitude_deg=float(lat), longitude_deg=float(lon),
+                                                cov_en_m2=frame.gps.cov_xy_m2.tolist())))
+    messages += [
+        IngestMessage(RgbHeader(stamp_ns=t, encoding="jpeg"), codec.encode_rgb(frame.rgb, "jpeg")),
+        IngestMessage(DepthHeader(stamp_ns=t, encoding="png16", scale_m_per_unit=0.001),
+                      codec.encode_depth(frame.depth_m, "png16")),
+    ]
+    for message in messages:
+        outcome = assembler.submit(message)
+        assert outcome.status != "rejected", outcome

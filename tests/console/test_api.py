@@ -90,6 +90,20 @@ def test_init_step_step_back_seek_and_estimate(client, console_server):
     np.testing.assert_allclose([by_latlon["estimate"]["x"], by_latlon["estimate"]["y"]], [est["x"], est["y"]], atol=0.05)
 
 
+def test_initialise_at_the_gps_fix_and_the_reliability_fields(client):
+    state = client.get("/api/state").json()
+    assert state["live"] is False and state["ingest"] is None and state["resumed"] is None
+    assert state["faults"] == {"frames_skipped": 0, "estimate_recoveries": 0, "degenerate_updates": 0,
+                               "depth_cleaned": 0}
+    gps, gt = state["gps"], state["gt"]
+    assert np.array(gps["cov"]).shape == (2, 2) and np.hypot(gps["x"] - gt["x"], gps["y"] - gt["y"]) < 20.0
+    assert client.post("/api/init", json={"theta": gt["theta"]}).status_code == 422  # x, y needed for utm
+    done = client.post("/api/init", json={"theta": gt["theta"], "frame": "gps"})
+    assert done.status_code == 200 and "at the GPS fix" in done.json()["message"]
+    np.testing.assert_allclose([done.json()["estimate"]["x"], done.json()["estimate"]["y"]], [gps["x"], gps["y"]],
+                               atol=3 * max(np.sqrt(gps["cov"][0][0]), 3.0))
+
+
 def test_command_errors_are_4xx_with_clear_messages(client):
     def detail(response, code):
         assert response.status_code == code, response.text
@@ -101,7 +115,8 @@ def test_command_errors_are_4xx_with_clear_messages(client):
     assert "lat/lon out of range" in detail(
         client.post("/api/init", json={"x": 0, "y": 95, "theta": 0, "frame": "latlon"}), 400)
     assert client.post("/api/init", json={"x": 1.0}).status_code == 422  # missing fields: FastAPI's validation
-    assert "not available yet" in detail(client.post("/api/global_localise"), 501)
+    assert "not available yet" in detail(client.post("/api/global_localise"), 409)
+    assert "no live source" in detail(client.post("/api/live/reset"), 409)
     assert "exactly one of frame and time_s" in detail(client.post("/api/seek", json={}), 400)
     assert "outside the log's frames" in detail(client.post("/api/seek", json={"frame": 10_000}), 400)
     assert "speed factor" in detail(client.post("/api/speed", json={"factor": -1}), 400)
@@ -259,30 +274,45 @@ def _free_port() -> int:
 
 @pytest.mark.slow
 def test_the_console_command_serves_and_stops_cleanly_on_sigterm(console_world, console_checkpoint, tmp_path):
+    """`bevpf console --private --journal DIR`: a generated token printed once, nothing without it, the
+    journal written; SIGTERM stops it cleanly."""
+    import os
+    import re
     import signal
     import subprocess
     import sys
     import time
 
+    from app.console.journal import read_journal
+
     port = _free_port()
     out = (tmp_path / "console.log").open("w")
+    env = {k: v for k, v in os.environ.items() if k != "BEVPF_TOKEN"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "console", "--port", str(port), "--threads", "1", "--log", str(console_world / "bags" / "route_00"),
-         "--model", str(console_checkpoint), "--set", "filter.num_particles=16"],
-        stdout=out, stderr=subprocess.STDOUT,
+         "--model", str(console_checkpoint), "--set", "filter.num_particles=16", "--private",
+         "--journal", str(tmp_path / "journal")],
+        stdout=out, stderr=subprocess.STDOUT, env=env,
     )
     try:
         deadline = time.monotonic() + 120
         health = None
         while time.monotonic() < deadline and proc.poll() is None:
             try:
-                health = httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2).json()
+                health = httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2)
                 break
             except httpx.HTTPError:
                 time.sleep(0.2)
-        assert health is not None and health["log_name"] == "route_00", (tmp_path / "console.log").read_text()
-        state = httpx.get(f"http://127.0.0.1:{port}/api/state").json()
+        assert health is not None and health.status_code == 401, (tmp_path / "console.log").read_text()
+        printed = re.findall(r"operator token \(printed once\): (\S+)", (tmp_path / "console.log").read_text())
+        assert len(printed) == 1
+        auth = {"Authorization": f"Bearer {printed[0]}"}
+        state = httpx.get(f"http://127.0.0.1:{port}/api/state", headers=auth).json()
         assert state["num_particles"] == 16 and state["params"]["num_particles"] == 16
+        gt = state["gt"]
+        init = httpx.post(f"http://127.0.0.1:{port}/api/init", json={"x": gt["x"], "y": gt["y"], "theta": gt["theta"]},
+                          headers=auth, timeout=60)
+        assert init.status_code == 200 and init.json()["frame_index"] == 0
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
     finally:
@@ -291,3 +321,6 @@ def test_the_console_command_serves_and_stops_cleanly_on_sigterm(console_world, 
         out.close()
     text = (tmp_path / "console.log").read_text()
     assert f"bevpf console: http://127.0.0.1:{port}" in text and "Traceback" not in text
+    records = read_journal(tmp_path / "journal")
+    assert [r["op"] for r in records if r["type"] == "op"] == ["load", "params", "start"]
+    assert (tmp_path / "journal" / "trajectory.csv").read_text().count("\n") == 2  # the header and frame 0

@@ -6,7 +6,9 @@ Each test saves a screenshot to `artifacts/screenshots/<test>.png`.
 
 from __future__ import annotations
 
+import json
 import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -332,3 +334,64 @@ def test_the_panels_show_images_of_the_current_frame(ui, console):
     for name, width, height, colours in stats:
         assert width == 288 and height > 150, (name, width, height)
         assert colours > 50, f"panel {name} is (nearly) uniform: {colours} colours"
+
+
+def test_panel_rates_plots_from_the_stream_and_the_link_card(ui, console):
+    page = ui.page
+    history_fetches: list[str] = []
+    page.on("request", lambda request: history_fetches.append(request.url) if "/api/history" in request.url else None)
+    page.select_option('select[aria-label="rgb refresh rate"]', "0")  # the camera panel off
+    assert json.loads(page.evaluate("localStorage.getItem('bevpf.panel_rates')"))["rgb"] == 0
+    assert page.locator("#panels figure.panel.paused").count() == 1
+    gt = state(console)["gt"]
+    console.http.post("/api/init", json={"x": gt["x"], "y": gt["y"], "theta": gt["theta"]}).raise_for_status()
+    _wait(lambda: page.locator("#ro-frame").inner_text().startswith("0 /"), "the initialisation in the page")
+    time.sleep(1.0)  # the plots' first fetch of /api/history (a new initialisation)
+    rgb_shown = page.evaluate("document.querySelector('#panel-rgb').dataset.shown")
+    fetches = len(history_fetches)
+    for k in range(1, 4):
+        s = console.http.post("/api/step").json()
+        _wait(lambda k=k: page.locator("#ro-frame").inner_text().startswith(f"{k} /"), f"frame {k} in the page")
+    # The plots grew from the stream: no /api/history fetch for frames that follow each other.
+    _wait(lambda: page.locator("#plot-ess-value").inner_text() == f"{s['ess']:.0f}", "the ESS plot's readout")
+    assert len(history_fetches) == fetches, history_fetches
+
+    def panel_version(name: str) -> int:
+        return int(page.evaluate(f"document.querySelector('#panel-{name}').dataset.shown || -1"))
+
+    _wait(lambda: panel_version("depth") >= s["version"], "the depth panel (0.5/s) to show the last frame")
+    assert page.evaluate("document.querySelector('#panel-rgb').dataset.shown") == rgb_shown  # off: not reloaded
+
+    # The link card: bytes received, the API's round trip, and the map view's link (posted by its iframe).
+    _wait(lambda: re.fullmatch(r"\d+ ms", page.locator("#link-rtt").inner_text()), "the API round trip")
+    _wait(lambda: page.locator("#link-map").inner_text().startswith("lag "), "the map view's report")
+    assert float(page.locator("#link-received").inner_text().split()[0]) > 0
+
+
+def test_a_slow_link_shows_link_degraded(ui, console):
+    page = ui.page
+    _wait(lambda: page.locator("#link-rtt").inner_text() != "–", "the first round trip")
+    # The map view's link, degraded as its own probe measures it, reaches the page's badge (postMessage).
+    view = console.scene.view(ui.client.client_id)
+    thresholds = view.link.degraded_rtt_s, view.link.recovered_rtt_s
+    view.link.degraded_rtt_s, view.link.recovered_rtt_s = 1e-6, 5e-7  # any round trip is "slow"
+    try:
+        for frame in (1, 0):  # changes to draw (and probe)
+            console.http.post("/api/seek", json={"frame": frame}).raise_for_status()
+        _wait(lambda: page.locator("#link-map").inner_text().endswith("degraded"), "the map view's report", 20.0)
+        assert page.locator("#link-badge").is_visible()
+        assert "link degraded" in view.gui["status"].content
+    finally:
+        view.link.degraded_rtt_s, view.link.recovered_rtt_s = thresholds
+    # A slow HTTP link (Chromium's network emulation: 800 ms latency) shows it through the API probe.
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Network.enable")
+    cdp.send("Network.emulateNetworkConditions",
+             {"offline": False, "latency": 800, "downloadThroughput": 100_000, "uploadThroughput": 100_000})
+    _wait(lambda: int(page.locator("#link-rtt").inner_text().split()[0]) > 500, "the API probe to see the latency",
+          timeout_s=30.0)
+    assert page.locator("#link-badge").is_visible()
+    page.locator("#link-card-badge").scroll_into_view_if_needed()
+    assert page.locator("#link-card-badge").is_visible()
+    cdp.send("Network.emulateNetworkConditions",
+             {"offline": False, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1})

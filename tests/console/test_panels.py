@@ -194,6 +194,18 @@ def test_likelihood_panel_peaks_at_the_best_score_and_marks_the_truth(aerial):
     assert ring[1] > 150 and ring[0] < 120
 
 
+def test_likelihood_panel_shows_each_grid_cell_flat(aerial):
+    side = 6
+    scores = np.random.default_rng(0).uniform(0.0, 0.2, (side, side)).astype(np.float32)
+    grid = P.LikelihoodGrid(scores=scores, xy_local=np.zeros((side, side, 2)), yaw_rad=0.0, spacing_m=1.0)
+    body = P.likelihood_panel(grid, aerial, None, None, tau_s=0.1)[: P.PANEL_SIDE_PX]
+    cell = P.PANEL_SIDE_PX // side
+    blocks = body.reshape(side, cell, side, cell, 3)
+    assert (blocks == blocks[:, :1, :, :1]).all()  # one colour per cell: no interpolation between samples
+    relative = np.exp((scores.astype(np.float64) - scores.max()) / 0.1)
+    np.testing.assert_array_equal(blocks[:, 0, :, 0], P._colormap(relative, cv2.COLORMAP_INFERNO))  # … its sample's
+
+
 def test_render_panel_on_a_session(make_session):
     def decoded(name, snapshot):
         image = cv2.imdecode(np.frombuffer(P.render_panel(name, snapshot, session), np.uint8), cv2.IMREAD_COLOR)

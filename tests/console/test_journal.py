@@ -1,0 +1,178 @@
+"""The session journal: everything written as it happens, and a restarted session resuming with the same state."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from app.console.journal import JOURNAL_NAME, TRAJECTORY_NAME, read_journal
+from app.console.session import (
+    Initialise,
+    Play,
+    Rerun,
+    Seek,
+    SetParams,
+    SetSpeed,
+    StepBack,
+    StepForward,
+)
+from bevpf_core.evaluation.trajectory import read_csv
+from bevpf_core.localization.runner import CSV_COLUMNS
+
+from .conftest import feed_frame, wait_until
+
+TIMEOUT_S = 60.0
+
+
+def run(session, command):
+    return session.submit(command).result(TIMEOUT_S)
+
+
+def resumed(session):
+    """The session's first snapshot after its resume (waits for it)."""
+    wait_until(lambda: session.snapshot().resumed is not None, TIMEOUT_S, "the resume")
+    return session.snapshot()
+
+
+def assert_same_state(a, b):
+    assert (a.frame_index, a.init_frame, a.earliest_frame) == (b.frame_index, b.init_frame, b.earliest_frame)
+    assert a.params == b.params
+    np.testing.assert_array_equal(a.history.frame, b.history.frame)
+    np.testing.assert_array_equal(a.history.csv, b.history.csv)
+    assert torch.equal(a.result.particles.poses, b.result.particles.poses)
+    assert torch.equal(a.result.particles.log_weights, b.result.particles.log_weights)
+
+
+def test_a_restarted_session_continues_from_the_last_frame_identically(make_session, tmp_path):
+    """Operations of every kind, a restart on a copy of the journal taken at frame k (what a crash there
+    leaves), and the next two steps: identical to those of the session that went on."""
+    journal = tmp_path / "journal"
+    a = make_session(journal_dir=journal)
+    run(a, Seek(frame=2))
+    run(a, Initialise(tuple(float(v) for v in a.snapshot().frame.gt_pose_utm)))
+    for _ in range(3):
+        run(a, StepForward())
+    run(a, SetParams({"tau_s": 0.5, "num_particles": 48}))  # resamples the current set with the generator
+    for _ in range(3):
+        run(a, StepForward())
+    run(a, StepBack())
+    run(a, StepBack())
+    run(a, Rerun())
+    run(a, SetSpeed(50))
+    at_k = run(a, Seek(frame=12))  # a forward seek: steps
+    crash = tmp_path / "at_frame_12"
+    shutil.copytree(journal, crash)
+    later = [run(a, StepForward()), run(a, StepForward())]
+
+    b = make_session(journal_dir=crash)
+    state = resumed(b)
+    assert "every estimate identical to the journal's" in state.resumed and state.status == "ready"
+    assert_same_state(state, at_k)
+    assert state.speed == 50 and not state.playing
+    for want in later:
+        assert_same_state(run(b, StepForward()), want)
+    # The trajectory file: each frame's first estimate, in time order (here the chain re-ran its frames
+    # identically); the resumed session appended to it.
+    rows, final = read_csv(crash / TRAJECTORY_NAME), later[-1].history
+    np.testing.assert_array_equal(rows.t_s, final.t)
+    np.testing.assert_array_equal(rows.xy, final.est_utm[:, :2])
+    commands = [r["command"] for r in read_journal(crash) if r["type"] == "command"]
+    assert commands[:4] == ["Seek", "Initialise", "StepForward", "StepForward"]
+    params = next(r for r in read_journal(crash) if r["type"] == "command" and r["command"] == "SetParams")
+    assert params["args"] == {"values": {"tau_s": 0.5, "num_particles": 48}} and params["ok"]
+
+
+@pytest.mark.slow
+def test_a_crash_while_playing_loses_at_most_the_frame_in_progress(make_session, tmp_path):
+    """The journal folder copied at an arbitrary moment of playback (a crash there) resumes at its last frame,
+    on the very estimates the session computed; the trajectory file lost at most the frame in progress."""
+    journal = tmp_path / "journal"
+    a = make_session(journal_dir=journal)
+    run(a, Initialise(tuple(float(v) for v in a.snapshot().frame.gt_pose_utm)))
+    run(a, SetSpeed(100))
+    run(a, Play())
+    wait_until(lambda: (a.snapshot().frame_index or 0) >= 8, TIMEOUT_S, "playback")
+    crash = tmp_path / "crash"
+    shutil.copytree(journal, crash)  # mid-write: a line may be cut short
+    wait_until(lambda: a.snapshot().status == "at_end", TIMEOUT_S, "the end of the log")
+    full = a.snapshot().history
+
+    records = read_journal(crash)
+    frames = [r["frame"] for r in records if r["type"] == "op" and r["op"] in ("start", "step")]
+    b = make_session(journal_dir=crash)
+    state = resumed(b)
+    assert state.frame_index == frames[-1] >= 8 and "identical" in state.resumed
+    k = len(state.history)
+    np.testing.assert_array_equal(state.history.csv, full.csv[:k])
+    rows = read_csv(crash / TRAJECTORY_NAME)  # copied after the journal: as many rows, or one more
+    assert len(rows) - len(frames) in (0, 1)
+    np.testing.assert_array_equal(rows.xy[:k], full.est_utm[:k, :2])
+    again = run(b, StepForward())
+    np.testing.assert_array_equal(again.history.csv[-1], full.csv[k])
+
+
+def test_lines_cut_short_by_a_crash_are_dropped_and_the_files_stay_valid(make_session, tmp_path):
+    journal = tmp_path / "journal"
+    a = make_session(journal_dir=journal)
+    run(a, Initialise(tuple(float(v) for v in a.snapshot().frame.gt_pose_utm)))
+    want = run(a, StepForward())
+    a.close()
+    with (journal / JOURNAL_NAME).open("a") as f:
+        f.write('{"type": "op", "op": "step", "fra')  # the process died in the middle of a line
+    with (journal / TRAJECTORY_NAME).open("a") as f:
+        f.write("1.25,603000.")
+    b = make_session(journal_dir=journal)
+    assert_same_state(resumed(b), want)
+    run(b, StepForward())
+    b.close()
+    for line in (journal / JOURNAL_NAME).read_text().splitlines():
+        json.loads(line)
+    rows = (journal / TRAJECTORY_NAME).read_text().splitlines()
+    assert rows[0] == ",".join(CSV_COLUMNS) and len(rows) == 1 + 3
+    assert all(len(r.split(",")) == len(CSV_COLUMNS) for r in rows)
+
+
+def test_a_journal_of_another_set_up_is_refused(make_session, tmp_path):
+    journal = tmp_path / "journal"
+    make_session(journal_dir=journal).close()
+    with pytest.raises(ValueError, match="seed = 0, this one has 1"):
+        make_session(journal_dir=journal, seed=1)
+    (journal / JOURNAL_NAME).write_text('{"type": "op", "op": "step"}\nnot json\n')
+    with pytest.raises(ValueError, match="line 2: not JSON"):
+        make_session(journal_dir=journal)
+
+
+def test_a_live_session_resumes_around_its_last_estimate(make_live_session, console_world, tmp_path):
+    from bevpf_core.data import open_log
+
+    log = open_log(console_world / "bags" / "route_00")
+    journal = tmp_path / "journal"
+    a = make_live_session(journal_dir=journal)
+    feed_frame(a.assembler, log[0])
+    wait_until(lambda: a.snapshot().num_frames == 1, TIMEOUT_S, "a live frame")
+    run(a, SetParams({"tau_s": 0.25}))
+    run(a, Initialise(tuple(float(v) for v in log[0].gt_pose_utm)))
+    for i in (1, 2, 3):
+        feed_frame(a.assembler, log[i])
+        wait_until(lambda i=i: a.snapshot().frame_index == i, TIMEOUT_S, f"live frame {i}")
+    last = a.snapshot().result
+    a.close()
+
+    b = make_live_session(journal_dir=journal)
+    state = resumed(b)
+    assert state.params.tau_s == 0.25 and state.frame_index is None
+    assert "re-initialises around the last estimate" in state.resumed
+    for i in (4, 5):  # the robot's stream goes on
+        feed_frame(b.assembler, log[i])
+    wait_until(lambda: b.snapshot().frame_index is not None and b.snapshot().playing, TIMEOUT_S, "the re-initialisation")
+    snap = b.snapshot()
+    assert snap.init_frame == 0 and "around the journal's last estimate" in " ".join(snap.events)
+    start = snap.history.est_utm[0]
+    assert np.hypot(*(start[:2] - last.pose_utm[:2])) < 3 * np.sqrt(max(np.trace(last.covariance[:2, :2]), 9.0))
+    time.sleep(0.1)
+    assert b.worker_alive
