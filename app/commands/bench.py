@@ -57,7 +57,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.commands.run import _device
+    from app.commands.run import parse_device
     from bevpf_core.config import ConfigError, ModelConfig
     from bevpf_core.config.loader import load_section
     from bevpf_core.localization.bench import format_markdown, run_bench, write_bench
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--repeats must be ≥ 1 and --warmup ≥ 0, got {args.repeats} and {args.warmup}")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be ≥ 1, got {args.threads}")
-    device = _device(args.device)
+    device = parse_device(args.device)
     result = run_bench(
         model,
         device=device,

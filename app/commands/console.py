@@ -89,7 +89,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def resolve_config(log: Path | None, map_path: Path | None, source: str, filter_name: str, overrides: list[str]):
     """The `BevpfConfig` of the command line (see the epilog)."""
-    from app.commands.run import INFERENCE_MODEL_KEYS, _default_map
+    from app.commands.run import INFERENCE_MODEL_KEYS, default_map
     from app.paths import config_dir, config_file
     from bevpf_core.config import BevpfConfig, ConfigError, FilterConfig, MapConfig, SourceConfig, apply_overrides
     from bevpf_core.config.loader import load_section
@@ -112,7 +112,7 @@ def resolve_config(log: Path | None, map_path: Path | None, source: str, filter_
     if map_path is None and not any(o.strip().startswith("map.path=") for o in overrides):
         if log is None:
             raise ValueError("--map is required with --live (or leave out --map, --model and --log for the demo)")
-        map_path = _default_map(log)
+        map_path = default_map(log)
     if map_path is not None:
         if not Path(map_path).is_file():
             raise FileNotFoundError(f"--map {map_path}: no such orthophoto")
@@ -121,7 +121,7 @@ def resolve_config(log: Path | None, map_path: Path | None, source: str, filter_
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.commands.run import _device
+    from app.commands.run import parse_device
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("bevpf.console").setLevel(logging.INFO)
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
-    device = _device(args.device)
+    device = parse_device(args.device)
     if args.threads is not None:
         if args.threads < 1:
             raise ValueError(f"--threads must be ≥ 1, got {args.threads}")

@@ -117,7 +117,7 @@ def resolve_eval_config(args: argparse.Namespace, map_path: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.commands.run import _device, _frame_range
+    from app.commands.run import parse_device, parse_frame_range
     from bevpf_core.data.world.generate import load_manifest
     from bevpf_core.localization.eval_report import write_report
     from bevpf_core.localization.evaluate import EvalSpec, Targets, run_evaluation
@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
     manifest = load_manifest(args.manifest)
     world_dir = args.manifest if args.manifest.is_dir() else args.manifest.parent
-    start, stop = _frame_range(args.frames)
+    start, stop = parse_frame_range(args.frames)
     if args.model is not None and not args.model.is_file():
         raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
     if not args.target_ate > 0:
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         splits=args.splits,
         routes=args.routes,
         seeds=args.seeds,
-        device=_device(args.device),
+        device=parse_device(args.device),
         aerial_cache=args.aerial_cache,
         start=start,
         stop=stop,

@@ -42,7 +42,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.commands.run import _frame_range
+    from app.commands.run import parse_frame_range
     from app.paths import config_dir, config_file
     from bevpf_core.config import ConfigError, SourceConfig
     from bevpf_core.config.loader import load_section
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--rate {args.rate}: must be > 0 (inf: as fast as possible)")
     if not 1 <= args.jpeg_quality <= 100:
         raise ValueError(f"--jpeg-quality {args.jpeg_quality}: must be in 1–100")
-    start, stop = _frame_range(args.frames)
+    start, stop = parse_frame_range(args.frames)
     source_path = config_file("sources", args.source)
     if not source_path.is_file():
         known = sorted(p.stem for p in (config_dir() / "sources").glob("*.yaml"))

@@ -116,7 +116,7 @@ def _command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.commands.run import _device, resolve_config
+    from app.commands.run import parse_device, resolve_config
     from bevpf_core.data.world.generate import load_manifest
 
     if not args.manifest.exists():
@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--jump-m must be positive, got {args.jump_m}")
     if args.experiment == "kidnap" and args.frames is not None and len(args.frames) != 1:
         raise ValueError(f"--frames for kidnap is the recovery search's frame count: one value, got {list(args.frames)}")
-    device = _device(args.device)
+    device = parse_device(args.device)
     manifest = load_manifest(args.manifest)
     world_dir = args.manifest if args.manifest.is_dir() else args.manifest.parent
     map_path = (world_dir / manifest.map.path).resolve()

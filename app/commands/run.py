@@ -84,7 +84,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=run)
 
 
-def _frame_range(text: str | None) -> tuple[int, int | None]:
+def parse_frame_range(text: str | None) -> tuple[int, int | None]:
     if text is None:
         return 0, None
     start, sep, stop = text.partition(":")
@@ -96,7 +96,7 @@ def _frame_range(text: str | None) -> tuple[int, int | None]:
         raise ValueError(f"--frames {text!r}: expected A:B, a slice of frame indices (e.g. 0:100 or 50:)") from None
 
 
-def _device(text: str) -> str:
+def parse_device(text: str) -> str:
     import torch
 
     try:
@@ -110,7 +110,7 @@ def _device(text: str) -> str:
     return str(device)
 
 
-def _default_map(log: Path) -> Path:
+def default_map(log: Path) -> Path:
     from bevpf_core.data.rosbag_reader import read_sidecar, sidecar_path
 
     sidecar = read_sidecar(log) if log.exists() else None
@@ -149,7 +149,7 @@ def resolve_config(args: argparse.Namespace):
             )
     map_path = args.map if args.map is not None else None
     if map_path is None and not any(o.strip().startswith("map.path=") for o in args.overrides):
-        map_path = _default_map(args.log)
+        map_path = default_map(args.log)
     if map_path is not None:
         if not Path(map_path).is_file():
             raise FileNotFoundError(f"--map {map_path}: no such orthophoto")
@@ -163,8 +163,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.log.exists():
         raise FileNotFoundError(f"--log {args.log}: no such recording")
     init = parse_init(args.init)
-    start, stop = _frame_range(args.frames)
-    device = _device(args.device)
+    start, stop = parse_frame_range(args.frames)
+    device = parse_device(args.device)
     if args.threads is not None:
         if args.threads < 1:
             raise ValueError(f"--threads must be ≥ 1, got {args.threads}")
