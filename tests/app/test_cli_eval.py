@@ -11,6 +11,7 @@ import torch
 import yaml
 
 from app import cli
+from tests.worlds import save_weights_checkpoint, small_world
 from app.commands import eval as eval_command
 from bevpf_core.data.world.routes import SPLITS
 from bevpf_core.localization.evaluate import EvalSpec
@@ -19,28 +20,15 @@ from bevpf_core.localization.evaluate import EvalSpec
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """A 200 m world with a 25–30 m train route and an unseen-test route."""
-    from bevpf_core.data.world.generate import generate_world
-    from bevpf_core.data.world.presets import WorldConfig, preset
-
-    values = preset("small").model_dump()
-    values.update(name="cli_eval_test", size_m=(200.0, 200.0))
-    values["trails"].update(node_spacing_m=40.0, max_edge_m=100.0)
-    values["drive"].update(num_train=1, num_seen_test=0, num_unseen_test=1, length_m=(25.0, 30.0))
-    out = tmp_path_factory.mktemp("cli_eval") / "world"
-    generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
-    return out
+    return small_world(tmp_path_factory.mktemp("cli_eval") / "world", "cli_eval_test", num_unseen_test=1,
+                       length_m=(25.0, 30.0))
 
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tiny_model_config, tmp_path_factory):
     from bevpf_core.networks.model import seeded_model
-    from bevpf_core.training.checkpoint import CHECKPOINT_FORMAT
 
-    net = seeded_model(tiny_model_config())
-    path = tmp_path_factory.mktemp("cli_eval_ckpt") / "tiny.pt"
-    torch.save({"format": CHECKPOINT_FORMAT, "kind": "weights", "model_config": net.config.model_dump(mode="json"),
-                "model": net.state_dict()}, path)
-    return path
+    return save_weights_checkpoint(seeded_model(tiny_model_config()), tmp_path_factory.mktemp("cli_eval_ckpt") / "tiny.pt")
 
 
 @pytest.fixture(autouse=True)

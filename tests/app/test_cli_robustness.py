@@ -9,34 +9,21 @@ import pytest
 import torch
 
 from app import cli
+from tests.worlds import save_weights_checkpoint, small_world
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """A 200 m world with one 45 m route (34 frames with ground truth), split 'train'."""
-    from bevpf_core.data.world.generate import generate_world
-    from bevpf_core.data.world.presets import WorldConfig, preset
-
-    values = preset("small").model_dump()
-    values.update(name="cli_robustness_test", size_m=(200.0, 200.0))
-    values["trails"].update(node_spacing_m=40.0, max_edge_m=100.0)
-    values["drive"].update(num_train=1, num_seen_test=0, num_unseen_test=0, length_m=(40.0, 50.0))
-    out = tmp_path_factory.mktemp("cli_robustness") / "world"
-    generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
-    return out
+    return small_world(tmp_path_factory.mktemp("cli_robustness") / "world", "cli_robustness_test")
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory, tiny_model_config):
     """The tiny network with seeded random weights, as a weights export of the training checkpoint format."""
     from bevpf_core.networks.model import seeded_model
-    from bevpf_core.training.checkpoint import CHECKPOINT_FORMAT
 
-    net = seeded_model(tiny_model_config())
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
-    torch.save({"format": CHECKPOINT_FORMAT, "kind": "weights", "model_config": net.config.model_dump(mode="json"),
-                "model": net.state_dict()}, path)
-    return path
+    return save_weights_checkpoint(seeded_model(tiny_model_config()), tmp_path_factory.mktemp("ckpt") / "tiny.pt")
 
 
 @pytest.fixture(autouse=True)

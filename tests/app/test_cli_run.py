@@ -8,6 +8,7 @@ import torch
 import yaml
 
 from app import cli
+from tests.worlds import small_world
 from app.commands import run as run_command
 from bevpf_core.config.schema import BevpfConfig
 from bevpf_core.data.rosbag_reader import BagLog
@@ -21,16 +22,7 @@ FRAMES = 6
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """A 200 m world with one 45 m route (34 frames with ground truth and GPS)."""
-    from bevpf_core.data.world.generate import generate_world
-    from bevpf_core.data.world.presets import WorldConfig, preset
-
-    values = preset("small").model_dump()
-    values.update(name="cli_run_test", size_m=(200.0, 200.0))
-    values["trails"].update(node_spacing_m=40.0, max_edge_m=100.0)
-    values["drive"].update(num_train=1, num_seen_test=0, num_unseen_test=0, length_m=(40.0, 50.0))
-    out = tmp_path_factory.mktemp("cli_run") / "world"
-    generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
-    return out
+    return small_world(tmp_path_factory.mktemp("cli_run") / "world", "cli_run_test")
 
 
 @pytest.fixture(scope="module")

@@ -11,42 +11,13 @@ import torch
 from bevpf_core.data.rosbag_reader import BagLog
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.networks.model import BevPatchNet, seeded_model
-
-
-def one_route_world(out: Path) -> Path:
-    """Generate a 200 m world with one 45 m route (34 frames at 2 Hz, ground truth, GPS); returns `out`."""
-    from bevpf_core.data.world.generate import generate_world
-    from bevpf_core.data.world.presets import WorldConfig, preset
-
-    values = preset("small").model_dump()
-    values.update(name="localization_test", size_m=(200.0, 200.0))
-    values["trails"].update(node_spacing_m=40.0, max_edge_m=100.0)
-    values["drive"].update(num_train=1, num_seen_test=0, num_unseen_test=0, length_m=(40.0, 50.0))
-    generate_world(WorldConfig.model_validate(values), 0, out, workers=1, progress=False)
-    return out
-
-
-def save_weights_checkpoint(net: BevPatchNet, path: Path) -> Path:
-    """Write `net` as a weights export that `bevpf_core.training.checkpoint.load_checkpoint` reads."""
-    from bevpf_core.training.checkpoint import CHECKPOINT_FORMAT
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(
-        {
-            "format": CHECKPOINT_FORMAT,
-            "kind": "weights",
-            "model_config": net.config.model_dump(mode="json"),
-            "model": net.state_dict(),
-        },
-        path,
-    )
-    return path
+from tests.worlds import small_world
 
 
 @pytest.fixture(scope="session")
 def world(tmp_path_factory) -> Path:
     """The folder of the one-route world (manifest.yaml, aerial.tif, bags/route_00)."""
-    return one_route_world(tmp_path_factory.mktemp("localization") / "world")
+    return small_world(tmp_path_factory.mktemp("localization") / "world", "localization_test")
 
 
 @pytest.fixture(scope="session")

@@ -120,7 +120,7 @@ def test_localize_with_global_init_and_recovery_starts_from_the_search(world, ti
     """`--init global`: no pose given; the filter starts at frame frames−1 from the search's modes, scoring
     on the whole map's features; recovery monitors every frame. (A random tiny network: the plumbing, not
     the accuracy — `bevpf robustness` measures that with the trained one.)"""
-    from tests.localization.conftest import save_weights_checkpoint
+    from tests.worlds import save_weights_checkpoint
 
     checkpoint = save_weights_checkpoint(tiny_net, tmp_path / "tiny.pt")
     config = BevpfConfig()
