@@ -6,14 +6,26 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from bevpf_core.config import SourceConfig
 
 NAME = "console"
 HELP = "Start the web console: localize a log interactively in the browser (default: the built-in demo)."
 
 EPILOG = """\
-With no --log it opens the built-in demo: the demo world (preset demo, seed 0; its map and the
-unseen-test route route_06, generated on the first start into $BEVPF_CACHE/worlds/demo, default
-~/.cache/bevpf/worlds/demo) and models/lite_demo.pt with filter.tau_s=0.05 (its learned temperature).
+With no --log and no --dataset it opens the built-in demo: the demo world (preset demo, seed 0; its
+map and the unseen-test route route_06, generated on the first start into $BEVPF_CACHE/worlds/demo,
+default ~/.cache/bevpf/worlds/demo) and models/lite_demo.pt.
+
+On a dataset (--dataset dataset.yaml, docs/datasets.md): --log names the recording to open first
+(default: the first unseen_test recording, else the first); its map and source config come from the
+dataset, and the page's log list holds the dataset's other recordings on that map.
+
+--model defaults to models/lite_demo.pt on the demo and on synthetic worlds (bevpf world generate),
+and to models/lite_real.pt (trained on real orthophotos, models/lite_real.md) on any other map. The filter starts from the checkpoint's own
+settings (its learned tau_s) unless --filter names a config.
 
 One URL for everything: the page at /, the REST API under /api (OpenAPI docs at /docs), the map view
 (viser, listening on 127.0.0.1 only) proxied under /viser/.
@@ -32,14 +44,16 @@ Journal (--journal DIR; the demo's default: $BEVPF_CACHE/journal/demo): the traj
 JSON-lines journal of commands, events and filter operations, flushed per line; a console started
 on a folder holding a journal resumes from it (replaying its operations: the same estimates).
 
-Config: configs/filter/<--filter>.yaml, configs/map/default.yaml, the source config (--source), then
---set overrides (section.key=VALUE, YAML values). --map defaults to the map named in the log's sidecar.
-Other logs of the same map can be opened from the page or with POST /api/log: those under --data-root
-(default: the folder holding --log).
+Config: the checkpoint's filter settings over configs/filter/default.yaml (or --filter), configs/map/default.yaml,
+the source config (--source, or the dataset's), then --set overrides (section.key=VALUE, YAML values).
+--map defaults to the map named in the log's sidecar. Other logs of the same map can be opened from
+the page or with POST /api/log: those under --data-root (default: the folder holding --log, or the
+dataset's folder).
 
 Examples:
   bevpf console                                   # the demo at http://127.0.0.1:8080
-  bevpf console --log runs/td06.bag --map ortho.tif --model models/lite_demo.pt --set filter.tau_s=0.05
+  bevpf console --dataset my_farm/dataset.yaml --log run3   # a recording of a dataset, models/lite_real.pt
+  bevpf console --log runs/td06.bag --map ortho.tif --model models/lite_demo.pt
   bevpf console --host 0.0.0.0 --port 9000 --log worlds/demo/bags/route_06 --model models/lite_demo.pt
   bevpf console --live                            # then: bevpf replay --log ... --url ws://127.0.0.1:8080/api/ingest
   BEVPF_TOKEN=... bevpf console --live --host 0.0.0.0 --map ortho.tif --model models/lite_demo.pt --private
@@ -52,16 +66,19 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default: %(default)s)")
     parser.add_argument("--port", type=int, default=8080, help="port to listen on (default: %(default)s)")
     parser.add_argument("--log", type=Path, default=None, metavar="L",
-                        help="the recording (ROS bag or dataset folder); default: the built-in demo")
+                        help="the recording (ROS bag or dataset folder), or with --dataset a recording's name; "
+                             "default: the built-in demo")
+    parser.add_argument("--dataset", type=Path, default=None, metavar="DATASET",
+                        help="a dataset.yaml (or its folder): open its recordings with their maps and source configs")
     parser.add_argument("--map", type=Path, default=None, metavar="M",
                         help="orthophoto GeoTIFF (default: the map named in the log's sidecar)")
     parser.add_argument("--model", type=Path, default=None, metavar="CKPT",
-                        help="network checkpoint (default with the demo: models/lite_demo.pt; required with --log)")
+                        help="network checkpoint (default: models/lite_demo.pt on the demo, models/lite_real.pt elsewhere)")
     parser.add_argument("--source", default="default", metavar="CFG",
                         help="source config: a name in configs/sources/ or a YAML file (default: %(default)s)")
-    parser.add_argument("--filter", default="default", metavar="CFG",
+    parser.add_argument("--filter", default=None, metavar="CFG",
                         help="filter config: a name in configs/filter/ or a YAML file, e.g. one exported from "
-                             "the console (default: %(default)s)")
+                             "the console (default: the paper's defaults with the checkpoint's own settings)")
     parser.add_argument("--data-root", type=Path, default=None, metavar="DIR",
                         help="logs the console may open (default: the folder holding --log)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -87,23 +104,30 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(func=run)
 
 
-def resolve_config(log: Path | None, map_path: Path | None, source: str, filter_name: str, overrides: list[str]):
+def resolve_config(
+    log: Path | None,
+    map_path: Path | None,
+    source: str | SourceConfig,
+    filter_name: str | None,
+    overrides: list[str],
+    model_path: Path | None = None,
+):
     """The `BevpfConfig` of the command line (see the epilog)."""
-    from app.commands.run import INFERENCE_MODEL_KEYS, default_map
+    from app.commands.run import INFERENCE_MODEL_KEYS, default_map, resolve_filter
     from app.paths import config_dir, config_file
-    from bevpf_core.config import BevpfConfig, ConfigError, FilterConfig, MapConfig, SourceConfig, apply_overrides
+    from bevpf_core.config import BevpfConfig, ConfigError, MapConfig, SourceConfig, apply_overrides
     from bevpf_core.config.loader import load_section
 
-    sections = {}
-    for section, name, schema in (("sources", source, SourceConfig), ("filter", filter_name, FilterConfig)):
-        path = config_file(section, name)
+    if isinstance(source, SourceConfig):
+        source_config = source
+    else:
+        path = config_file("sources", source)
         if not path.is_file():
-            known = sorted(p.stem for p in (config_dir() / section).glob("*.yaml"))
-            flag = "--source" if section == "sources" else "--filter"
-            raise ConfigError(f"{flag} {name!r}: not found ({path}); known: {', '.join(known) or 'none'}")
-        sections[section] = load_section(path, schema)
-    config = BevpfConfig(filter=sections["filter"], map=load_section(config_file("map"), MapConfig),
-                         source=sections["sources"])
+            known = sorted(p.stem for p in (config_dir() / "sources").glob("*.yaml"))
+            raise ConfigError(f"--source {source!r}: not found ({path}); known: {', '.join(known) or 'none'}")
+        source_config = load_section(path, SourceConfig)
+    config = BevpfConfig(filter=resolve_filter(filter_name, model_path), map=load_section(config_file("map"), MapConfig),
+                         source=source_config)
     for item in overrides:
         key = item.partition("=")[0].strip()
         if key.startswith("model.") and key.removeprefix("model.") not in INFERENCE_MODEL_KEYS:
@@ -146,36 +170,56 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     overrides = list(args.overrides)
+    if args.dataset is not None and (args.live or args.map is not None):
+        raise ValueError("--dataset brings its recordings' maps: it takes no --map and no --live")
     if args.log is None and args.map is not None and not args.live:
         raise ValueError("--map needs --log or --live (the demo brings its own map)")
-    demo = args.log is None and args.map is None  # the demo world (with the shipped checkpoint unless --model)
+    from app.console.demo import demo_model_path
+    from app.models import default_model
+
+    demo = args.log is None and args.map is None and args.dataset is None  # the built-in demo world
     journal = args.journal
+    dataset = None
+    source = args.source
     if demo:
-        from app.console.demo import DEMO_LOG, DEMO_OVERRIDES, demo_journal_dir, demo_model_path, ensure_demo_world
+        from app.console.demo import DEMO_LOG, demo_journal_dir, ensure_demo_world
 
         world = ensure_demo_world()
         log = None if args.live else world / "bags" / DEMO_LOG
         map_path = world / "aerial.tif" if args.live else None
         if args.model is None:
             args.model = demo_model_path()
-            overrides = [*DEMO_OVERRIDES, *overrides]
         if journal is None and not args.no_journal:
             journal = demo_journal_dir(live=args.live)
+    elif args.dataset is not None:
+        from app.paths import config_dir
+        from bevpf_core.data.dataset import load_dataset
+
+        dataset = load_dataset(args.dataset)
+        recordings = dataset.recordings
+        if args.log is not None:
+            rec = dataset.recording(str(args.log))
+        else:
+            rec = next((r for r in recordings if r.split == "unseen_test"), recordings[0])
+        log, map_path = dataset.recording_path(rec), dataset.map_path(rec.map)
+        source = dataset.source_config(rec, config_dir() / "sources")
+        if args.model is None:
+            args.model = default_model(dataset=args.dataset)
     else:
         log, map_path = args.log, args.map
         if log is not None and not log.exists():
             raise FileNotFoundError(f"--log {log}: no such recording")
         if args.model is None:
-            raise ValueError(f"--model is required with {'--live' if args.live else '--log'} "
-                             "(the console runs the learned particle filter)")
+            args.model = default_model(log=log) if log is not None else default_model()
     if not args.model.is_file():
         raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
     data_root = None
     if log is not None:
-        data_root = args.data_root if args.data_root is not None else log.resolve().parent
+        default_root = dataset.root if dataset is not None else log.resolve().parent
+        data_root = args.data_root if args.data_root is not None else default_root
         if not data_root.is_dir():
             raise FileNotFoundError(f"--data-root {data_root}: no such folder")
-    config = resolve_config(log, map_path, args.source, args.filter, overrides)
+    config = resolve_config(log, map_path, source, args.filter, overrides, args.model)
 
     from app.console.auth import AccessPolicy
     from app.console.server import serve
@@ -186,8 +230,11 @@ def run(args: argparse.Namespace) -> int:
               f"(chmod 600 {args.token_file})", file=sys.stderr)
     policy = AccessPolicy(token=token, private=args.private)
     print(f"bevpf console: loading {args.model.name} and {'the live source' if args.live else log} …", flush=True)
+    from app.paths import config_dir
+
     kwargs = dict(method=args.method, device=device, seed=args.seed, aerial_cache=args.aerial_cache,
-                  data_root=data_root, live=args.live, journal_dir=journal)
+                  data_root=data_root, live=args.live, journal_dir=journal, dataset=dataset,
+                  sources_dir=config_dir() / "sources")
     try:
         session = ConsoleSession.open(config, log, args.model, **kwargs)
     except ValueError as exc:

@@ -1,4 +1,4 @@
-"""`bevpf eval`: every method on every route of a world, with seeds; tables and figures
+"""`bevpf eval`: every method on every recording of a dataset, with seeds; tables and figures
 (`bevpf_core.localization.evaluate`, `bevpf_core.localization.eval_report`)."""
 
 from __future__ import annotations
@@ -10,33 +10,35 @@ from pathlib import Path
 from app.commands.run import CACHE_POLICIES, METHODS
 
 NAME = "eval"
-HELP = "Evaluate the methods on every route of a world's manifest: per-route and per-split tables, targets, figures."
+HELP = "Evaluate the methods on every recording of a dataset: per-route and per-split tables, targets, figures."
 
 EPILOG = """\
-Runs each method on each route of the selected splits of a world (its manifest.yaml, written by
-`bevpf world generate`), from the ground-truth start pose, into OUT/runs/<route>/<method>/seed<k>/
+Runs each method on each recording ("route") of the selected splits of a dataset (dataset.yaml, see
+docs/datasets.md; written by `bevpf dataset init`, `bevpf world generate` or `bevpf world drape`), each
+on its own map with its own source config and frame range, from the ground-truth start pose, into
+OUT/runs/<route>/<method>/seed<k>/
 (the run folder of `bevpf run`). bevpf and retrieval run once per seed (0 … K−1); dead_reckoning and
 gps are deterministic and run once. A run that finished with the same spec, config and checkpoint is
 skipped, so an interrupted evaluation resumes where it stopped.
 
-Config: configs/filter/<--filter>.yaml (lite_demo: tuned for models/lite_demo.pt),
-configs/map/default.yaml with the manifest's orthophoto, configs/sources/default.yaml, then --set
-overrides (as `bevpf run`).
+Config: the checkpoint's filter settings (its learned tau_s) over configs/filter/default.yaml, or
+configs/filter/<--filter>.yaml when given; configs/map/default.yaml with each recording's map and its
+source config from the dataset; then --set overrides (as `bevpf run`).
 
 Writes to OUT: results.csv (one row per run with every metric), table_routes.md/.csv (per route and
 method: ATE RMSE, median, max, heading RMSE, mean ± std over seeds), table_splits.md/.csv (per split,
 with the ratios to dead reckoning and retrieval, and the targets: unseen-test ATE ≤ --target-ate,
 ATE ≥ 5× below dead reckoning and ≥ 3× below retrieval on every split, no error over 10 m),
 summary.json, cdf.png (error CDF per method and split) and trajectories_<split>.png (the routes on
-the orthophoto). Prints table_splits.md.
+their orthophoto; one figure per map when the dataset has several). Prints table_splits.md.
 
 Examples:
-  bevpf eval --manifest /tmp/demo_world/manifest.yaml --model models/lite_demo.pt \\
-      --set filter.tau_s=0.05 --seeds 3 --threads 1 --out runs/eval_demo
-  bevpf eval --manifest world/manifest.yaml --methods dead_reckoning,gps --splits unseen_test --out runs/dr
+  bevpf eval --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt --seeds 3 --threads 1 \\
+      --out runs/eval_demo
+  bevpf eval --manifest my_farm/dataset.yaml --model runs/my_farm/weights.pt --splits unseen_test --out runs/farm
+  bevpf eval --manifest world/dataset.yaml --methods dead_reckoning,gps --splits unseen_test --out runs/dr
 """
 
-SPLITS = ("train", "seen_test", "unseen_test")  # `bevpf_core.data.world.routes.SPLITS`, without importing it
 DEFAULT_METHODS = ("bevpf", "retrieval", "dead_reckoning", "gps")
 
 
@@ -47,24 +49,26 @@ def _names(text: str) -> tuple[str, ...]:
 def register(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--manifest", required=True, type=Path, metavar="M",
-                        help="the world's manifest.yaml (or its folder)")
+    parser.add_argument("--manifest", required=True, type=Path, metavar="DATASET",
+                        help="the dataset.yaml (or its folder)")
     parser.add_argument("--model", type=Path, default=None, metavar="CKPT",
-                        help="network checkpoint (needed by bevpf and retrieval)")
+                        help="network checkpoint for bevpf and retrieval (default: models/lite_demo.pt on a "
+                             "synthetic world, else models/lite_real.pt)")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="evaluation folder")
     parser.add_argument("--seeds", type=int, default=1, metavar="K",
                         help="seeds per particle-filter method (default: %(default)s)")
     parser.add_argument("--methods", type=_names, default=DEFAULT_METHODS, metavar="M1,M2,...",
                         help=f"methods, in report order (default: {','.join(DEFAULT_METHODS)}; "
                              f"known: {', '.join(METHODS)})")
-    parser.add_argument("--splits", type=_names, default=SPLITS, metavar="S1,S2,...",
-                        help=f"splits to evaluate (default: {','.join(SPLITS)})")
+    parser.add_argument("--splits", type=_names, default=None, metavar="S1,S2,...",
+                        help="splits to evaluate (default: every split of the dataset)")
     parser.add_argument("--routes", type=_names, default=None, metavar="R1,R2,...",
-                        help="only these routes (default: every route of the splits)")
+                        help="only these recordings (default: every recording of the splits)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. filter.tau_s=0.05 (repeatable)")
-    parser.add_argument("--filter", default="default", metavar="CFG",
-                        help="filter config: a name in configs/filter/ or a YAML file (default: %(default)s)")
+    parser.add_argument("--filter", default=None, metavar="CFG",
+                        help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
+                             "defaults with the checkpoint's own settings)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
@@ -88,9 +92,11 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--model", str(args.model)]
     for item in args.overrides:
         parts += ["--set", item]
-    if args.filter != "default":
+    if args.filter is not None:
         parts += ["--filter", args.filter]
-    parts += ["--seeds", str(args.seeds), "--methods", ",".join(args.methods), "--splits", ",".join(args.splits)]
+    parts += ["--seeds", str(args.seeds), "--methods", ",".join(args.methods)]
+    if args.splits is not None:
+        parts += ["--splits", ",".join(args.splits)]
     if args.routes is not None:
         parts += ["--routes", ",".join(args.routes)]
     if args.frames is not None:
@@ -108,24 +114,30 @@ def _command_line(args: argparse.Namespace) -> str:
 
 
 def resolve_eval_config(args: argparse.Namespace, map_path: Path):
-    """The `BevpfConfig` of every run: `bevpf run`'s resolution (`run.resolve_config`) with the world's map."""
+    """The `BevpfConfig` of every run: `bevpf run`'s resolution (`run.resolve_config`) with a map (the
+    evaluation sets each recording's own map and source config)."""
     from app.commands.run import resolve_config
 
     return resolve_config(
-        argparse.Namespace(log=None, map=map_path, source="default", filter=args.filter, overrides=args.overrides)
+        argparse.Namespace(log=None, map=map_path, source="default", filter=args.filter, overrides=args.overrides,
+                           model=args.model)
     )
 
 
 def run(args: argparse.Namespace) -> int:
     from app.commands.run import parse_device, parse_frame_range
-    from bevpf_core.data.world.generate import load_manifest
+    from app.paths import config_dir
+    from bevpf_core.data.dataset import load_dataset
     from bevpf_core.localization.eval_report import write_report
     from bevpf_core.localization.evaluate import EvalSpec, Targets, run_evaluation
 
     if not args.manifest.exists():
         raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
-    manifest = load_manifest(args.manifest)
-    world_dir = args.manifest if args.manifest.is_dir() else args.manifest.parent
+    dataset = load_dataset(args.manifest)
+    if args.model is None and any(m in ("bevpf", "retrieval") for m in args.methods):
+        from app.models import default_model
+
+        args.model = default_model(dataset=args.manifest)
     start, stop = parse_frame_range(args.frames)
     if args.model is not None and not args.model.is_file():
         raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
@@ -143,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         start=start,
         stop=stop,
         recovery=args.recovery,
+        sources_dir=config_dir() / "sources",
     )
     if args.threads is not None:
         if args.threads < 1:
@@ -150,8 +163,7 @@ def run(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    map_path = (world_dir / manifest.map.path).resolve()
-    config = resolve_eval_config(args, map_path)
+    config = resolve_eval_config(args, dataset.map_path(dataset.recordings[0].map))
     result = run_evaluation(spec, config, args.out, targets=Targets(unseen_ate_m=args.target_ate),
                             progress=not args.quiet, plot_runs=not args.no_plot)
     written = write_report(result, command=_command_line(args), plots=not args.no_plot)

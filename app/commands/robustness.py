@@ -1,4 +1,4 @@
-"""`bevpf robustness`: global initialisation and kidnap recovery over a world's routes
+"""`bevpf robustness`: global initialisation and kidnap recovery over a dataset's routes
 (`bevpf_core.localization.robustness`)."""
 
 from __future__ import annotations
@@ -20,11 +20,14 @@ Experiments:
                 the recovery rate (within 5 m again, for 5 frames, within --within frames) and the time
                 to recover (frames, log seconds, wall seconds)
 
-The map's aerial features are encoded once (tiles of the network's crop). Routes: --routes, else the
-routes of --splits (default: seen_test, unseen_test).
+--manifest is a dataset (dataset.yaml or its folder, docs/datasets.md); each route is read with its
+own source config and runs on its own map. Each map's aerial features are encoded once (tiles of the
+network's crop). Routes: the recordings of --splits (default: seen_test, unseen_test), narrowed to
+--routes (which must lie in those splits, as in `bevpf eval`).
 
-Config: configs/filter/default.yaml and configs/map/default.yaml with the manifest's map, then --set
-overrides: section.key=VALUE for the filter (filter.tau_s=0.05), and for the two sections of these
+Config: the checkpoint's filter settings (its learned tau_s) over configs/filter/default.yaml, or
+--filter; configs/map/default.yaml; then --set overrides: section.key=VALUE for the filter
+(filter.num_particles=256), and for the two sections of these
 experiments, global_init.* (yaw_bins, search_stride, top_k, nms_radius_m, refine_xy_m, refine_steps,
 num_particles, sigma_xy_m, sigma_yaw_rad, mode_temperature, tile_px, overlap_px) and recovery.*
 (warmup_frames, baseline_rate, score_drop_z, min_score_drop, min_score_std, min_ess_frac,
@@ -36,10 +39,10 @@ Writes to OUT: global_init.json/.md/.png or kidnap.json/.md/.png (trials, the ta
 against frame), and prints the table.
 
 Examples:
-  bevpf robustness global-init --manifest /tmp/demo_world/manifest.yaml --model models/lite_demo.pt \\
-      --set filter.tau_s=0.05 --frames 1,3,5 --threads 1 --out runs/global_init
-  bevpf robustness kidnap --manifest /tmp/demo_world/manifest.yaml --model models/lite_demo.pt \\
-      --set filter.tau_s=0.05 --set recovery.search_radius_m=150 --threads 1 --out runs/kidnap
+  bevpf robustness global-init --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt \\
+      --frames 1,3,5 --threads 1 --out runs/global_init
+  bevpf robustness kidnap --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt \\
+      --set recovery.search_radius_m=150 --threads 1 --out runs/kidnap
 """
 
 EXPERIMENTS = ("global-init", "kidnap")
@@ -64,12 +67,14 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
     parser.add_argument("experiment", choices=EXPERIMENTS, help="which experiment")
-    parser.add_argument("--manifest", required=True, type=Path, metavar="M",
-                        help="the world's manifest.yaml (or its folder)")
-    parser.add_argument("--model", required=True, type=Path, metavar="CKPT", help="network checkpoint")
+    parser.add_argument("--manifest", required=True, type=Path, metavar="DATASET",
+                        help="the dataset.yaml (or its folder)")
+    parser.add_argument("--model", type=Path, default=None, metavar="CKPT",
+                        help="network checkpoint (default: models/lite_demo.pt on a synthetic world, else "
+                             "models/lite_real.pt)")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     parser.add_argument("--routes", type=_names, default=None, metavar="R1,R2,...",
-                        help="only these routes (default: every route of --splits)")
+                        help="only these recordings of --splits (default: all of them)")
     parser.add_argument("--splits", type=_names, default=SPLITS, metavar="S1,S2,...",
                         help=f"route splits (default: {','.join(SPLITS)})")
     parser.add_argument("--frames", type=_counts, default=None, metavar="K[,K2,...]",
@@ -85,6 +90,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="kidnap: distance the particles are moved (default: %(default)s)")
     parser.add_argument("--within", type=int, default=60, metavar="T",
                         help="kidnap: frames after the kidnap a recovery may take (default: %(default)s)")
+    parser.add_argument("--filter", default=None, metavar="CFG",
+                        help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
+                             "defaults with the checkpoint's own settings)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. filter.tau_s=0.05 or recovery.reinject_frac=0.7 (repeatable)")
     parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
@@ -97,12 +105,13 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def _command_line(args: argparse.Namespace) -> str:
     parts = ["bevpf", "robustness", args.experiment, "--manifest", str(args.manifest), "--model", str(args.model)]
+    if args.filter is not None:
+        parts += ["--filter", args.filter]
     for item in args.overrides:
         parts += ["--set", item]
+    parts += ["--splits", ",".join(args.splits)]
     if args.routes:
         parts += ["--routes", ",".join(args.routes)]
-    else:
-        parts += ["--splits", ",".join(args.splits)]
     if args.frames:
         parts += ["--frames", ",".join(str(k) for k in args.frames)]
     if args.experiment == "global-init":
@@ -117,10 +126,15 @@ def _command_line(args: argparse.Namespace) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from app.commands.run import parse_device, resolve_config
-    from bevpf_core.data.world.generate import load_manifest
+    from app.paths import config_dir
+    from bevpf_core.data.dataset import load_dataset
 
     if not args.manifest.exists():
         raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
+    if args.model is None:
+        from app.models import default_model
+
+        args.model = default_model(dataset=args.manifest)
     if not args.model.is_file():
         raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
     if args.threads is not None and args.threads < 1:
@@ -133,10 +147,10 @@ def run(args: argparse.Namespace) -> int:
     if args.experiment == "kidnap" and args.frames is not None and len(args.frames) != 1:
         raise ValueError(f"--frames for kidnap is the recovery search's frame count: one value, got {list(args.frames)}")
     device = parse_device(args.device)
-    manifest = load_manifest(args.manifest)
-    world_dir = args.manifest if args.manifest.is_dir() else args.manifest.parent
-    map_path = (world_dir / manifest.map.path).resolve()
-    config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=args.overrides))
+    dataset = load_dataset(args.manifest)
+    map_path = dataset.map_path(dataset.recordings[0].map)  # each route runs on its own map (RobustnessWorld)
+    config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=args.overrides,
+                                               filter=args.filter, model=args.model))
     search, recovery = config.global_init, config.recovery
     if args.experiment == "kidnap" and args.frames is not None:
         recovery = recovery.model_copy(update={"search_frames": args.frames[0]})
@@ -155,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
     )
     world = robustness.RobustnessWorld.open(
         args.manifest, net, splits=args.splits, routes=args.routes, device=device, search=search,
-        progress=not args.quiet,
+        sources_dir=config_dir() / "sources", progress=not args.quiet,
     )
     command = _command_line(args)
     if args.experiment == "global-init":

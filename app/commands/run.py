@@ -26,7 +26,8 @@ Methods:
 --recovery: detect a lost track (score drop, spread; config section "recovery") and re-inject
 particles from a global search (bevpf only; encodes the whole map's features once).
 
-Config: configs/filter/<--filter>.yaml and configs/map/default.yaml, the source config (--source), then
+Config: the filter settings the checkpoint carries (its learned tau_s) over configs/filter/default.yaml,
+or configs/filter/<--filter>.yaml when given; configs/map/default.yaml, the source config (--source), then
 --set overrides (section.key=VALUE, YAML values), e.g. --set filter.num_particles=512. The network's
 architecture is the checkpoint's; only model.score_normalization and model.score_memory_budget_mib
 may be overridden. --map defaults to the map named in the log's sidecar (<log>.yaml).
@@ -56,14 +57,15 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", type=Path, default=None, metavar="M",
                         help="orthophoto GeoTIFF (default: the map named in the log's sidecar)")
     parser.add_argument("--model", type=Path, default=None, metavar="CKPT",
-                        help="network checkpoint or weights export (needed by bevpf and retrieval)")
+                        help="network checkpoint or weights export for bevpf and retrieval (default: "
+                             "models/lite_demo.pt on a synthetic world's log, else models/lite_real.pt)")
     parser.add_argument("--init", default="gt", metavar="gt|X,Y,THETA|global",
                         help="start pose: 'gt', or UTM easting,northing in metres and heading in radians "
                              "(default: %(default)s)")
     parser.add_argument("--method", choices=METHODS, default="bevpf", help="localization method (default: %(default)s)")
-    parser.add_argument("--filter", default="default", metavar="CFG",
-                        help="filter config: a name in configs/filter/ or a YAML file (default: %(default)s; "
-                             "lite_demo: tuned for models/lite_demo.pt)")
+    parser.add_argument("--filter", default=None, metavar="CFG",
+                        help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
+                             "defaults with the checkpoint's own settings, e.g. its learned tau_s)")
     parser.add_argument("--recovery", action="store_true",
                         help="lost-track detection and recovery (config section 'recovery')")
     parser.add_argument("--source", default="default", metavar="CFG",
@@ -120,23 +122,42 @@ def default_map(log: Path) -> Path:
     return path if path.is_absolute() else sidecar_path(log).parent / path
 
 
+def resolve_filter(filter_name: str | None, model_path: Path | None = None):
+    """The `FilterConfig` of `--filter NAME|FILE`, or without one the paper's defaults
+    (`configs/filter/default.yaml`) with the filter settings the checkpoint carries (its learned τ_s)."""
+    from app.paths import config_dir, config_file
+    from bevpf_core.config import ConfigError, FilterConfig
+    from bevpf_core.config.loader import load_section
+
+    filter_path = config_file("filter", filter_name or "default")
+    if not filter_path.is_file():
+        known = sorted(p.stem for p in (config_dir() / "filter").glob("*.yaml"))
+        raise ConfigError(f"--filter {filter_name!r}: not found ({filter_path}); known: {', '.join(known) or 'none'}")
+    config = load_section(filter_path, FilterConfig)
+    if filter_name is None and model_path is not None and Path(model_path).is_file():
+        from bevpf_core.training.checkpoint import read_checkpoint_info
+
+        carried = read_checkpoint_info(model_path).inference.get("filter", {})
+        if carried:
+            try:
+                config = FilterConfig.model_validate({**config.model_dump(), **carried})
+            except ValueError as exc:
+                raise ConfigError(f"{model_path}: its filter settings {carried} do not validate: {exc}") from None
+    return config
+
+
 def resolve_config(args: argparse.Namespace):
     """The `BevpfConfig` of the command line (see the epilog)."""
     from app.paths import config_dir, config_file
-    from bevpf_core.config import BevpfConfig, ConfigError, FilterConfig, MapConfig, SourceConfig, apply_overrides
+    from bevpf_core.config import BevpfConfig, ConfigError, MapConfig, SourceConfig, apply_overrides
     from bevpf_core.config.loader import load_section
 
     source_path = config_file("sources", args.source)
     if not source_path.is_file():
         known = sorted(p.stem for p in (config_dir() / "sources").glob("*.yaml"))
         raise ConfigError(f"--source {args.source!r}: not found ({source_path}); known: {', '.join(known) or 'none'}")
-    filter_name = getattr(args, "filter", "default")
-    filter_path = config_file("filter", filter_name)
-    if not filter_path.is_file():
-        known = sorted(p.stem for p in (config_dir() / "filter").glob("*.yaml"))
-        raise ConfigError(f"--filter {filter_name!r}: not found ({filter_path}); known: {', '.join(known) or 'none'}")
     config = BevpfConfig(
-        filter=load_section(filter_path, FilterConfig),
+        filter=resolve_filter(getattr(args, "filter", None), getattr(args, "model", None)),
         map=load_section(config_file("map"), MapConfig),
         source=load_section(source_path, SourceConfig),
     )
@@ -172,7 +193,9 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     if args.method in ("bevpf", "retrieval") and args.model is None:
-        raise ValueError(f"--model is required for --method {args.method}")
+        from app.models import default_model
+
+        args.model = default_model(log=args.log)
     if args.model is not None and not args.model.is_file():
         raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
     config = resolve_config(args)

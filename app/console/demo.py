@@ -7,8 +7,9 @@ instead of the 4–7 minutes of the whole world; the route is the same as in the
 `generate_world(routes=...)`). The generation writes into a temporary sibling folder that is renamed
 into place at the end, so an interrupted first start leaves no half-written cache.
 
-The checkpoint is `models/lite_demo.pt` (see its model card `models/lite_demo.md`); its learned
-temperature is 0.048, so the demo runs it with `filter.tau_s=0.05` (`DEMO_OVERRIDES`).
+The checkpoint is `models/lite_demo.pt` (see its model card `models/lite_demo.md`); it carries its
+filter settings (τ_s = 0.05, its learned temperature), so the demo needs no overrides. Any other map
+runs `models/lite_real.pt` (trained on real orthophotos; `app.models.default_model`).
 """
 
 from __future__ import annotations
@@ -17,11 +18,9 @@ import os
 import shutil
 from pathlib import Path
 
-from app.paths import REPO_ROOT
 
 __all__ = [
     "DEMO_LOG",
-    "DEMO_OVERRIDES",
     "DEMO_PRESET",
     "DEMO_ROUTES",
     "DEMO_SEED",
@@ -40,8 +39,6 @@ Rendering dominates the first start (670 frames: ~1 minute on one quiet core, se
 the demo renders one route; its twin `route_07` would double the work on a loaded machine."""
 DEMO_LOG = "route_06"
 """The route the console opens first (670 frames at 3 Hz, 778 m)."""
-DEMO_OVERRIDES = ("filter.tau_s=0.05",)
-"""Config overrides for the shipped checkpoint (its learned temperature)."""
 
 
 def _cache_root() -> Path:
@@ -61,23 +58,25 @@ def demo_journal_dir(live: bool = False) -> Path:
 
 def demo_model_path() -> Path:
     """The shipped checkpoint, `models/lite_demo.pt`."""
-    return REPO_ROOT / "models" / "lite_demo.pt"
+    from app.models import DEMO_MODEL
+
+    return DEMO_MODEL
 
 
 def _is_complete(folder: Path) -> bool:
-    """The folder holds a demo world (seed 0) with the demo routes' bags (the manifest is written last)."""
-    from bevpf_core.data.world.generate import load_manifest
+    """The folder holds a demo world (seed 0) with the demo routes' bags (its dataset.yaml is written last)."""
+    from bevpf_core.data.dataset import DatasetError, load_dataset
+    from bevpf_core.data.world.generate import load_world_record
 
     try:
-        manifest = load_manifest(folder)
-    except (FileNotFoundError, ValueError):
+        record = load_world_record(folder)
+        dataset = load_dataset(folder)  # checks that the map and every bag exist
+    except (FileNotFoundError, ValueError, DatasetError):
         return False
-    routes = {r.name: r for r in manifest.routes}
     return (
-        manifest.name == DEMO_PRESET
-        and manifest.seed == DEMO_SEED
-        and (folder / manifest.map.path).is_file()
-        and all(name in routes and (folder / routes[name].bag).is_dir() for name in DEMO_ROUTES)
+        record.name == DEMO_PRESET
+        and record.seed == DEMO_SEED
+        and all(name in dataset.names() for name in DEMO_ROUTES)
     )
 
 
@@ -90,7 +89,7 @@ def ensure_demo_world(cache_dir: Path | None = None, *, workers: int = 2, progre
         progress: show progress bars (on stderr).
 
     Returns:
-        The folder (manifest.yaml, aerial.tif, bags/route_06, contact_sheet.png). A
+        The folder (dataset.yaml, world.yaml, aerial.tif, bags/route_06, contact_sheet.png). A
         folder there that is not a complete demo world (an interrupted older version) is replaced.
 
     Raises:

@@ -90,7 +90,8 @@ import yaml
 from pydantic import ValidationError
 
 from app.console.journal import JOURNAL_NAME, JOURNAL_VERSION, SessionJournal, read_journal
-from bevpf_core.config.schema import BevpfConfig, FilterConfig
+from bevpf_core.config.schema import BevpfConfig, FilterConfig, SourceConfig
+from bevpf_core.data.dataset import Dataset
 from bevpf_core.data.frame import Frame, Log
 from bevpf_core.filter.dead_reckoning import dead_reckoning
 from bevpf_core.filter.particles import ParticleSet
@@ -772,6 +773,9 @@ class ConsoleSession:
         seed: seed of the filter's generator (reseeded by `Reset` and `LoadLog`).
         aerial_cache: "reuse" or "per_frame" (`bevpf_core.localization.feature_cache`).
         data_root: the folder `LoadLog` and `list_logs` may use (None: no other log can be opened).
+        dataset: the dataset the log belongs to (`bevpf_core.data.dataset`): then `list_logs` lists its
+            recordings on this console's map and `LoadLog` opens each with its own source config.
+        sources_dir: the folder of named source configs the dataset refers to.
         history_limit: kept states for stepping back (the oldest are dropped first).
         observation_keep: kept frames that also keep their BEV observation (older ones recompute it).
         global_init: the global initialisation `GlobalLocalise` uses, or None (then it is refused).
@@ -814,6 +818,8 @@ class ConsoleSession:
         live_memory_budget_bytes: int = 1 << 30,
         journal_dir: Path | str | None = None,
         model_path: Path | str | None = None,
+        dataset: Dataset | None = None,
+        sources_dir: Path | None = None,
     ) -> None:
         if method not in ("bevpf", "retrieval"):
             raise ValueError(f"the console runs the particle filter: method must be 'bevpf' or 'retrieval', got {method!r}")
@@ -832,6 +838,12 @@ class ConsoleSession:
         self.seed = int(seed)
         self.aerial_cache = aerial_cache
         self.data_root = None if data_root is None else Path(data_root).resolve()
+        self.dataset = dataset
+        # A dataset's recordings are listed and opened with their own source configs.
+        self._sources: dict[Path, SourceConfig] = {}
+        if dataset is not None:
+            for rec in dataset.recordings:
+                self._sources[dataset.recording_path(rec).resolve()] = dataset.source_config(rec, sources_dir)
         self.history_limit = int(history_limit)
         self.observation_keep = int(observation_keep)
         self.live = bool(live)
@@ -1000,6 +1012,8 @@ class ConsoleSession:
         root), `name`, `kind`, `size_bytes`, and the sidecar's `split` / `route` where present.
         Symbolic links that lead outside the data root are not followed (nor listed).
         """
+        if self.dataset is not None:
+            return self._dataset_logs(max_entries)
         if self.data_root is None or not self.data_root.is_dir():
             return []
         from bevpf_core.data.rosbag_reader import BagError, read_sidecar
@@ -1051,6 +1065,25 @@ class ConsoleSession:
                     add(child, "ros1 bag" if child.suffix == ".bag" else "mcap")
 
         walk(self.data_root, 0)
+        return entries
+
+    def _dataset_logs(self, max_entries: int) -> list[dict[str, Any]]:
+        """The dataset's recordings on this console's map that lie under the data root (`list_logs`)."""
+        dataset = self.dataset
+        assert dataset is not None
+        shown = Path(self.config.map.path).resolve()
+        entries = []
+        for rec in dataset.recordings:
+            path = dataset.recording_path(rec).resolve()
+            if dataset.map_path(rec.map).resolve() != shown or not path.exists():
+                continue
+            if self.data_root is None or not path.is_relative_to(self.data_root):
+                continue
+            size = sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
+            entries.append({"path": str(path.relative_to(self.data_root)), "name": rec.name, "kind": "recording",
+                            "size_bytes": int(size), "split": rec.split, "map": rec.map})
+            if len(entries) >= max_entries:
+                break
         return entries
 
     def trajectory_csv(self, snapshot: SessionSnapshot | None = None) -> str:
@@ -1486,7 +1519,7 @@ class ConsoleSession:
                         f"{path} was recorded on the map {map_path.resolve()}, but this console shows {shown}: "
                         "start a console with that map"
                     )
-        log = open_log(path, self.config.source, require_depth=True)
+        log = open_log(path, self._sources.get(path.resolve(), self.config.source), require_depth=True)
         epsg = log.metadata.get("utm_epsg")
         if epsg is not None and int(epsg) != self.geomap.epsg:
             if hasattr(log, "close"):

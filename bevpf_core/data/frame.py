@@ -88,3 +88,17 @@ class FrameList:
 
     def __getitem__(self, index: int) -> Frame:
         return self.frames[index]
+
+
+def ground_truth_poses(log: Log) -> np.ndarray | None:
+    """(N, 3) float64 ground-truth UTM poses of every frame (NaN rows where unknown), or None without any.
+
+    Uses the reader's index (`gt_poses_utm`) where it has one, so no image is decoded.
+    """
+    gt = getattr(log, "gt_poses_utm", None)
+    if gt is None and not hasattr(log, "gt_poses_utm"):
+        rows = [log[i].gt_pose_utm for i in range(len(log))]
+        if all(r is None for r in rows):
+            return None
+        gt = np.array([r if r is not None else np.full(3, np.nan) for r in rows], dtype=np.float64)
+    return None if gt is None else np.asarray(gt, dtype=np.float64)

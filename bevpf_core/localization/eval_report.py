@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-from bevpf_core.data.world.routes import SPLITS
 from bevpf_core.evaluation.metrics import cumulative_error_distribution
 from bevpf_core.evaluation.trajectory import Trajectory, read_csv
 from bevpf_core.localization.evaluate import (
@@ -173,8 +172,8 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], right: Sequence
     ]
 
 
-def _sorted_routes(stats: Sequence[RouteStats], methods: Sequence[str]) -> list[RouteStats]:
-    return sorted(stats, key=lambda s: (SPLITS.index(s.split), s.route, methods.index(s.method)))
+def _sorted_routes(stats: Sequence[RouteStats], methods: Sequence[str], splits: Sequence[str]) -> list[RouteStats]:
+    return sorted(stats, key=lambda s: (list(splits).index(s.split), s.route, methods.index(s.method)))
 
 
 def _header_lines(result: EvalResult, title: str, command: str | None) -> list[str]:
@@ -184,7 +183,7 @@ def _header_lines(result: EvalResult, title: str, command: str | None) -> list[s
         frames = "all frames"
     else:
         frames = f"frames [{spec.start}:{'' if spec.stop is None else spec.stop}]"
-    world = f"World **{result.manifest.name}** (`{spec.manifest_path}`), {len(result.routes)} route(s)"
+    world = f"Dataset **{result.dataset.name}** (`{spec.manifest_path}`), {len(result.routes)} route(s)"
     lines = [f"# {title}", "", f"{world}, {frames}; {seeds}."]
     if spec.model_path is not None:
         sha = f", SHA-256 {result.model_sha256[:12]}…" if result.model_sha256 else ""
@@ -199,7 +198,7 @@ def _header_lines(result: EvalResult, title: str, command: str | None) -> list[s
 def format_routes_markdown(result: EvalResult, command: str | None = None) -> str:
     """``table_routes.md``: the ATE matrix (methods × routes, as Table I), then every metric per route and method."""
     methods = list(result.spec.methods)
-    stats = _sorted_routes(result.route_stats, methods)
+    stats = _sorted_routes(result.route_stats, methods, result.dataset.splits())
     routes = list(dict.fromkeys(s.route for s in stats))
     split_of = {s.route: s.split for s in stats}
     cell = {(s.route, s.method): s for s in stats}
@@ -245,7 +244,7 @@ def format_targets_markdown(checks: Sequence[TargetCheck]) -> list[str]:
 def format_splits_markdown(result: EvalResult, command: str | None = None) -> str:
     """``table_splits.md``: per split and method, the ratios to dead reckoning and retrieval, the targets."""
     methods = list(result.spec.methods)
-    stats = sorted(result.split_stats, key=lambda s: (SPLITS.index(s.split), methods.index(s.method)))
+    stats = sorted(result.split_stats, key=lambda s: (result.dataset.splits().index(s.split), methods.index(s.method)))
     lines = _header_lines(result, "Per-split results", command)
     lines += [
         "## Per split (mean ± std over seeds)",
@@ -445,7 +444,7 @@ def _summary(result: EvalResult, command: str | None) -> dict[str, Any]:
         return {k: {"mean": v.mean, "std": v.std, "n": v.n} for k, v in metrics.items()}
 
     return _json_ready({
-        "world": result.manifest.name,
+        "dataset": result.dataset.name,
         "spec": result.spec.to_dict(),
         "command": command,
         "model_sha256": result.model_sha256,
@@ -490,9 +489,9 @@ def write_report(result: EvalResult, *, command: str | None = None, plots: bool 
     written = {
         "results.csv": _write_csv(out / "results.csv", results_rows(result.records)),
         "table_routes.csv": _write_csv(out / "table_routes.csv",
-                                       route_rows(_sorted_routes(result.route_stats, methods))),
+                                       route_rows(_sorted_routes(result.route_stats, methods, result.dataset.splits()))),
         "table_splits.csv": _write_csv(out / "table_splits.csv", split_rows(sorted(
-            result.split_stats, key=lambda s: (SPLITS.index(s.split), methods.index(s.method))))),
+            result.split_stats, key=lambda s: (result.dataset.splits().index(s.split), methods.index(s.method))))),
     }
     for name, text in (("table_routes.md", format_routes_markdown(result, command)),
                        ("table_splits.md", format_splits_markdown(result, command))):
@@ -509,19 +508,23 @@ def _write_figures(result: EvalResult, out: Path) -> dict[str, Path]:
     from bevpf_core.geo.geomap import GeoMap
 
     written: dict[str, Path] = {}
-    splits = [s for s in SPLITS if any(r.split == s for r in result.records)]
+    splits = [s for s in result.dataset.splits() if any(r.split == s for r in result.records)]
     errors = {split: {m: np.concatenate([r.ate.position_errors_m for r in result.records
                                          if r.split == split and r.method == m] or [np.empty(0)])
                       for m in result.spec.methods}
               for split in splits}
     written["cdf.png"] = plot_error_cdfs(errors, out / "cdf.png")
 
-    geomap = GeoMap.from_config(result.config.map)
+    map_keys = list(dict.fromkeys(r.map for r in result.routes))
     first_seed = {(r.route, r.method): r for r in sorted(result.records, key=lambda r: -r.seed)}
-    for split in splits:
+    for split, key in ((s, k) for s in splits for k in map_keys):
+        in_split = [r for r in result.routes if r.split == split and r.map == key]
+        if not in_split:
+            continue
+        geomap = GeoMap.open(result.dataset.map_path(key))
         routes: dict[str, dict[str, Trajectory]] = {}
         captions = {}
-        for route in (r for r in result.routes if r.split == split):
+        for route in in_split:
             layers: dict[str, Trajectory] = {}
             ates = []
             for method in TRAJECTORY_METHODS:
@@ -538,9 +541,10 @@ def _write_figures(result: EvalResult, out: Path) -> dict[str, Path]:
                 gt = Trajectory(gt.t_s[keep], gt.xy[keep], gt.theta[keep]) if keep.sum() >= 2 else gt
             routes[route.name] = {"ground truth": gt, **layers}
             captions[route.name] = route.name + (f"\nATE [m]: {', '.join(ates)}" if ates else "")
-        name = f"trajectories_{split}.png"
+        name = f"trajectories_{split}.png" if len(map_keys) == 1 else f"trajectories_{split}_{key}.png"
+        on_map = "" if len(map_keys) == 1 else f" on map {key}"
         written[name] = plot_split_trajectories(
             geomap, routes, out / name, captions=captions,
-            title=f"{result.manifest.name}: {split} routes (seed 0)",
+            title=f"{result.dataset.name}: {split} routes{on_map} (seed 0)",
         )
     return written

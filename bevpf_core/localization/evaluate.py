@@ -1,6 +1,8 @@
-"""Evaluation over a world: every method on every route of a manifest, with seeds, aggregated per route and split.
+"""Evaluation over a dataset: every method on every recording of a manifest, with seeds, aggregated per route and split.
 
-`run_evaluation(spec, config, out_dir)` plans one run per (route, method, seed) — the deterministic
+The dataset (`bevpf_core.data.dataset`, `dataset.yaml`) gives each recording ("route") its map, its
+source config, its split and its frame range; each run is localised on its own map with its own source
+config. `run_evaluation(spec, config, out_dir)` plans one run per (route, method, seed) — the deterministic
 methods (dead reckoning, GPS) once, as seed 0 — and runs each through `runner.localize` into
 ``out_dir/runs/<route>/<method>/seed<k>/``. A finished run leaves ``eval_run.json`` beside its
 ``summary.json``, holding the fingerprint of what made it (the `RunSpec`, the config, the checkpoint's
@@ -38,8 +40,7 @@ from typing import Any
 import numpy as np
 
 from bevpf_core.config.schema import BevpfConfig
-from bevpf_core.data.world.generate import Manifest, RouteEntry, load_manifest
-from bevpf_core.data.world.routes import SPLITS
+from bevpf_core.data.dataset import Dataset, DatasetError, RecordingSpec, load_dataset
 from bevpf_core.evaluation.metrics import AteResult, ate
 from bevpf_core.evaluation.trajectory import Trajectory, read_csv
 from bevpf_core.localization.runner import METHODS, RunSpec
@@ -84,25 +85,28 @@ EVAL_RUN_NAME = "eval_run.json"
 
 @dataclass(frozen=True)
 class EvalSpec:
-    """What an evaluation runs, besides the `BevpfConfig` (whose `map.path` must be the world's map).
+    """What an evaluation runs, besides the `BevpfConfig` (whose `map` and `source` sections are set
+    per recording from the dataset).
 
     Attributes:
-        manifest_path: the world's ``manifest.yaml`` (or its folder).
+        manifest_path: the dataset's ``dataset.yaml`` (or its folder).
         model_path: the network checkpoint; required when `methods` holds "bevpf" or "retrieval".
         methods: methods to run, in report order (`runner.METHODS`).
-        splits: splits whose routes are evaluated (`SPLITS`).
-        routes: route names to keep (None: every route of `splits`).
+        splits: splits whose recordings are evaluated (None: every split of the dataset).
+        routes: recording names to keep (None: every recording of `splits`).
         seeds: number of seeds per stochastic method (seeds 0 … seeds − 1).
         device: where the network and the particles live.
         aerial_cache: the runs' aerial cache policy ("reuse" or "per_frame").
-        start, stop: frame range of every route (slice semantics).
+        start, stop: frame range of every route (slice semantics), within the recording's own range
+            in the dataset (`frames` / `time_range_s`), counted from the recording's first frame.
         recovery: run bevpf with lost-track detection and recovery (`RunSpec.recovery`).
+        sources_dir: the folder of named source configs the dataset refers to (`configs/sources/`).
     """
 
     manifest_path: Path
     model_path: Path | None = None
     methods: tuple[str, ...] = ("bevpf", "retrieval", "dead_reckoning", "gps")
-    splits: tuple[str, ...] = SPLITS
+    splits: tuple[str, ...] | None = None
     routes: tuple[str, ...] | None = None
     seeds: int = 1
     device: str = "cpu"
@@ -110,15 +114,18 @@ class EvalSpec:
     start: int = 0
     stop: int | None = None
     recovery: bool = False
+    sources_dir: Path | None = None
 
     def __post_init__(self) -> None:
-        for arg, given, known in (("--methods", self.methods, METHODS), ("--splits", self.splits, SPLITS)):
-            unknown = [name for name in given if name not in known]
-            if unknown or not given:
-                what = "unknown " + ", ".join(map(repr, unknown)) if unknown else "none given"
-                raise ValueError(f"{arg} {','.join(given) or '(empty)'}: {what}; known: {', '.join(known)}")
+        unknown = [name for name in self.methods if name not in METHODS]
+        if unknown or not self.methods:
+            what = "unknown " + ", ".join(map(repr, unknown)) if unknown else "none given"
+            raise ValueError(f"--methods {','.join(self.methods) or '(empty)'}: {what}; known: {', '.join(METHODS)}")
+        for arg, given in (("--methods", self.methods), ("--splits", self.splits or ())):
             if len(set(given)) != len(given):
                 raise ValueError(f"{arg} {','.join(given)}: a name is repeated")
+        if self.splits is not None and not self.splits:
+            raise ValueError("--splits: none given")
         if self.seeds < 1:
             raise ValueError(f"--seeds must be ≥ 1, got {self.seeds}")
         needs_model = [m for m in self.methods if m in NETWORK_METHODS]
@@ -134,7 +141,7 @@ class EvalSpec:
             "manifest_path": str(self.manifest_path),
             "model_path": None if self.model_path is None else str(self.model_path),
             "methods": list(self.methods),
-            "splits": list(self.splits),
+            "splits": None if self.splits is None else list(self.splits),
             "routes": None if self.routes is None else list(self.routes),
             "seeds": self.seeds,
             "device": self.device,
@@ -145,34 +152,14 @@ class EvalSpec:
         }
 
 
-def select_routes(manifest: Manifest, splits: Sequence[str], routes: Sequence[str] | None) -> list[RouteEntry]:
-    """The manifest's routes in `splits` (manifest order), narrowed to the names in `routes` when given.
+def select_routes(dataset: Dataset, splits: Sequence[str] | None, routes: Sequence[str] | None) -> list[RecordingSpec]:
+    """The dataset's recordings in `splits` (manifest order), narrowed to the names in `routes` when given.
 
     Raises:
-        ValueError: a route name the manifest does not have or whose split is not selected (the
-            known names are listed), or an empty selection.
+        DatasetError: a split without recordings, a recording name the dataset does not have or whose
+            split is not selected (the known names are listed), or an empty selection.
     """
-    known = {r.name: r for r in manifest.routes}
-    if routes is not None:
-        unknown = [name for name in routes if name not in known]
-        if unknown:
-            raise ValueError(
-                f"--routes: unknown route(s) {', '.join(unknown)} in world {manifest.name!r}; known: "
-                + ", ".join(f"{r.name} ({r.split})" for r in manifest.routes)
-            )
-        outside = [name for name in routes if known[name].split not in splits]
-        if outside:
-            raise ValueError(
-                f"--routes: {', '.join(f'{n} ({known[n].split})' for n in outside)} not in --splits {','.join(splits)}"
-            )
-    chosen = [r for r in manifest.routes if r.split in splits and (routes is None or r.name in routes)]
-    if not chosen:
-        present = sorted({r.split for r in manifest.routes}, key=SPLITS.index)
-        raise ValueError(
-            f"no routes to evaluate: world {manifest.name!r} has no routes in --splits {','.join(splits)} "
-            f"(its splits: {', '.join(present)})"
-        )
-    return chosen
+    return dataset.select(splits, routes)
 
 
 @dataclass(frozen=True)
@@ -180,49 +167,73 @@ class PlannedRun:
     """One (route, method, seed) run of an evaluation.
 
     Attributes:
-        route: the manifest's entry.
+        route: the dataset's recording.
         method: the method.
         seed: the filter's seed (0 for the deterministic methods).
         run_spec: what `localize` is given.
+        config: the run's config (the evaluation's, with the recording's map and source config).
         out_dir: the run folder, ``<eval>/runs/<route>/<method>/seed<k>``.
     """
 
-    route: RouteEntry
+    route: RecordingSpec
     method: str
     seed: int
     run_spec: RunSpec
+    config: BevpfConfig
     out_dir: Path
 
 
-def plan_runs(spec: EvalSpec, routes: Sequence[RouteEntry], world_dir: Path, out_dir: Path) -> list[PlannedRun]:
+def recording_config(dataset: Dataset, rec: RecordingSpec, config: BevpfConfig, sources_dir: Path | None) -> BevpfConfig:
+    """`config` with the recording's map (`map.path`) and source config (`source`) from the dataset."""
+    return config.model_copy(update={
+        "map": config.map.model_copy(update={"path": dataset.map_path(rec.map)}),
+        "source": dataset.source_config(rec, sources_dir),
+    })
+
+
+def plan_runs(
+    spec: EvalSpec,
+    dataset: Dataset,
+    routes: Sequence[RecordingSpec],
+    config: BevpfConfig,
+    out_dir: Path,
+    ranges: Mapping[str, tuple[int, int]] | None = None,
+) -> list[PlannedRun]:
     """Every run of an evaluation, seed-major (all routes at seed 0 first, so a cut-short evaluation
     has every route once), then route (manifest order), then method (`spec.methods` order).
 
     Args:
         spec: the evaluation.
-        routes: the selected routes (`select_routes`).
-        world_dir: the manifest's folder (route bags are relative to it).
+        dataset: the dataset.
+        routes: the selected recordings (`select_routes`).
+        config: the evaluation's config (each run gets its recording's map and source config).
         out_dir: the evaluation folder.
+        ranges: recording name → its [start, stop) frames in the dataset (`Dataset.frame_range`);
+            None: every frame. `spec.start` / `spec.stop` narrow it further.
     """
     plan = []
+    configs = {r.name: recording_config(dataset, r, config, spec.sources_dir) for r in routes}
     for seed in range(spec.seeds):
         for route in routes:
+            first, last = (ranges or {}).get(route.name, (0, None))
+            start = first + spec.start
+            stop = last if spec.stop is None else (first + spec.stop if last is None else min(last, first + spec.stop))
             for method in spec.methods:
                 if seed not in spec.seeds_of(method):
                     continue
                 run_spec = RunSpec(
-                    log_path=world_dir / route.bag,
+                    log_path=dataset.recording_path(route),
                     model_path=spec.model_path if method in NETWORK_METHODS else None,
                     method=method,  # type: ignore[arg-type]
                     device=spec.device,
                     seed=seed,
                     aerial_cache=spec.aerial_cache,  # type: ignore[arg-type]
-                    start=spec.start,
-                    stop=spec.stop,
+                    start=start,
+                    stop=stop,
                     recovery=spec.recovery and method == "bevpf",  # the runner's recovery is bevpf's only
                 )
                 run_dir = out_dir / "runs" / route.name / method / f"seed{seed}"
-                plan.append(PlannedRun(route, method, seed, run_spec, run_dir))
+                plan.append(PlannedRun(route, method, seed, run_spec, configs[route.name], run_dir))
     return plan
 
 
@@ -250,10 +261,10 @@ def _fingerprint_of(run_spec: RunSpec, config: BevpfConfig, model_sha256: str | 
     }))
 
 
-def _fingerprint(run: PlannedRun, config: BevpfConfig, model_sha256: str | None) -> dict[str, Any]:
+def _fingerprint(run: PlannedRun, model_sha256: str | None) -> dict[str, Any]:
     """What determines a run's output: its spec, the config sections it reads (of the model section
     only the inference settings: the architecture is the checkpoint's) and the checkpoint's content."""
-    return _fingerprint_of(run.run_spec, config, model_sha256 if run.method in NETWORK_METHODS else None)
+    return _fingerprint_of(run.run_spec, run.config, model_sha256 if run.method in NETWORK_METHODS else None)
 
 
 def _same(stored: Any, current: Any, default: Any) -> bool:
@@ -343,16 +354,17 @@ class RunRecord:
 
 
 def ground_truth_trajectory(log: Any) -> Trajectory:
-    """The ground truth of a `Log` with `gt_poses_utm` (NaN rows dropped) as a `Trajectory`.
+    """The ground truth of a `Log` (NaN rows dropped) as a `Trajectory`.
 
     Raises:
         ValueError: the log has no ground truth.
     """
-    gt = getattr(log, "gt_poses_utm", None)
+    from bevpf_core.data.frame import ground_truth_poses
+
+    gt = ground_truth_poses(log)
     where = log.metadata.get("path", "the log")
     if gt is None:
-        raise ValueError(f"{where}: no ground truth: the evaluation needs it on every route")
-    gt = np.asarray(gt, dtype=np.float64)
+        raise ValueError(f"{where}: no ground truth (source config topics.ground_truth): the evaluation needs it on every route")
     keep = np.isfinite(gt).all(axis=1)
     if keep.sum() < 2:
         raise ValueError(f"{where}: fewer than two ground-truth poses")
@@ -648,11 +660,11 @@ class EvalResult:
 
     Attributes:
         spec: the evaluation.
-        config: the resolved config of the runs (the model section: the config's, not the checkpoint's).
-        manifest: the world's manifest.
-        map_path: the orthophoto (the config's `map.path`).
+        config: the resolved config of the runs (the model section: the config's, not the checkpoint's;
+            `map` and `source` are set per recording, see `PlannedRun.config`).
+        dataset: the dataset.
         out_dir: the evaluation folder.
-        routes: the evaluated routes (manifest order).
+        routes: the evaluated recordings (manifest order).
         records: one per run, in plan order.
         ground_truth: route name → its ground truth.
         route_stats, split_stats, targets: the aggregates (see the module docstring).
@@ -662,10 +674,9 @@ class EvalResult:
 
     spec: EvalSpec
     config: BevpfConfig
-    manifest: Manifest
-    map_path: Path
+    dataset: Dataset
     out_dir: Path
-    routes: list[RouteEntry]
+    routes: list[RecordingSpec]
     records: list[RunRecord]
     ground_truth: dict[str, Trajectory]
     route_stats: list[RouteStats]
@@ -689,8 +700,8 @@ def run_evaluation(
 
     Args:
         spec: the evaluation.
-        config: the resolved config of every run (`map.path`: the world's orthophoto; `source`: how to
-            read its bags).
+        config: the resolved config of every run (`map.path` and `source` are replaced per recording
+            by the dataset's).
         out_dir: the evaluation folder (``runs/`` is created in it).
         targets: the targets to check.
         progress: a tqdm bar over the runs (postfix: the current route / method / seed, the last ATE).
@@ -700,49 +711,55 @@ def run_evaluation(
         The `EvalResult` (the tables and figures are `eval_report.write_report`'s).
 
     Raises:
-        FileNotFoundError: no manifest, no checkpoint, or a route's bag is missing (named with its path).
-        ValueError: unknown route names, a route without ground truth, or an error of a run.
+        FileNotFoundError: no checkpoint.
+        DatasetError: a bad manifest (missing files, …), unknown recording or split names, a recording
+            without ground truth or that does not open (every such recording named at once).
+        ValueError: an error of a run.
     """
     from tqdm import tqdm
 
-    from bevpf_core.data.loginfo import open_log
     from bevpf_core.localization.runner import localize
 
     t0 = time.perf_counter()
-    manifest_path = Path(spec.manifest_path)
-    manifest = load_manifest(manifest_path)
-    world_dir = manifest_path if manifest_path.is_dir() else manifest_path.parent
+    dataset = load_dataset(spec.manifest_path)
     if spec.model_path is not None and any(m in NETWORK_METHODS for m in spec.methods):
         if not Path(spec.model_path).is_file():
             raise FileNotFoundError(f"--model {spec.model_path}: no such checkpoint")
         model_sha256 = file_sha256(spec.model_path)
     else:
         model_sha256 = None
-    if config.map.path is None:
-        raise ValueError("the config has no map.path: set it to the world's orthophoto")
-    routes = select_routes(manifest, spec.splits, spec.routes)
-    for route in routes:
-        if not (world_dir / route.bag).exists():
-            raise FileNotFoundError(f"route {route.name}: its bag {world_dir / route.bag} is missing")
+    routes = select_routes(dataset, spec.splits, spec.routes)
+    dataset.open_maps(list(dict.fromkeys(r.map for r in routes)))  # one UTM zone; reprojections cached
 
     out_dir = Path(out_dir)
-    plan = plan_runs(spec, routes, world_dir, out_dir)
     ground_truth: dict[str, Trajectory] = {}
+    ranges: dict[str, tuple[int, int]] = {}
+    problems = []
     for route in routes:
-        log = open_log(world_dir / route.bag, config.source, require_depth=False)
         try:
+            log = dataset.open_recording(route, spec.sources_dir, require_depth=False)
+        except DatasetError as exc:
+            problems.append(str(exc))
+            continue
+        try:
+            ranges[route.name] = dataset.frame_range(route, log)
             ground_truth[route.name] = ground_truth_trajectory(log)
+        except (DatasetError, ValueError) as exc:
+            problems.append(exc.args[0] if isinstance(exc, DatasetError) else f"{dataset.where(route)}: {exc}")
         finally:
             if hasattr(log, "close"):
                 log.close()
+    if problems:
+        raise DatasetError("\n".join(problems))
+    plan = plan_runs(spec, dataset, routes, config, out_dir, ranges)
 
     records: list[RunRecord] = []
     count = {"planned": len(plan), "ran": 0, "skipped": 0}
-    bar = tqdm(total=len(plan), desc=f"eval {manifest.name}", unit="run", disable=not progress)
+    bar = tqdm(total=len(plan), desc=f"eval {dataset.name}", unit="run", disable=not progress)
     try:
         for run in plan:
             bar.set_postfix_str(f"{run.route.name}/{run.method} seed {run.seed}", refresh=True)
-            fingerprint = _fingerprint(run, config, model_sha256)
+            fingerprint = _fingerprint(run, model_sha256)
             done = _finished(run, fingerprint)
             if done is not None:
                 record = _record(run, ground_truth[run.route.name], done["wall_s"], skipped=True)
@@ -751,7 +768,7 @@ def run_evaluation(
                 # No record until the run has finished: an interrupted run is never taken as finished.
                 (run.out_dir / EVAL_RUN_NAME).unlink(missing_ok=True)
                 start = time.perf_counter()
-                localize(run.run_spec, config, run.out_dir, progress=False, plot=plot_runs)
+                localize(run.run_spec, run.config, run.out_dir, progress=False, plot=plot_runs)
                 wall_s = time.perf_counter() - start
                 (run.out_dir / EVAL_RUN_NAME).write_text(
                     json.dumps({"fingerprint": fingerprint, "wall_s": wall_s}, indent=2)
@@ -770,8 +787,7 @@ def run_evaluation(
     return EvalResult(
         spec=spec,
         config=config,
-        manifest=manifest,
-        map_path=Path(config.map.path),
+        dataset=dataset,
         out_dir=out_dir,
         routes=routes,
         records=records,

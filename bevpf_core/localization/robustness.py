@@ -1,4 +1,4 @@
-"""Robustness experiments on a world's routes: global initialisation, and kidnapping with recovery on / off.
+"""Robustness experiments on a dataset's routes: global initialisation, and kidnapping with recovery on / off.
 
 * **global-init** (`run_global_init`): for a few start frames s of each route and each K of
   `frame_counts`, search the whole map with frames s … s+K−1 (`global_init.global_localize`, their
@@ -39,7 +39,7 @@ import torch
 
 from bevpf_core.config.schema import BevpfConfig
 from bevpf_core.data.frame import Frame
-from bevpf_core.data.world.generate import RouteEntry, load_manifest
+from bevpf_core.data.dataset import Dataset, DatasetError, RecordingSpec, load_dataset
 from bevpf_core.filter.particle_filter import ParticleFilter
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.global_init import (
@@ -63,6 +63,7 @@ __all__ = [
     "KidnapReport",
     "KidnapSpec",
     "KidnapTrial",
+    "MapView",
     "RobustnessWorld",
     "recovery_frame",
     "run_global_init",
@@ -79,87 +80,20 @@ DEFAULT_SPLITS: tuple[str, ...] = ("seen_test", "unseen_test")
 
 
 @dataclass
-class RobustnessWorld:
-    """What both experiments share: the network, the map and its features, the routes.
+class MapView:
+    """One map of the experiment: the network, the orthophoto and its features.
 
     Attributes:
         net: the network (eval mode).
-        geomap: the world's orthophoto.
+        geomap: the orthophoto.
         features: its aerial features (`encode_map_features`, computed once).
-        routes: the selected routes of the manifest.
-        root: the manifest's folder (bags are relative to it).
         device: where the network runs.
     """
 
     net: BevPatchNet
     geomap: GeoMap
     features: MapFeatures
-    routes: list[RouteEntry]
-    root: Path
     device: str
-
-    @classmethod
-    def open(
-        cls,
-        manifest_path: Path | str,
-        net: BevPatchNet,
-        *,
-        splits: Sequence[str] = DEFAULT_SPLITS,
-        routes: Sequence[str] | None = None,
-        device: str = "cpu",
-        search: GlobalInitConfig | None = None,
-        progress: bool = False,
-    ) -> RobustnessWorld:
-        """Open a world manifest, select routes, encode the map's features.
-
-        Args:
-            manifest_path: `manifest.yaml` or its folder.
-            net: the network (on `device`).
-            splits: route splits to keep (ignored when `routes` is given).
-            routes: route names to keep, in this order.
-            device: the network's device.
-            search: its `tile_px` / `overlap_px` are used for the map features.
-            progress: tqdm bar while encoding.
-
-        Raises:
-            FileNotFoundError: no manifest or map.
-            ValueError: an unknown route or split, or nothing selected.
-        """
-        manifest_path = Path(manifest_path)
-        manifest = load_manifest(manifest_path)
-        root = manifest_path if manifest_path.is_dir() else manifest_path.parent
-        map_path = root / manifest.map.path
-        if not map_path.is_file():
-            raise FileNotFoundError(f"{manifest_path}: map {map_path} not found")
-        by_name = {r.name: r for r in manifest.routes}
-        if routes:
-            unknown = [name for name in routes if name not in by_name]
-            if unknown:
-                raise ValueError(f"--routes: {', '.join(unknown)} not in {manifest_path} (routes: {', '.join(by_name)})")
-            selected = [by_name[name] for name in routes]
-        else:
-            known = sorted({r.split for r in manifest.routes})
-            unknown = [s for s in splits if s not in known]
-            if unknown:
-                raise ValueError(f"--splits: {', '.join(unknown)} not in {manifest_path} (splits: {', '.join(known)})")
-            selected = [r for r in manifest.routes if r.split in splits]
-        if not selected:
-            raise ValueError(f"{manifest_path}: no route selected")
-        geomap = GeoMap.open(map_path)
-        search = GlobalInitConfig() if search is None else search
-        features = encode_map_features(
-            net, geomap, device=device, tile_px=search.tile_px, overlap_px=search.overlap_px, progress=progress
-        )
-        return cls(net.eval(), geomap, features, selected, root, device)
-
-    def open_log(self, route: RouteEntry, config: BevpfConfig) -> Any:
-        """The route's log (close it after use)."""
-        from bevpf_core.data.loginfo import open_log
-
-        log = open_log(self.root / route.bag, config.source)
-        if getattr(log, "gt_poses_utm", None) is None:
-            raise ValueError(f"route {route.name} ({self.root / route.bag}) has no ground truth: cannot score it")
-        return log
 
     def localizer(
         self, config: BevpfConfig, recovery: RecoveryConfig, search: GlobalInitConfig, seed: int
@@ -171,6 +105,79 @@ class RobustnessWorld:
         pf = ParticleFilter(config.filter, self.device, observation_model=tap)
         generator = torch.Generator().manual_seed(int(seed))
         return RecoveringLocalizer(pf, tap, generator, recovery, net=self.net, map_features=self.features, search=search)
+
+
+@dataclass
+class RobustnessWorld:
+    """What both experiments share: the dataset, its selected routes, and a `MapView` per map they use.
+
+    Attributes:
+        dataset: the dataset.
+        routes: the selected recordings.
+        views: map key → its `MapView`.
+        sources_dir: the folder of named source configs (`configs/sources/`).
+    """
+
+    dataset: Dataset
+    routes: list[RecordingSpec]
+    views: dict[str, MapView]
+    sources_dir: Path | None = None
+
+    @classmethod
+    def open(
+        cls,
+        manifest_path: Path | str,
+        net: BevPatchNet,
+        *,
+        splits: Sequence[str] | None = DEFAULT_SPLITS,
+        routes: Sequence[str] | None = None,
+        device: str = "cpu",
+        search: GlobalInitConfig | None = None,
+        sources_dir: Path | None = None,
+        progress: bool = False,
+    ) -> RobustnessWorld:
+        """Open a dataset, select routes (`Dataset.select`, as `bevpf eval`), encode their maps' features.
+
+        Args:
+            manifest_path: `dataset.yaml` or its folder.
+            net: the network (on `device`).
+            splits: splits to keep (None: all); `routes` narrows them and must lie in them.
+            routes: recording names to keep.
+            device: the network's device.
+            search: its `tile_px` / `overlap_px` are used for the map features.
+            sources_dir: see `Dataset.source_config`.
+            progress: tqdm bar while encoding.
+
+        Raises:
+            DatasetError: a bad manifest, an unknown route or split, or nothing selected.
+        """
+        dataset = load_dataset(manifest_path)
+        selected = dataset.select(splits, routes)
+        geomaps = dataset.open_maps(list(dict.fromkeys(r.map for r in selected)))
+        search = GlobalInitConfig() if search is None else search
+        views = {}
+        for key, geomap in geomaps.items():
+            features = encode_map_features(
+                net, geomap, device=device, tile_px=search.tile_px, overlap_px=search.overlap_px, progress=progress
+            )
+            views[key] = MapView(net.eval(), geomap, features, device)
+        return cls(dataset, selected, views, sources_dir)
+
+    def view(self, route: RecordingSpec) -> MapView:
+        """The map the route drives on."""
+        return self.views[route.map]
+
+    @property
+    def map_encode_s(self) -> float:
+        """Seconds spent encoding the maps' features."""
+        return float(sum(v.features.compute_s for v in self.views.values()))
+
+    def open_log(self, route: RecordingSpec) -> Any:
+        """The route's log, read with its source config (close it after use)."""
+        log = self.dataset.open_recording(route, self.sources_dir)
+        if getattr(log, "gt_poses_utm", None) is None:
+            raise DatasetError(f"{self.dataset.where(route)} has no ground truth: cannot score it")
+        return log
 
 
 def _errors(geomap: GeoMap, estimate: Estimate, frame: Frame) -> tuple[float, float]:
@@ -273,9 +280,9 @@ class GlobalInitReport:
 
 
 def _global_init_trial(
-    world: RobustnessWorld,
+    world: MapView,
     log: Any,
-    route: RouteEntry,
+    route: RecordingSpec,
     start: int,
     k: int,
     spec: GlobalInitSpec,
@@ -332,7 +339,7 @@ def run_global_init(
     Args:
         world: network, map features, routes.
         spec: the starts, K values, horizon and success radius.
-        config: the filter section is used (`filter.tau_s`, `num_particles`, …); `source` reads the logs.
+        config: the filter section is used (`filter.tau_s`, `num_particles`, …); the dataset says how to read each log.
         search: the global search (and the particles seeded at its modes).
         progress: a tqdm bar over the trials.
 
@@ -345,18 +352,18 @@ def run_global_init(
     plan = []
     logs = {}
     for route in world.routes:
-        log = logs[route.name] = world.open_log(route, config)
+        log = logs[route.name] = world.open_log(route)
         for start in _evenly(0, len(log) - spec.horizon_frames, spec.starts_per_route):
             plan += [(route, start, k) for k in spec.frame_counts]
     try:
         for route, start, k in tqdm(plan, desc="global init", unit="trial", disable=not progress):
-            trials.append(_global_init_trial(world, logs[route.name], route, start, k, spec, config, search))
+            trials.append(_global_init_trial(world.view(route), logs[route.name], route, start, k, spec, config, search))
     finally:
         for log in logs.values():
             if hasattr(log, "close"):
                 log.close()
     return GlobalInitReport(
-        spec, trials, search, world.features.compute_s, torch.get_num_threads(), summarize_global_init(trials, spec)
+        spec, trials, search, world.map_encode_s, torch.get_num_threads(), summarize_global_init(trials, spec)
     )
 
 
@@ -517,9 +524,9 @@ def _jump(geomap: GeoMap, pose_local: np.ndarray, distance_m: float, rng: np.ran
 
 
 def _kidnap_trial(
-    world: RobustnessWorld,
+    world: MapView,
     log: Any,
-    route: RouteEntry,
+    route: RecordingSpec,
     route_index: int,
     kidnap: int,
     recovery_on: bool,
@@ -592,7 +599,7 @@ def run_kidnap(
     Args:
         world: network, map features, routes.
         spec: kidnaps per route, jump, frames before and after.
-        config: the filter section is used; `source` reads the logs.
+        config: the filter section is used; the dataset says how to read each log.
         recovery: the monitor's thresholds and the recovery action of the "on" arm.
         search: the global search of action "global" / "window".
         progress: a tqdm bar over the trials.
@@ -608,7 +615,7 @@ def run_kidnap(
     plan = []
     logs = {}
     for index, route in enumerate(world.routes):
-        log = logs[route.name] = world.open_log(route, config)
+        log = logs[route.name] = world.open_log(route)
         hi = len(log) - spec.recover_within - spec.hold_frames
         for kidnap in _evenly(spec.track_frames, hi, spec.kidnaps_per_route + 2)[1:-1] or _evenly(
             spec.track_frames, hi, 1
@@ -617,14 +624,14 @@ def run_kidnap(
     try:
         for route, index, kidnap, on in tqdm(plan, desc="kidnap", unit="trial", disable=not progress):
             trials.append(
-                _kidnap_trial(world, logs[route.name], route, index, kidnap, on, spec, config, recovery, search)
+                _kidnap_trial(world.view(route), logs[route.name], route, index, kidnap, on, spec, config, recovery, search)
             )
     finally:
         for log in logs.values():
             if hasattr(log, "close"):
                 log.close()
     return KidnapReport(
-        spec, trials, recovery, search, world.features.compute_s, torch.get_num_threads(), summarize_kidnap(trials)
+        spec, trials, recovery, search, world.map_encode_s, torch.get_num_threads(), summarize_kidnap(trials)
     )
 
 

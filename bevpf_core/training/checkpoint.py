@@ -9,6 +9,11 @@ code that wrote them and the metrics history:
 - `kind: "weights"` — the network's weights only, optionally as float16 (half the size; the loader
   casts them back to float32).
 
+Both also carry `inference`: the filter settings the network is meant to run with — today the
+likelihood temperature `filter.tau_s`, set to the InfoNCE temperature it learned (the paper's
+τ_s = 1 suits the published network's score scale, not ours). Runs, evaluations and the console
+start from these unless the user gives a filter config, so a shipped model needs no `--filter`.
+
 `load_checkpoint(path, device)` reads either kind and returns the network in eval mode and a
 `CheckpointInfo`.
 """
@@ -34,8 +39,10 @@ __all__ = [
     "CheckpointInfo",
     "export_weights",
     "git_revision",
+    "inference_settings",
     "load_checkpoint",
     "read_checkpoint",
+    "read_checkpoint_info",
     "save_training_checkpoint",
 ]
 
@@ -60,6 +67,8 @@ class CheckpointInfo:
         step: optimiser steps taken.
         history: per-epoch metrics (dicts of floats).
         weights_dtype: dtype the weights are stored in ("float32", "float16").
+        inference: config sections to run the network with, e.g. ``{"filter": {"tau_s": 0.048}}``
+            (empty for checkpoints written before this entry existed).
     """
 
     path: Path
@@ -71,6 +80,12 @@ class CheckpointInfo:
     step: int
     history: list[dict[str, Any]] = field(default_factory=list)
     weights_dtype: str = "float32"
+    inference: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def inference_settings(temperature: float) -> dict[str, dict[str, Any]]:
+    """The `inference` entry of a checkpoint whose criterion learned InfoNCE temperature `temperature`."""
+    return {"filter": {"tau_s": round(float(temperature), 4)}}
 
 
 def git_revision(where: Path | None = None) -> str:
@@ -133,6 +148,7 @@ def save_training_checkpoint(
             "epoch": int(epoch),
             "step": int(step),
             "history": list(history),
+            "inference": inference_settings(criterion.temperature.temperature),
             "model": model.state_dict(),
             "criterion": criterion.state_dict(),
             "optimizer": optimizer.state_dict(),
@@ -183,7 +199,14 @@ def _info(path: Path, data: dict[str, Any]) -> CheckpointInfo:
         step=int(data.get("step", 0)),
         history=list(data.get("history", [])),
         weights_dtype="float16" if torch.float16 in dtypes else "float32",
+        inference={k: dict(v) for k, v in (data.get("inference") or {}).items()},
     )
+
+
+def read_checkpoint_info(path: Path | str) -> CheckpointInfo:
+    """What a checkpoint says about itself, without building the network (see `CheckpointInfo`)."""
+    path = Path(path)
+    return _info(path, read_checkpoint(path))
 
 
 def load_checkpoint(path: Path | str, device: torch.device | str = "cpu") -> tuple[BevPatchNet, CheckpointInfo]:
@@ -233,6 +256,7 @@ def export_weights(source: Path | str, out: Path | str, *, half: bool = True) ->
             "epoch": data.get("epoch", 0),
             "step": data.get("step", 0),
             "history": data.get("history", []),
+            "inference": data.get("inference") or {},
             "model": weights,
         },
         Path(out),

@@ -5,8 +5,9 @@ input (intrinsics rescaled), a north-up aerial crop at the sample's map resoluti
 `T_local_crop`, and `1 + N` candidate poses in map-local coordinates — row 0 the ground truth (the
 positive), then N negatives inside the crop (`negatives.sample_negative_poses`).
 
-`WorldData` opens a world manifest (orthophoto + one bag per route + splits, as written by
-`bevpf world generate`); `PoseSampleDataset` turns its frames into samples for a `DataLoader`.
+`TrainingData` opens one or more datasets (`dataset.yaml`: maps and recordings with their source
+configs, maps and splits; `bevpf_core.data.dataset`); `PoseSampleDataset` turns their frames into
+samples for a `DataLoader`.
 Frames are decoded on demand (≈ 3 ms each for the demo world's 256 × 192 JPEG + PNG frames), which
 is far below the cost of a training step, so no cache is kept.
 
@@ -16,6 +17,7 @@ so samples are reproducible in any worker process and resuming a run replays the
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,11 +25,12 @@ import cv2
 import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset as TorchDataset
 
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
-from bevpf_core.data.rosbag_reader import BagLog
+from bevpf_core.data.dataset import Dataset, DatasetError, load_dataset
+from bevpf_core.data.frame import Log, ground_truth_poses
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.training.augment import color_jitter, crop_center_offset, depth_dropout, resampled_crop
 from bevpf_core.training.negatives import NegativeSamplingError, sample_negative_poses, wrap_angle_np
@@ -37,7 +40,7 @@ __all__ = [
     "RouteFrames",
     "SampleBatch",
     "TrainingSample",
-    "WorldData",
+    "TrainingData",
     "collate_samples",
     "make_sample",
     "positive_inside_crop",
@@ -262,29 +265,29 @@ def collate_samples(samples: list[TrainingSample]) -> SampleBatch:
 
 @dataclass(frozen=True)
 class RouteFrames:
-    """One route's log and the frames of it that can be trained on.
+    """One recording's log and the frames of it that can be trained on.
 
     Attributes:
-        name: the route's name in the manifest.
+        name: the recording's name (prefixed with its dataset's name when several datasets are read).
         split: its split (`train`, `seen_test`, `unseen_test`, …).
-        log: the opened bag.
-        map_index: index of its orthophoto in `WorldData.maps`.
-        frames: (M,) int64 indices of frames with a ground-truth pose inside the map.
+        log: the opened recording.
+        map_index: index of its orthophoto in `TrainingData.maps`.
+        frames: (M,) int64 indices of frames inside its frame range with a ground-truth pose on the map.
     """
 
     name: str
     split: str
-    log: BagLog
+    log: Log
     map_index: int
     frames: np.ndarray
 
 
-class WorldData:
-    """The orthophoto and the route logs of a world manifest (`bevpf world generate`).
+class TrainingData:
+    """The orthophotos and recordings of one or more datasets (`bevpf_core.data.dataset`), opened for training.
 
     Args:
         maps: the orthophotos.
-        routes: the routes, each referring to one of `maps`.
+        routes: the recordings, each referring to one of `maps`.
         source: where the data came from (for messages).
     """
 
@@ -294,30 +297,72 @@ class WorldData:
         self.source = source
 
     @classmethod
-    def open(cls, manifest_path: Path | str) -> WorldData:
-        """Open a world's `manifest.yaml` (or its folder): its map and every route's bag.
+    def open(
+        cls,
+        datasets: Sequence[Path | str | Dataset] | Path | str | Dataset,
+        sources_dir: Path | None = None,
+        *,
+        splits: Sequence[str] | None = None,
+    ) -> TrainingData:
+        """Open datasets: their maps (one `GeoMap` per map a recording uses) and recordings.
+
+        Args:
+            datasets: dataset manifests (`dataset.yaml` or its folder) or loaded `Dataset`s; recordings
+                of several datasets are named `<dataset>/<recording>`.
+            sources_dir: the folder of named source configs (`configs/sources/`).
+            splits: the splits to open (default: all); each must have recordings in some dataset.
 
         Raises:
-            FileNotFoundError: no manifest, map or bag where the manifest says.
-            ValueError: the manifest is invalid, or a route has no ground truth.
+            DatasetError: a bad manifest; a recording that does not open (topic missing, …), has no
+                ground truth, or has no ground-truth pose on its map inside its range; a split
+                without recordings. Every recording is checked and all problems are reported at once.
         """
-        from bevpf_core.data.world.generate import load_manifest
-
-        manifest_path = Path(manifest_path)
-        manifest = load_manifest(manifest_path)
-        root = manifest_path if manifest_path.is_dir() else manifest_path.parent
-        map_path = root / manifest.map.path
-        if not map_path.is_file():
-            raise FileNotFoundError(f"{manifest_path}: map {map_path} not found")
-        geomap = GeoMap.open(map_path)
-        routes = []
-        for entry in manifest.routes:
-            bag_path = root / entry.bag
-            if not bag_path.exists():
-                raise FileNotFoundError(f"{manifest_path}: bag of route {entry.name} not found at {bag_path}")
-            log = BagLog.open(bag_path)
-            routes.append(RouteFrames(entry.name, entry.split, log, 0, usable_frames(log, geomap, str(bag_path))))
-        return cls([geomap], routes, str(manifest_path))
+        items = [datasets] if isinstance(datasets, (str, Path, Dataset)) else list(datasets)
+        loaded = [d if isinstance(d, Dataset) else load_dataset(d) for d in items]
+        if not loaded:
+            raise DatasetError("no dataset given")
+        prefix = len(loaded) > 1
+        maps: list[GeoMap] = []
+        routes: list[RouteFrames] = []
+        problems: list[str] = []
+        for dataset in loaded:
+            chosen = [r for r in dataset.recordings if splits is None or r.split in splits]
+            opened = dataset.open_maps(list(dict.fromkeys(r.map for r in chosen)))
+            index = {}
+            for key, geomap in opened.items():
+                index[key] = len(maps)
+                maps.append(geomap)
+            for rec in chosen:
+                try:
+                    log = dataset.open_recording(rec, sources_dir)
+                    start, stop = dataset.frame_range(rec, log)
+                    frames = usable_frames(log, opened[rec.map], dataset.where(rec))
+                except DatasetError as exc:
+                    problems.append(str(exc))
+                    continue
+                frames = frames[(frames >= start) & (frames < stop)]
+                if not len(frames):
+                    problems.append(
+                        f"{dataset.where(rec)} (split {rec.split}): none of its ground-truth poses in frames "
+                        f"{start}:{stop} lie on the valid pixels of map {rec.map!r} ({dataset.map_path(rec.map)}): "
+                        "the recording is off its map (wrong map, or ground truth in another zone or frame)"
+                    )
+                    continue
+                name = f"{dataset.name}/{rec.name}" if prefix else rec.name
+                routes.append(RouteFrames(name, rec.split, log, index[rec.map], frames))
+        if splits is not None:
+            present = {r.split for d in loaded for r in d.recordings}
+            for split in splits:
+                if split not in present:
+                    problems.append(
+                        f"{', '.join(str(d.path) for d in loaded)}: split {split!r} has no recordings "
+                        f"(splits present: {', '.join(sorted(present)) or 'none'})"
+                    )
+        if problems:
+            for r in routes:
+                _close(r.log)
+            raise DatasetError("\n".join(problems))
+        return cls(maps, routes, ", ".join(str(d.path) for d in loaded))
 
     def splits(self) -> list[str]:
         """The splits present, in manifest order."""
@@ -339,18 +384,26 @@ class WorldData:
 
     def close(self) -> None:
         for r in self.routes:
-            r.log.close()
+            _close(r.log)
 
 
-def usable_frames(log: BagLog, geomap: GeoMap, where: str = "") -> np.ndarray:
+def _close(log: Log) -> None:
+    close = getattr(log, "close", None)
+    if close is not None:
+        close()
+
+
+def usable_frames(log: Log, geomap: GeoMap, where: str = "") -> np.ndarray:
     """Indices of the frames whose ground-truth position lies on the map's valid pixels.
 
     Raises:
-        ValueError: the log has no ground truth.
+        DatasetError: the log has no ground truth.
     """
-    if log.gt_poses_utm is None:
-        raise ValueError(f"{where}: the log has no ground-truth poses; training needs them")
-    gt = log.gt_poses_utm
+    gt = ground_truth_poses(log)
+    if gt is None or not np.isfinite(gt).all(axis=1).any():
+        raise DatasetError(
+            f"{where}: no ground-truth poses (source config topics.ground_truth); training and evaluation need them"
+        )
     known = np.isfinite(gt).all(axis=1)
     cr = np.floor(geomap.utm_to_pixel(np.where(known[:, None], gt[:, :2], 0.0))).astype(np.int64)
     height, width = geomap.shape
@@ -360,11 +413,11 @@ def usable_frames(log: BagLog, geomap: GeoMap, where: str = "") -> np.ndarray:
     return np.flatnonzero(ok)
 
 
-class PoseSampleDataset(Dataset):
-    """Samples of chosen frames of a `WorldData`, for a `DataLoader` with `collate_samples`.
+class PoseSampleDataset(TorchDataset):
+    """Samples of chosen frames of a `TrainingData`, for a `DataLoader` with `collate_samples`.
 
     Args:
-        data: the world.
+        data: the opened datasets.
         items: `(route_index, frame_index)` pairs.
         model: the network's input sizes.
         config: negatives and augmentations.
@@ -374,7 +427,7 @@ class PoseSampleDataset(Dataset):
 
     def __init__(
         self,
-        data: WorldData,
+        data: TrainingData,
         items: list[tuple[int, int]],
         *,
         model: ModelConfig,

@@ -28,7 +28,7 @@ import shutil
 import time
 import warnings
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
+from bevpf_core.data.dataset import load_dataset
 from bevpf_core.networks.model import BevPatchNet, build_model
 from bevpf_core.networks.patch_sampler import feature_transform
 from bevpf_core.training.checkpoint import (
@@ -53,16 +54,18 @@ from bevpf_core.training.checkpoint import (
 from bevpf_core.training.losses import BevPatchCriterion, LossTerms
 from bevpf_core.training.metrics import RetrievalMetrics
 from bevpf_core.training.negatives import cross_batch_negative_mask
-from bevpf_core.training.samples import PoseSampleDataset, SampleBatch, WorldData, collate_samples
+from bevpf_core.training.samples import PoseSampleDataset, SampleBatch, TrainingData, collate_samples
 
 __all__ = [
     "AmpSettings",
+    "Throughput",
     "TrainResult",
     "amp_settings",
     "build_optimizer",
     "build_scheduler",
     "evaluate",
     "forward_loss",
+    "measure_throughput",
     "resolve_device",
     "train",
     "train_step",
@@ -320,17 +323,30 @@ _STEP_FIELDS = [
 ]
 
 
+def _architecture(config: ModelConfig) -> dict[str, Any]:
+    """The parts of a model config that shape the weights (not where initial weights were read from)."""
+    skip = {"ground_weights_path", "aerial_weights_path", "score_normalization", "score_memory_budget_mib"}
+    return {k: v for k, v in config.model_dump(mode="json").items() if k not in skip}
+
+
 def _write_resolved_config(
-    out_dir: Path, model_config: ModelConfig, config: TrainingConfig, data: Path, device: torch.device, resume: Path | None
+    out_dir: Path,
+    model_config: ModelConfig,
+    config: TrainingConfig,
+    data: Sequence[Path | str],
+    device: torch.device,
+    resume: Path | None,
+    init_from: Path | str | None,
 ) -> Path:
     """Write `config.yaml`: everything that defines the run."""
     path = out_dir / "config.yaml"
     resolved = {
         "model": model_config.model_dump(mode="json"),
         "training": config.model_dump(mode="json"),
-        "data": str(data),
+        "data": [str(d) for d in data],
         "device": str(device),
         "resume": str(resume) if resume else None,
+        "init_from": str(init_from) if init_from else None,
         "git_revision": git_revision(),
     }
     path.write_text(yaml.safe_dump(resolved, sort_keys=False, allow_unicode=True))
@@ -350,6 +366,7 @@ class _Run:
         total_steps: int,
         state: dict[str, Any] | None,
         progress: bool,
+        init_state: dict[str, Any] | None = None,
     ) -> None:
         self.config = config
         self.dev = dev
@@ -361,6 +378,14 @@ class _Run:
         self.scheduler = build_scheduler(self.optimizer, config, total_steps)
         self.scaler = torch.amp.GradScaler(dev.type) if amp.scaler else None
         self.step, self.history = 0, []
+        if init_state is not None:  # fine-tuning: weights and learned temperature only
+            self.model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in init_state["model"].items()})
+            tau = (init_state.get("inference") or {}).get("filter", {}).get("tau_s")
+            if init_state.get("criterion") is not None:
+                self.criterion.load_state_dict(init_state["criterion"])
+            elif tau is not None:
+                with torch.no_grad():
+                    self.criterion.temperature.log_scale.fill_(math.log(1.0 / max(float(tau), config.loss.temperature_min)))
         if state is not None:
             self.model.load_state_dict(state["model"])
             self.criterion.load_state_dict(state["criterion"])
@@ -487,26 +512,32 @@ class _Run:
 def train(
     model_config: ModelConfig,
     config: TrainingConfig,
-    data: Path | str,
+    data: Sequence[Path | str] | Path | str,
     out_dir: Path | str,
     *,
+    sources_dir: Path | None = None,
     device: str | torch.device = "cpu",
     resume: Path | str | None = None,
+    init_from: Path | str | None = None,
     progress: bool = True,
     stop_after_steps: int | None = None,
 ) -> TrainResult:
-    """Train BEV-Patch-Net on a world's training routes, validating on its held-out splits.
+    """Train BEV-Patch-Net on datasets' `train` recordings, validating on their held-out splits.
 
     Args:
-        model_config: the architecture (must equal the checkpoint's when resuming).
+        model_config: the architecture (must equal the checkpoint's when resuming or fine-tuning).
         config: the resolved training config.
-        data: a world manifest (`manifest.yaml` or its folder) with `train` routes and the splits
-            named in `config.validation.splits`.
+        data: one or more dataset manifests (`dataset.yaml` or its folder; `bevpf_core.data.dataset`)
+            with `train` recordings and the splits named in `config.validation.splits` (a split no
+            dataset has is skipped with a warning).
         out_dir: the run folder (created; see the module docstring for its files).
+        sources_dir: the folder of named source configs the manifests refer to (`configs/sources/`).
         device: "cpu", "cuda[:N]" or "auto".
         resume: a `last.pt` / `best.pt` training checkpoint to continue from: weights, optimizer,
             scheduler, step counter, random state and history are restored, and training goes on at
             the next step under `config` (which may, e.g., add epochs).
+        init_from: a checkpoint (training or weights export) to fine-tune from: its weights and its
+            learned temperature only; optimiser, schedule, counters and history start fresh.
         progress: show progress bars.
         stop_after_steps: stop once this many optimiser steps are done in total (a time box: the
             schedule still follows `config.epochs`, and `last.pt` lets `resume` carry on).
@@ -517,7 +548,6 @@ def train(
     Raises:
         FileNotFoundError, ValueError: bad data; `CheckpointError`: a bad resume checkpoint.
     """
-    data = Path(data)
     out_dir = Path(out_dir)
     dev = resolve_device(device)
     amp = amp_settings(config.amp, dev)
@@ -533,20 +563,36 @@ def train(
                 f"{resume}: the checkpoint's model config ('{stored.name}') differs from the requested "
                 f"('{model_config.name}'); resume with the same --model"
             )
-    world = WorldData.open(data)
+    if resume is not None and init_from is not None:
+        raise ValueError("--resume continues a run and --init-from starts a new one from weights: give one")
+    init_state = None
+    if init_from is not None:
+        init_state = read_checkpoint(init_from)
+        stored = ModelConfig.model_validate(init_state["model_config"])
+        if _architecture(stored) != _architecture(model_config):
+            raise CheckpointError(
+                f"{init_from}: the checkpoint's architecture ('{stored.name}') differs from the requested "
+                f"('{model_config.name}'); fine-tune with the checkpoint's own model config"
+            )
+    datasets = [data] if isinstance(data, (str, Path)) else list(data)
+    data_label = ", ".join(str(d) for d in datasets)
+    manifests = [load_dataset(d) for d in datasets]
+    present = {r.split for m in manifests for r in m.recordings}
+    val_splits = [s for s in config.validation.splits if s in present]
+    for split in config.validation.splits:
+        if split not in present:
+            warnings.warn(f"{data_label}: no recordings in validation split '{split}'; skipping it", stacklevel=2)
+    world = TrainingData.open(manifests, sources_dir, splits=["train", *val_splits])
     train_items = world.frames("train", stride=config.frame_stride)
     if len(train_items) < config.batch_size:
         raise ValueError(
-            f"{data}: {len(train_items)} training frames (split 'train', stride {config.frame_stride}) are fewer "
+            f"{data_label}: {len(train_items)} training frames (split 'train', stride {config.frame_stride}) are fewer "
             f"than one batch of {config.batch_size}"
         )
     train_set = PoseSampleDataset(world, train_items, model=model_config, config=config, augment=True, seed=config.seed)
     val_sets = {}
-    for split in config.validation.splits:
+    for split in val_splits:
         items = world.evenly_spaced(split, config.validation.max_frames_per_split)
-        if not items:
-            warnings.warn(f"{data}: no frames in validation split '{split}'; skipping it", stacklevel=2)
-            continue
         val_sets[split] = PoseSampleDataset(
             world, items, model=model_config, config=config, augment=False, seed=config.validation.seed
         )
@@ -555,12 +601,12 @@ def train(
         steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
     pin = dev.type == "cuda"
     out_dir.mkdir(parents=True, exist_ok=True)
-    _write_resolved_config(out_dir, model_config, config, data, dev, resume)
+    _write_resolved_config(out_dir, model_config, config, datasets, dev, resume, init_from)
 
     rng_devices = [dev.index or 0] if dev.type == "cuda" else []
     with torch.random.fork_rng(devices=rng_devices):
         torch.manual_seed(config.seed)
-        run = _Run(model_config, config, out_dir, dev, amp, steps_per_epoch * config.epochs, state, progress)
+        run = _Run(model_config, config, out_dir, dev, amp, steps_per_epoch * config.epochs, state, progress, init_state)
         steps_file = out_dir / "steps.csv"
         append = state is not None and steps_file.exists()
         with steps_file.open("a" if append else "w", newline="") as fh:
@@ -611,3 +657,95 @@ def _summary_line(entry: dict[str, Any], splits: list[str]) -> str:
             )
     parts.append(f"{entry['train/samples_per_s']:.2f} samples/s")
     return " | ".join(parts)
+
+
+# ------------------------------------------------------------------------------------- throughput
+
+
+@dataclass(frozen=True)
+class Throughput:
+    """Samples per second of the training input pipeline alone and of whole training steps.
+
+    Attributes:
+        loader_samples_per_s: the `DataLoader` (decode, crop, negatives, collate) with no model step.
+        step_samples_per_s: loader + forward + backward + optimiser step, as `train` runs them.
+        model_samples_per_s: the model step alone (batches fetched beforehand).
+        batches: batches timed in each measurement; batch_size, num_workers: the loader's settings.
+    """
+
+    loader_samples_per_s: float
+    step_samples_per_s: float
+    model_samples_per_s: float
+    batches: int
+    batch_size: int
+    num_workers: int
+
+    @property
+    def starved(self) -> bool:
+        """The loader is slower than the model step: training waits for data."""
+        return self.loader_samples_per_s < self.model_samples_per_s
+
+
+def measure_throughput(
+    model_config: ModelConfig,
+    config: TrainingConfig,
+    data: Sequence[Path | str] | Path | str,
+    *,
+    sources_dir: Path | None = None,
+    batches: int = 10,
+    device: str | torch.device = "cpu",
+) -> Throughput:
+    """Measure whether data loading keeps up with training (`bevpf train --measure-throughput`).
+
+    Times `batches` batches of the training loader alone, then `batches` model steps on batches fetched
+    beforehand, then `batches` full steps (loader and model together, the loader's workers overlapping
+    the model as in `train`). One warm-up batch precedes each. No files are written; the weights are
+    random (time does not depend on them).
+    """
+    dev = resolve_device(device)
+    amp = amp_settings(config.amp, dev)
+    world = TrainingData.open(data, sources_dir, splits=["train"])
+    try:
+        items = world.frames("train", stride=config.frame_stride)
+        dataset = PoseSampleDataset(world, items, model=model_config, config=config, augment=True, seed=config.seed)
+        need = (batches + 1) * config.batch_size
+        if len(items) < need:
+            raise ValueError(f"{data}: {len(items)} training frames, fewer than {batches + 1} batches of {config.batch_size}")
+        sampler = _EpochSampler(len(dataset), config.seed, 0)
+
+        def loader() -> Iterator[SampleBatch]:
+            return iter(_loader(dataset, config.batch_size, sampler=sampler, drop_last=True,
+                                num_workers=config.num_workers, pin=dev.type == "cuda", seed=config.seed))
+
+        with torch.random.fork_rng(devices=[dev.index or 0] if dev.type == "cuda" else []):
+            torch.manual_seed(config.seed)
+            model = build_model(model_config).to(dev).train()
+            criterion = BevPatchCriterion(config.loss).to(dev)
+            optimizer = build_optimizer(model, criterion, config)
+
+            def timed(fn: Any, count: int) -> float:
+                start = time.perf_counter()
+                for _ in range(count):
+                    fn()
+                return time.perf_counter() - start
+
+            it = loader()
+            next(it)
+            load_s = timed(lambda: next(it), batches)
+            del it
+            it = loader()
+            fetched = [next(it).to(dev) for _ in range(batches + 1)]
+            del it
+            step = lambda b: train_step(model, criterion, optimizer, b, config=config, amp=amp)  # noqa: E731
+            step(fetched[0])
+            queue = iter(fetched[1:])
+            model_s = timed(lambda: step(next(queue)), batches)
+            it = loader()
+            step(next(it).to(dev))
+            full_s = timed(lambda: step(next(it).to(dev)), batches)
+            del it
+    finally:
+        world.close()
+    samples = batches * config.batch_size
+    return Throughput(samples / load_s, samples / full_s, samples / model_s, batches, config.batch_size,
+                      config.num_workers)

@@ -13,7 +13,6 @@ import yaml
 from app import cli
 from tests.worlds import save_weights_checkpoint, small_world
 from app.commands import eval as eval_command
-from bevpf_core.data.world.routes import SPLITS
 from bevpf_core.localization.evaluate import EvalSpec
 
 
@@ -41,7 +40,7 @@ def one_torch_thread():
 @pytest.mark.slow
 def test_baselines_without_a_model_write_the_tables(world, tmp_path, capsys):
     out = tmp_path / "eval"
-    rc = cli.main(["eval", "--manifest", str(world / "manifest.yaml"), "--methods", "dead_reckoning,gps",
+    rc = cli.main(["eval", "--manifest", str(world / "dataset.yaml"), "--methods", "dead_reckoning,gps",
                    "--out", str(out), "--quiet", "--no-plot"])
     assert rc == 0
     stdout = capsys.readouterr().out
@@ -66,7 +65,7 @@ def test_the_network_methods_with_a_filter_file_and_overrides(world, tiny_checkp
     filter_yaml = tmp_path / "filter.yaml"
     filter_yaml.write_text(yaml.safe_dump({"num_particles": 16, "tau_alpha": 0.5}))
     out = tmp_path / "eval"
-    rc = cli.main(["eval", "--manifest", str(world / "manifest.yaml"), "--model", str(tiny_checkpoint),
+    rc = cli.main(["eval", "--manifest", str(world / "dataset.yaml"), "--model", str(tiny_checkpoint),
                    "--filter", str(filter_yaml), "--set", "filter.tau_s=0.05", "--methods", "bevpf,dead_reckoning",
                    "--routes", "route_01", "--seeds", "2", "--frames", "0:4", "--threads", "1", "--out", str(out),
                    "--quiet"])
@@ -95,7 +94,7 @@ def _error(capsys, argv) -> str:
 
 
 def test_argument_errors_are_one_line_and_name_the_argument(world, tiny_checkpoint, tmp_path, capsys):
-    manifest = str(world / "manifest.yaml")
+    manifest = str(world / "dataset.yaml")
     base = ["eval", "--out", str(tmp_path / "out")]
     assert "--manifest" in _error(capsys, [*base, "--manifest", str(tmp_path / "nope.yaml")])
     assert "no such checkpoint" in _error(capsys, [*base, "--manifest", manifest, "--model", str(tmp_path / "x.pt")])
@@ -103,11 +102,11 @@ def test_argument_errors_are_one_line_and_name_the_argument(world, tiny_checkpoi
     line = _error(capsys, [*base, "--manifest", manifest, "--methods", "bevpf,ekf", "--model", str(tiny_checkpoint)])
     assert "'ekf'" in line and "known: bevpf, dead_reckoning, retrieval, gps" in line
     line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--splits", "val"])
-    assert "'val'" in line and "known: train, seen_test, unseen_test" in line
+    assert "'val'" in line and "have no recordings (its splits: train, unseen_test)" in line
     line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--routes", "route_07"])
     assert "route_07" in line and "known: route_00 (train), route_01 (unseen_test)" in line
     line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--splits", "seen_test"])
-    assert "no routes to evaluate" in line and "its splits: train, unseen_test" in line
+    assert "'seen_test' have no recordings" in line and "its splits: train, unseen_test" in line
     line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--filter", "fast"])
     assert "--filter 'fast'" in line and "known: " in line and "default" in line
     assert "--frames" in _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--frames", "7"])
@@ -118,11 +117,10 @@ def test_argument_errors_are_one_line_and_name_the_argument(world, tiny_checkpoi
 def test_a_missing_bag_names_the_route_and_its_path(world, tmp_path, capsys):
     broken = tmp_path / "world"
     shutil.copytree(world, broken, ignore=shutil.ignore_patterns("route_01*"))
-    line = _error(capsys, ["eval", "--manifest", str(broken / "manifest.yaml"), "--methods", "gps",
+    line = _error(capsys, ["eval", "--manifest", str(broken / "dataset.yaml"), "--methods", "gps",
                            "--out", str(tmp_path / "out")])
-    assert f"route route_01: its bag {broken / 'bags' / 'route_01'} is missing" in line
+    assert f"recording 'route_01', field 'path': {broken.resolve() / 'bags' / 'route_01'} not found" in line
 
 
 def test_the_command_spells_the_library_choices():
-    assert eval_command.SPLITS == SPLITS
     assert eval_command.DEFAULT_METHODS == EvalSpec.__dataclass_fields__["methods"].default

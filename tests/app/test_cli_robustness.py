@@ -35,8 +35,8 @@ def one_torch_thread():
 
 
 def base_args(world, checkpoint, out) -> list[str]:
-    return ["--manifest", str(world / "manifest.yaml"), "--model", str(checkpoint), "--out", str(out),
-            "--routes", "route_00", "--set", "filter.num_particles=32", "--set", "global_init.yaw_bins=12",
+    return ["--manifest", str(world / "dataset.yaml"), "--model", str(checkpoint), "--out", str(out),
+            "--splits", "train", "--routes", "route_00", "--set", "filter.num_particles=32", "--set", "global_init.yaw_bins=12",
             "--threads", "1", "--quiet"]
 
 
@@ -96,7 +96,7 @@ def test_kidnap_end_to_end(world, checkpoint, tmp_path, capsys):
     ],
 )
 def test_kidnap_argument_errors_are_one_line(world, checkpoint, tmp_path, capsys, extra, message):
-    args = ["robustness", "kidnap", "--manifest", str(world / "manifest.yaml"), "--model", str(checkpoint),
+    args = ["robustness", "kidnap", "--manifest", str(world / "dataset.yaml"), "--model", str(checkpoint),
             "--out", str(tmp_path / "x"), *extra]
     assert cli.main(args) == 2
     err = capsys.readouterr().err
@@ -104,7 +104,7 @@ def test_kidnap_argument_errors_are_one_line(world, checkpoint, tmp_path, capsys
 
 
 def test_missing_inputs_and_unknown_routes(world, checkpoint, tmp_path, capsys):
-    manifest = str(world / "manifest.yaml")
+    manifest = str(world / "dataset.yaml")
     assert cli.main(["robustness", "global-init", "--manifest", str(tmp_path / "none.yaml"), "--model",
                      str(checkpoint), "--out", str(tmp_path / "x")]) == 2
     assert "no such file" in capsys.readouterr().err
@@ -112,10 +112,10 @@ def test_missing_inputs_and_unknown_routes(world, checkpoint, tmp_path, capsys):
                      "--out", str(tmp_path / "x")]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
     assert cli.main(["robustness", "global-init", "--manifest", manifest, "--model", str(checkpoint),
-                     "--out", str(tmp_path / "x"), "--routes", "route_99"]) == 2
-    assert "route_99 not in" in capsys.readouterr().err
+                     "--out", str(tmp_path / "x"), "--splits", "train", "--routes", "route_99"]) == 2
+    assert "unknown recording(s) 'route_99'" in capsys.readouterr().err
     assert cli.main(["robustness", "kidnap", "--manifest", manifest, "--model", str(checkpoint),
                      "--out", str(tmp_path / "x")]) == 2  # the world has only a train route
-    assert "--splits: seen_test, unseen_test not in" in capsys.readouterr().err
+    assert "split(s) 'seen_test', 'unseen_test' have no recordings (its splits: train)" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["robustness", "teleport", "--manifest", manifest, "--model", str(checkpoint), "--out", "x"])

@@ -11,11 +11,11 @@ from app import cli
 from bevpf_core.data.frame import Log
 from bevpf_core.data.rosbag_reader import BagLog, read_sidecar
 from bevpf_core.data.world.generate import (
-    MANIFEST_NAME,
+    WORLD_RECORD_NAME,
     RouteLog,
     build_assets,
     generate_world,
-    load_manifest,
+    load_world_record,
     route_sensors,
 )
 from bevpf_core.data.world.presets import preset
@@ -39,9 +39,9 @@ def worlds(tmp_path_factory):
 @pytest.mark.slow
 def test_two_generations_are_identical(worlds):
     manifest, a, b = worlds
-    text_a = (a / MANIFEST_NAME).read_text()
-    assert text_a == (b / MANIFEST_NAME).read_text()
-    assert load_manifest(b) == manifest
+    text_a = (a / WORLD_RECORD_NAME).read_text()
+    assert text_a == (b / WORLD_RECORD_NAME).read_text()
+    assert load_world_record(b) == manifest
     hashes = [r.frames_sha256 for r in manifest.routes]
     assert len(set(hashes)) == len(hashes) and all(len(h) == 64 for h in hashes)
     # The orthophotos are the same pixels too.
@@ -70,7 +70,7 @@ def test_manifest_describes_the_world(worlds):
     assert 0.0 < manifest.canopy_trail_frac < 1.0
     assert sum(manifest.trails_by_region.values()) == manifest.trail_count
     assert manifest.camera.width_px == config.camera.width_px
-    raw = yaml.safe_load((a / MANIFEST_NAME).read_text())
+    raw = yaml.safe_load((a / WORLD_RECORD_NAME).read_text())
     assert raw["routes"][0]["bag"] == "bags/route_00"  # paths relative to the manifest
 
 
@@ -121,18 +121,37 @@ def test_contact_sheet_is_written(worlds):
 
 
 def test_refuses_to_overwrite_a_world_without_being_asked(tmp_path):
-    (tmp_path / MANIFEST_NAME).write_text("x")
+    (tmp_path / WORLD_RECORD_NAME).write_text("x")
     with pytest.raises(FileExistsError, match="already holds a world"):
         generate_world("small", 0, tmp_path, workers=1, progress=False)
     assert cli.main(["world", "generate", "--preset", "small", "--out", str(tmp_path), "--quiet"]) == 2
 
 
-def test_load_manifest_names_the_file_on_bad_input(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no world manifest"):
-        load_manifest(tmp_path)
-    (tmp_path / MANIFEST_NAME).write_text("format_version: 1\nname: x\n")
-    with pytest.raises(ValueError, match=f"{MANIFEST_NAME}: not a valid world manifest"):
-        load_manifest(tmp_path)
+def test_load_world_record_names_the_file_on_bad_input(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no world record"):
+        load_world_record(tmp_path)
+    (tmp_path / WORLD_RECORD_NAME).write_text("format_version: 1\nname: x\n")
+    with pytest.raises(ValueError, match=f"{WORLD_RECORD_NAME}: not a valid world record"):
+        load_world_record(tmp_path)
+
+
+def test_a_world_is_a_dataset(worlds):
+    record, a, b = worlds
+    from bevpf_core.data.dataset import DATASET_NAME, load_dataset
+
+    assert (a / DATASET_NAME).read_text() == (b / DATASET_NAME).read_text()
+    dataset = load_dataset(a)
+    assert dataset.spec.provenance == WORLD_RECORD_NAME
+    assert dataset.names() == [r.name for r in record.routes]
+    assert [r.split for r in dataset.recordings] == [r.split for r in record.routes]
+    assert dataset.map_path("aerial") == (a / record.map.path).resolve()
+    raw = yaml.safe_load((a / DATASET_NAME).read_text())
+    assert raw["recordings"][0]["path"] == "bags/route_00" and raw["recordings"][0]["source"] == "default"
+    (a / WORLD_RECORD_NAME).rename(a / "elsewhere.yaml")  # readers never need the provenance
+    try:
+        assert load_dataset(a).names() == dataset.names()
+    finally:
+        (a / "elsewhere.yaml").rename(a / WORLD_RECORD_NAME)
 
 
 def test_route_log_is_random_access_and_checks_its_range():

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from bevpf_core.config.schema import BevpfConfig
+from bevpf_core.data.dataset import DatasetError
 from bevpf_core.evaluation.metrics import AteResult
 from bevpf_core.localization.eval_report import format_splits_markdown, write_report
 from bevpf_core.localization.evaluate import (
@@ -73,7 +74,7 @@ def config(eval_world):
 
 
 def _spec(eval_world, checkpoint, **changes):
-    values = dict(manifest_path=eval_world / "manifest.yaml", model_path=checkpoint, methods=METHODS, seeds=2,
+    values = dict(manifest_path=eval_world / "dataset.yaml", model_path=checkpoint, methods=METHODS, seeds=2,
                   stop=FRAMES)
     values.update(changes)
     return EvalSpec(**values)
@@ -103,42 +104,46 @@ def _read_csv(path):
 
 @pytest.mark.slow
 def test_the_plan_is_seed_major_and_runs_deterministic_methods_once(eval_world, tiny_checkpoint, tmp_path):
-    from bevpf_core.data.world.generate import load_manifest
+    from bevpf_core.data.dataset import load_dataset
 
-    manifest = load_manifest(eval_world)
+    dataset = load_dataset(eval_world)
     spec = _spec(eval_world, tiny_checkpoint, seeds=3)
-    routes = select_routes(manifest, spec.splits, None)
-    plan = plan_runs(spec, routes, eval_world, tmp_path)
+    routes = select_routes(dataset, spec.splits, None)
+    plan = plan_runs(spec, dataset, routes, BevpfConfig(), tmp_path)
     assert len(plan) == len(routes) * (2 * 3 + 2)
     assert [r.seed for r in plan] == sorted(r.seed for r in plan)
     assert {(r.method, r.seed) for r in plan if r.method in ("dead_reckoning", "gps")} == {
         ("dead_reckoning", 0), ("gps", 0)}
     run = plan[0]
     assert run.out_dir == tmp_path / "runs" / routes[0].name / "bevpf" / "seed0"
-    assert run.run_spec.log_path == eval_world / routes[0].bag and run.run_spec.stop == FRAMES
+    assert run.run_spec.log_path == (eval_world / routes[0].path).resolve() and run.run_spec.stop == FRAMES
+    assert run.config.map.path == (eval_world / "aerial.tif").resolve()
+    # A recording's own frame range in the dataset; --frames counts from its first frame.
+    ranged = plan_runs(spec, dataset, routes, BevpfConfig(), tmp_path, {routes[0].name: (10, 500)})
+    assert (ranged[0].run_spec.start, ranged[0].run_spec.stop) == (10, 10 + FRAMES)
     assert next(r for r in plan if r.method == "gps").run_spec.model_path is None
     assert not any(r.run_spec.recovery for r in plan)
-    recovering = plan_runs(_spec(eval_world, tiny_checkpoint, recovery=True), routes, eval_world, tmp_path)
+    recovering = plan_runs(_spec(eval_world, tiny_checkpoint, recovery=True), dataset, routes, BevpfConfig(), tmp_path)
     assert {r.method for r in recovering if r.run_spec.recovery} == {"bevpf"}
 
 
 @pytest.mark.slow
 def test_route_and_method_selection_errors_list_the_known_names(eval_world, tiny_checkpoint):
-    from bevpf_core.data.world.generate import load_manifest
+    from bevpf_core.data.dataset import load_dataset
 
-    manifest = load_manifest(eval_world)
+    manifest = load_dataset(eval_world)
     with pytest.raises(ValueError, match=r"unknown 'kalman'; known: bevpf, dead_reckoning, retrieval, gps"):
         _spec(eval_world, tiny_checkpoint, methods=("bevpf", "kalman"))
-    with pytest.raises(ValueError, match=r"unknown 'test'; known: train, seen_test, unseen_test"):
-        _spec(eval_world, tiny_checkpoint, splits=("test",))
+    with pytest.raises(ValueError, match=r"split\(s\) 'test' have no recordings \(its splits: train, seen_test, unseen_test\)"):
+        select_routes(manifest, ("test",), None)
     with pytest.raises(ValueError, match="--model is required for the methods bevpf"):
         _spec(eval_world, None, methods=("bevpf", "gps"))
     with pytest.raises(ValueError, match="--seeds must be ≥ 1"):
         _spec(eval_world, tiny_checkpoint, seeds=0)
     known = r"known: route_00 \(train\), route_01 \(seen_test\), route_02 \(unseen_test\)"
-    with pytest.raises(ValueError, match=r"unknown route\(s\) route_09 .*" + known):
+    with pytest.raises(ValueError, match=r"unknown recording\(s\) 'route_09'; " + known):
         select_routes(manifest, ("train", "seen_test", "unseen_test"), ("route_09",))
-    with pytest.raises(ValueError, match=r"route_01 \(seen_test\) not in --splits train"):
+    with pytest.raises(ValueError, match=r"route_01 \(seen_test\) not in the selected splits train"):
         select_routes(manifest, ("train",), ("route_01",))
     assert [r.name for r in select_routes(manifest, ("unseen_test", "train"), None)] == ["route_00", "route_02"]
 
@@ -147,13 +152,14 @@ def test_route_and_method_selection_errors_list_the_known_names(eval_world, tiny
 def test_a_missing_bag_or_checkpoint_is_named(eval_world, tiny_checkpoint, config, tmp_path):
     broken = tmp_path / "world"
     broken.mkdir()
-    shutil.copy(eval_world / "manifest.yaml", broken / "manifest.yaml")
+    shutil.copy(eval_world / "dataset.yaml", broken / "dataset.yaml")
+    shutil.copy(eval_world / "aerial.tif", broken / "aerial.tif")
     spec = _spec(broken, tiny_checkpoint)
-    with pytest.raises(FileNotFoundError, match=f"route route_00: its bag {broken / 'bags' / 'route_00'} is missing"):
+    with pytest.raises(DatasetError, match=f"recording 'route_00', field 'path': {broken.resolve() / 'bags' / 'route_00'} not found"):
         run_evaluation(spec, config, tmp_path / "out", progress=False)
     with pytest.raises(FileNotFoundError, match="--model .*nope.pt: no such checkpoint"):
         run_evaluation(_spec(eval_world, tmp_path / "nope.pt"), config, tmp_path / "out", progress=False)
-    with pytest.raises(FileNotFoundError, match="no world manifest"):
+    with pytest.raises(DatasetError, match="no dataset manifest there"):
         run_evaluation(_spec(tmp_path / "empty", tiny_checkpoint), config, tmp_path / "out", progress=False)
 
 

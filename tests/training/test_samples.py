@@ -19,7 +19,7 @@ from bevpf_core.training.losses import cell_cosine
 from bevpf_core.training.negatives import wrap_angle_np
 from bevpf_core.training.samples import (
     PoseSampleDataset,
-    WorldData,
+    TrainingData,
     collate_samples,
     positive_inside_crop,
     prepare_ground,
@@ -28,12 +28,12 @@ from bevpf_core.training.samples import (
 
 @pytest.fixture(scope="module")
 def world(small_world):
-    data = WorldData.open(small_world)
+    data = TrainingData.open(small_world)
     yield data
     data.close()
 
 
-def test_world_data_reads_the_manifest_splits(world):
+def test_training_data_reads_the_dataset_splits(world):
     assert world.splits() == ["train", "seen_test", "unseen_test"]
     items = world.frames("train")
     assert len(items) == sum(len(r.frames) for r in world.routes if r.split == "train") > 50

@@ -53,7 +53,7 @@ def test_cli_trains_one_step_and_writes_the_run(small_world, tiny_model, trainin
     train_yaml.write_text(yaml.safe_dump(training_config().model_dump(mode="json")))
     out = tmp_path / "run"
     rc = main([
-        "train", "--model", str(model_yaml), "--data", str(small_world / "manifest.yaml"), "--out", str(out),
+        "train", "--model", str(model_yaml), "--data", str(small_world / "dataset.yaml"), "--out", str(out),
         "--config", str(train_yaml), "--set", "training.max_steps_per_epoch=1",
         "--set", "training.validation.max_frames_per_split=2", "--quiet",
     ])
@@ -66,4 +66,4 @@ def test_cli_trains_one_step_and_writes_the_run(small_world, tiny_model, trainin
     # A bad --data is a one-line error, not a traceback.
     assert main(["train", "--model", str(model_yaml), "--data", str(tmp_path / "none"), "--out", str(out),
                  "--config", str(train_yaml), "--quiet"]) == 2
-    assert "no world manifest" in capsys.readouterr().err
+    assert "no dataset manifest" in capsys.readouterr().err

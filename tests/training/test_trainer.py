@@ -14,7 +14,7 @@ import yaml
 from bevpf_core.networks.model import build_model
 from bevpf_core.training.checkpoint import load_checkpoint, read_checkpoint
 from bevpf_core.training.losses import BevPatchCriterion
-from bevpf_core.training.samples import PoseSampleDataset, WorldData, collate_samples
+from bevpf_core.training.samples import PoseSampleDataset, TrainingData, collate_samples
 from bevpf_core.training.trainer import (
     amp_settings,
     build_optimizer,
@@ -29,7 +29,7 @@ from bevpf_core.training.trainer import (
 @pytest.mark.slow
 def test_twenty_steps_overfit_two_samples(small_world, tiny_model, training_config, seeded):
     config = training_config()
-    world = WorldData.open(small_world)
+    world = TrainingData.open(small_world)
     items = world.frames("train")
     dataset = PoseSampleDataset(world, [items[0], items[40]], model=tiny_model, config=config, augment=False, seed=0)
     batch = collate_samples([dataset[0], dataset[1]])
@@ -147,3 +147,31 @@ def test_resume_with_another_model_is_refused(small_world, tiny_model, training_
     net, info = load_checkpoint(run.weights)
     assert info.kind == "weights" and info.step == 1
     assert net.config.feature_dim == tiny_model.feature_dim
+
+
+@pytest.mark.slow
+def test_fine_tuning_starts_from_the_weights_and_temperature_with_a_fresh_optimiser(
+    small_world, tiny_model, training_config, tmp_path
+):
+    config = training_config(max_steps_per_epoch=2, validation=dict(splits=[]))
+    base = train(tiny_model, config, small_world, tmp_path / "base", progress=False)
+    stored = read_checkpoint(base.weights)
+    tau = stored["inference"]["filter"]["tau_s"]
+    assert tau == pytest.approx(base.history[-1]["temperature"], abs=1e-4)  # the learned temperature travels
+    assert load_checkpoint(base.weights)[1].inference == {"filter": {"tau_s": tau}}
+
+    # At a vanishing learning rate a fine-tune changes nothing: it starts from the checkpoint's weights.
+    frozen = training_config(max_steps_per_epoch=1, lr=1e-12, warmup_steps=0, validation=dict(splits=[]))
+    tuned = train(tiny_model, frozen, small_world, tmp_path / "tuned", init_from=base.weights, progress=False)
+    after = read_checkpoint(tuned.last_checkpoint)
+    assert after["step"] == 1 and [h["epoch"] for h in after["history"]] == [1]  # its own counters
+    assert after["optimizer"]["state"] and all(int(s["step"]) == 1 for s in after["optimizer"]["state"].values())
+    for key, value in stored["model"].items():
+        torch.testing.assert_close(after["model"][key], value.float(), rtol=0, atol=1e-3, msg=key)  # fp16 export
+    assert after["inference"]["filter"]["tau_s"] == pytest.approx(tau, abs=1e-4)
+
+    with pytest.raises(ValueError, match="give one"):
+        train(tiny_model, frozen, small_world, tmp_path / "x", init_from=base.weights, resume=base.last_checkpoint)
+    other = tiny_model.model_copy(update={"feature_dim": 12})
+    with pytest.raises(ValueError, match="architecture"):
+        train(other, frozen, small_world, tmp_path / "y", init_from=base.weights, progress=False)

@@ -1,13 +1,14 @@
 """Synthetic off-road worlds: terrain, trails, cover and objects; an aerial orthophoto; routes driven
-with an RGB-D camera, wheel odometry and GPS; written as a GeoTIFF, ROS 2 bags and a manifest.
+with an RGB-D camera, wheel odometry and GPS; written as a GeoTIFF, ROS 2 bags and a dataset manifest (`dataset.yaml`).
 
 The aerial and the ground views are rendered from the same cover rasters and objects (shared
 structure) with different palettes, seasons and sun (different appearance), as real cross-view
 pairs are. Usage::
 
-    from bevpf_core.data.world import generate_world, load_manifest
-    manifest = generate_world("small", seed=0, out_dir="worlds/small")
-    train_bags = [r.bag for r in manifest.routes_in("train")]
+    from bevpf_core.data.dataset import load_dataset
+    from bevpf_core.data.world import generate_world
+    record = generate_world("small", seed=0, out_dir="worlds/small")   # also worlds/small/dataset.yaml
+    train = load_dataset("worlds/small").in_split("train")
 
 Modules, by concern: `presets` (typed parameters), `raster` (grids, noise), `terrain`, `trails`,
 `cover` (ground cover and objects), `scene` (the `World`), `palette` / `shading` (colours, light,
@@ -16,12 +17,12 @@ textures), `aerial` (orthophoto, shadows), `render` (ground RGB-D camera), `rout
 """
 
 from bevpf_core.data.world.generate import (
-    Manifest,
+    WorldRecord,
     RouteLog,
     WorldAssets,
     build_assets,
     generate_world,
-    load_manifest,
+    load_world_record,
     prepare_world,
 )
 from bevpf_core.data.world.presets import PRESETS, WorldConfig, preset
@@ -32,14 +33,14 @@ __all__ = [
     "PRESETS",
     "Camera",
     "GroundRenderer",
-    "Manifest",
+    "WorldRecord",
     "RouteLog",
     "World",
     "WorldAssets",
     "WorldConfig",
     "build_assets",
     "generate_world",
-    "load_manifest",
+    "load_world_record",
     "make_world",
     "prepare_world",
     "preset",

@@ -1,11 +1,16 @@
-"""Generate a synthetic world on disk: orthophoto GeoTIFF, one ROS 2 mcap bag per route, manifest, contact sheet.
+"""Generate a synthetic world on disk: orthophoto GeoTIFF, one ROS 2 mcap bag per route, a dataset, contact sheet.
 
 `generate_world(preset_or_config, seed, out_dir)` is the library entry point (the `bevpf world
 generate` command calls it). Everything is deterministic in (config, seed): two generations give
-identical manifests, including each route's `frames_sha256` over the rendered frames.
+identical records, including each route's `frames_sha256` over the rendered frames.
+
+A world is a dataset (`bevpf_core.data.dataset`): every reader (training, evaluation, the console)
+reads `dataset.yaml`; `world.yaml` is the generator's own record of what made the world, kept beside
+it and never required by a reader.
 
 Layout of `out_dir`:
-    manifest.yaml          the `Manifest` (paths inside are relative to `out_dir`)
+    dataset.yaml           the dataset manifest: the map and one recording per route, with its split
+    world.yaml             the `WorldRecord` (parameters, per-route statistics; paths relative to `out_dir`)
     aerial.tif             the orthophoto (RGB GeoTIFF, UTM, north-up)
     bags/route_NN/         one ROS 2 mcap bag per route (`rosbag_writer.write_bag`)
     bags/route_NN.yaml     its sidecar; metadata `map_path` is relative to the sidecar's folder
@@ -30,6 +35,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict
 from tqdm import tqdm
 
+from bevpf_core.data.dataset import DATASET_NAME, DatasetSpec, MapSpec, RecordingSpec
 from bevpf_core.data.frame import Frame, GpsFix
 from bevpf_core.data.world.aerial import Orthophoto, TopView, cast_shadows, render_orthophoto, splat_objects
 from bevpf_core.data.world.palette import Sun
@@ -43,8 +49,8 @@ from bevpf_core.data.world.shading import Textures, make_textures
 from bevpf_core.data.world.trails import REGION_NONE, REGION_TRAIN, REGION_UNSEEN
 
 __all__ = [
-    "MANIFEST_NAME",
-    "Manifest",
+    "WORLD_RECORD_NAME",
+    "WorldRecord",
     "RouteLog",
     "RouteSensors",
     "WorldAssets",
@@ -52,22 +58,24 @@ __all__ = [
     "canopy_share_on_trails",
     "frame_digest",
     "generate_world",
-    "load_manifest",
+    "load_world_record",
     "prepare_world",
     "route_sensors",
+    "world_dataset",
 ]
 
-MANIFEST_NAME = "manifest.yaml"
+WORLD_RECORD_NAME = "world.yaml"
 MAP_NAME = "aerial.tif"
 BAGS_DIR = "bags"
 CONTACT_SHEET_NAME = "contact_sheet.png"
 FORMAT_VERSION = 1
+GENERATOR = "bevpf world generate"
 START_TIME_S = 1_692_090_000.0
 """Stamp of the first route's first frame (15 Aug 2023, 09:00 UTC); route i starts i hours later."""
-_OUTPUTS = (MANIFEST_NAME, MAP_NAME, BAGS_DIR, CONTACT_SHEET_NAME)
+_OUTPUTS = (DATASET_NAME, WORLD_RECORD_NAME, MAP_NAME, BAGS_DIR, CONTACT_SHEET_NAME)
 
 
-# ------------------------------------------------------------------------------------------- manifest
+# --------------------------------------------------------------------------------------- world record
 
 
 class _Record(BaseModel):
@@ -138,10 +146,12 @@ class RouteEntry(_Record):
     """SHA-256 over every frame's stamp, RGB, depth, odometry, ground truth and GPS (as rendered)."""
 
 
-class Manifest(_Record):
-    """What `generate_world` wrote, with the parameters that made it."""
+class WorldRecord(_Record):
+    """What `generate_world` wrote, with the parameters that made it (provenance; readers use `dataset.yaml`)."""
 
     format_version: int
+    generator: str = GENERATOR
+    """What wrote the world (tools tell synthetic worlds from real data by it)."""
     name: str
     """The world config's name (the preset)."""
     seed: int
@@ -160,7 +170,7 @@ class Manifest(_Record):
     """The full world parameters."""
 
     def save(self, path: Path | str) -> Path:
-        """Write the manifest as YAML (deterministic: same manifest, same bytes)."""
+        """Write the record as YAML (deterministic: same record, same bytes)."""
         path = Path(path)
         path.write_text(yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False, allow_unicode=True))
         return path
@@ -169,23 +179,23 @@ class Manifest(_Record):
         return [r for r in self.routes if r.split == split]
 
 
-def load_manifest(path: Path | str) -> Manifest:
-    """Read a `manifest.yaml` (or the manifest of a world folder).
+def load_world_record(path: Path | str) -> WorldRecord:
+    """Read a world's `world.yaml` (or the one in a world folder).
 
     Raises:
-        FileNotFoundError: no manifest there.
-        ValueError: the file is not a valid manifest (the message names the file and the field).
+        FileNotFoundError: no record there.
+        ValueError: the file is not a valid world record (the message names the file and the field).
     """
     path = Path(path)
     if path.is_dir():
-        path = path / MANIFEST_NAME
+        path = path / WORLD_RECORD_NAME
     if not path.is_file():
-        raise FileNotFoundError(f"no world manifest at {path}")
+        raise FileNotFoundError(f"no world record at {path}")
     try:
         data = yaml.safe_load(path.read_text())
-        return Manifest.model_validate(data)
+        return WorldRecord.model_validate(data)
     except (yaml.YAMLError, ValueError) as exc:
-        raise ValueError(f"{path}: not a valid world manifest: {exc}") from exc
+        raise ValueError(f"{path}: not a valid world record: {exc}") from exc
 
 
 # --------------------------------------------------------------------------------------------- assets
@@ -449,7 +459,7 @@ def generate_world(
     progress: bool = True,
     overwrite: bool = False,
     routes: Sequence[str] | None = None,
-) -> Manifest:
+) -> WorldRecord:
     """Generate a world and write it to `out_dir` (see the module docstring for the layout).
 
     Args:
@@ -462,11 +472,11 @@ def generate_world(
             removed); otherwise such a folder is an error.
         routes: names of the routes to render (e.g. ``["route_06"]``); None: all of them. Every route
             is still planned, so a route written alone is the same (name, stamps, frames and
-            `frames_sha256`) as in the whole world; the manifest and the contact sheet list only the
-            routes written.
+            `frames_sha256`) as in the whole world; the dataset, the record and the contact sheet
+            list only the routes written.
 
     Returns:
-        The manifest, also written to `out_dir/manifest.yaml`.
+        The world record, written to `out_dir/world.yaml` beside the dataset `out_dir/dataset.yaml`.
 
     Raises:
         FileExistsError: `out_dir` holds a world and `overwrite` is False.
@@ -522,6 +532,7 @@ def generate_world(
     jobs = []
     for i, route, sens in zip(selected, route_list, sensors, strict=True):
         metadata = {
+            "generator": GENERATOR,
             "world": config.name,
             "seed": seed,
             "route": route.name,
@@ -574,7 +585,7 @@ def generate_world(
                 frames_sha256=digest,
             )
         )
-    manifest = Manifest(
+    record = WorldRecord(
         format_version=FORMAT_VERSION,
         name=config.name,
         seed=seed,
@@ -606,5 +617,20 @@ def generate_world(
         routes=entries,
         config=config,
     )
-    manifest.save(out_dir / MANIFEST_NAME)
-    return manifest
+    record.save(out_dir / WORLD_RECORD_NAME)
+    world_dataset(record).save(out_dir / DATASET_NAME)  # written last: its presence marks a complete world
+    return record
+
+
+def world_dataset(record: WorldRecord) -> DatasetSpec:
+    """The dataset manifest of a generated world: its orthophoto and one recording per route."""
+    return DatasetSpec(
+        name=record.name,
+        description=f"synthetic world '{record.name}' (seed {record.seed}) written by bevpf world generate",
+        maps={"aerial": MapSpec(path=record.map.path)},
+        recordings=[
+            RecordingSpec(name=r.name, path=r.bag, map="aerial", split=r.split, source="default")
+            for r in record.routes
+        ],
+        provenance=WORLD_RECORD_NAME,
+    )
