@@ -723,27 +723,29 @@ def measure_throughput(
             criterion = BevPatchCriterion(config.loss).to(dev)
             optimizer = build_optimizer(model, criterion, config)
 
-            def timed(fn: Any, count: int) -> float:
-                start = time.perf_counter()
-                for _ in range(count):
-                    fn()
-                return time.perf_counter() - start
+            def step(batch: SampleBatch) -> None:
+                train_step(model, criterion, optimizer, batch, config=config, amp=amp)
 
-            it = loader()
-            next(it)
-            load_s = timed(lambda: next(it), batches)
-            del it
-            it = loader()
-            fetched = [next(it).to(dev) for _ in range(batches + 1)]
-            del it
-            step = lambda b: train_step(model, criterion, optimizer, b, config=config, amp=amp)  # noqa: E731
-            step(fetched[0])
-            queue = iter(fetched[1:])
-            model_s = timed(lambda: step(next(queue)), batches)
-            it = loader()
-            step(next(it).to(dev))
-            full_s = timed(lambda: step(next(it).to(dev)), batches)
-            del it
+            batches_in = loader()
+            next(batches_in)  # warm-up: worker start
+            start = time.perf_counter()
+            for _ in range(batches):
+                next(batches_in)
+            load_s = time.perf_counter() - start
+            batches_in = loader()
+            fetched = [next(batches_in).to(dev) for _ in range(batches + 1)]
+            step(fetched[0])  # warm-up
+            start = time.perf_counter()
+            for batch in fetched[1:]:
+                step(batch)
+            model_s = time.perf_counter() - start
+            batches_in = loader()
+            step(next(batches_in).to(dev))  # warm-up
+            start = time.perf_counter()
+            for _ in range(batches):
+                step(next(batches_in).to(dev))
+            full_s = time.perf_counter() - start
+            del batches_in
     finally:
         world.close()
     samples = batches * config.batch_size

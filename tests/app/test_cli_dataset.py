@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
-from tests.data.test_dataset import PIX4D, PIX4D_CENTRE, copy_map, write_recording
+from tests.datasets import PIX4D, PIX4D_CENTRE, copy_map, write_recording
 
 
 @pytest.fixture

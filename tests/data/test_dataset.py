@@ -1,96 +1,14 @@
 """The dataset manifest loader (bevpf_core.data.dataset): schema and file errors name the manifest,
-the recording and the field. Also the small builders the dataset tests share (`write_recording`,
-`write_manifest`, `copy_map`): real mcap / ROS 1 bags written by `write_bag`, real GeoTIFFs from
-`../shared/data/real` (rio-tiler's Pix4D orthophoto, UTM 50S; DeepForest's savanna tile, EPSG:3395)."""
+the recording and the field (builders in `tests/datasets.py`)."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import pytest
-import yaml
 
-from bevpf_core.data import Frame, FrameList, write_bag
 from bevpf_core.data.dataset import DATASET_NAME, DatasetError, load_dataset
-
-PIX4D = "rio-tiler/pix4d_alpha_nodata_utm50s_0.35m.tif"  # 686 × 758 px, 0.353 m, alpha = no-data
-PIX4D_EPSG = 32750
-PIX4D_CENTRE = (297_584.0, 9_050_543.0)  # the middle of its valid area
-SAVANNA = "deepforest/savanna_trail_epsg3395_0.1m.tif"  # World Mercator → UTM 22S (EPSG:32722)
-SAVANNA_EPSG = 32722
-SAVANNA_CENTRE = (436_372.0, 8_271_825.0)
-H, W = 24, 32
-K = np.array([[30.0, 0.0, 15.5], [0.0, 30.0, 11.5], [0.0, 0.0, 1.0]])
-T_RC = np.array([[0.0, 0.0, 1.0, 0.2], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]])
-DT_S = 0.2
-
-
-def copy_map(real_data_dir: Path, name: str, folder: Path) -> Path:
-    """A real GeoTIFF copied into `folder` (so its reprojection cache is written there, not in shared/)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    return Path(shutil.copy(real_data_dir / name, folder / Path(name).name))
-
-
-def circle_frames(n: int, centre: tuple[float, float], *, radius_m: float = 30.0, gt: bool = True) -> FrameList:
-    """`n` RGB-D frames at 5 Hz driving a circle of `radius_m` around a UTM `centre`; the top 4 of the
-    24 depth rows are invalid (20/24 valid)."""
-    rng = np.random.default_rng(0)
-    frames = []
-    for i in range(n):
-        a = 2 * np.pi * i / n
-        pose = np.array([centre[0] + radius_m * np.cos(a), centre[1] + radius_m * np.sin(a), a + np.pi / 2])
-        depth = np.full((H, W), 3.0 + 0.1 * i, np.float32)
-        depth[:4] = 0.0
-        frames.append(
-            Frame(
-                timestamp_s=1_650_000_000.0 + DT_S * i,
-                rgb=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
-                depth_m=depth,
-                K=K,
-                T_robot_camera=T_RC,
-                odom_pose=np.array([0.5 * i, 0.0, 0.0]),
-                gt_pose_utm=pose if gt else None,
-                index=i,
-            )
-        )
-    return FrameList(frames)
-
-
-def write_recording(
-    path: Path,
-    *,
-    n: int = 12,
-    centre: tuple[float, float] = PIX4D_CENTRE,
-    epsg: int = PIX4D_EPSG,
-    gt: bool = True,
-    split: str | None = None,
-    storage: str = "mcap",
-    radius_m: float = 30.0,
-) -> Path:
-    """A real bag (mcap folder, or ROS 1 `.bag` with `storage="ros1"`) with its sidecar."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    metadata = {"split": split} if split else {}
-    log = circle_frames(n, centre, radius_m=radius_m, gt=gt)
-    return write_bag(log, path, progress=False, metadata=metadata, utm_epsg=epsg, storage=storage)
-
-
-def write_manifest(
-    root: Path, maps: dict[str, str], recordings: list[dict[str, Any]], *, name: str = "test", **extra: Any
-) -> Path:
-    """`root/dataset.yaml` from plain data (map key → path; recordings as mappings)."""
-    root.mkdir(parents=True, exist_ok=True)
-    data = {"name": name, "maps": {k: {"path": str(v)} for k, v in maps.items()}, "recordings": recordings, **extra}
-    path = root / DATASET_NAME
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
-
-
-def rec(name: str, path: str, split: str = "train", map: str = "farm", **extra: Any) -> dict[str, Any]:
-    return {"name": name, "path": path, "map": map, "split": split, **extra}
-
+from tests.datasets import PIX4D, copy_map, rec, write_manifest, write_recording
 
 # ---------------------------------------------------------------------------------------------- tests
 

@@ -23,7 +23,7 @@ from bevpf_core.data.dataset_check import (
     load_dataset_for_check,
     report_to_dict,
 )
-from tests.data.test_dataset import (
+from tests.datasets import (
     DT_S,
     PIX4D,
     PIX4D_CENTRE,

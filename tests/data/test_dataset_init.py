@@ -11,7 +11,7 @@ import yaml
 from bevpf_core.data.dataset import load_dataset
 from bevpf_core.data.dataset_init import find_recordings, init_dataset, recording_name
 from bevpf_core.data.rosbag_reader import sidecar_path
-from tests.data.test_dataset import PIX4D, copy_map, write_recording
+from tests.datasets import PIX4D, copy_map, write_recording
 
 SOURCES = Path(__file__).resolve().parents[2] / "configs" / "sources"
 

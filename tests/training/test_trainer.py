@@ -175,3 +175,20 @@ def test_fine_tuning_starts_from_the_weights_and_temperature_with_a_fresh_optimi
     other = tiny_model.model_copy(update={"feature_dim": 12})
     with pytest.raises(ValueError, match="architecture"):
         train(other, frozen, small_world, tmp_path / "y", init_from=base.weights, progress=False)
+
+
+@pytest.mark.slow
+def test_throughput_is_measured_for_the_loader_and_the_model_step(small_world, tiny_model, training_config):
+    from bevpf_core.training.trainer import measure_throughput
+
+    config = training_config(num_workers=0)
+    t = measure_throughput(tiny_model, config, small_world, batches=2)
+    assert t.batches == 2 and t.batch_size == config.batch_size
+    for rate in (t.loader_samples_per_s, t.model_samples_per_s, t.step_samples_per_s):
+        assert math.isfinite(rate) and rate > 0
+    # A whole step does both jobs: it is slower than either alone (timings are of real work, not
+    # asserted against a clock: only their order, which a loaded machine cannot invert by 2×).
+    assert t.step_samples_per_s < 2 * min(t.loader_samples_per_s, t.model_samples_per_s)
+    assert t.starved == (t.loader_samples_per_s < t.model_samples_per_s)
+    with pytest.raises(ValueError, match="fewer than 10001 batches"):
+        measure_throughput(tiny_model, config, small_world, batches=10_000)
