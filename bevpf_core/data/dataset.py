@@ -421,12 +421,17 @@ def problems(dataset: Dataset) -> list[str]:
     return out
 
 
-def load_dataset(path: Path | str) -> Dataset:
+def load_dataset(path: Path | str, *, check_files: bool = True) -> Dataset:
     """Read and validate a `dataset.yaml` (or the one in a folder): schema, names, map keys, files.
 
+    Args:
+        path: the manifest or its folder.
+        check_files: raise on any of `problems` (missing files, unknown map keys, duplicate names);
+            False: return the parsed manifest anyway (a checker reports them one by one).
+
     Raises:
-        DatasetError: no manifest there, invalid YAML or schema, or any of `problems` (all of them
-            in one message, one per line).
+        DatasetError: no manifest there, invalid YAML or schema, or (with `check_files`) any of
+            `problems` (all of them in one message, one per line).
     """
     path = Path(path)
     if path.is_dir():
@@ -449,7 +454,7 @@ def load_dataset(path: Path | str) -> Dataset:
     except ValidationError as err:
         raise DatasetError(_format_validation(path, err, data)) from None
     dataset = Dataset(spec, path.resolve())
-    found = problems(dataset)
+    found = problems(dataset) if check_files else []
     if found:
         raise DatasetError("\n".join(found))
     return dataset

@@ -37,14 +37,10 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
-from pydantic import ValidationError
 
 from bevpf_core.data.dataset import (
-    DATASET_NAME,
     Dataset,
     DatasetError,
-    DatasetSpec,
     RecordingSpec,
     load_dataset,
     problems,
@@ -327,25 +323,8 @@ def load_dataset_for_check(path: Path | str) -> tuple[Dataset, list[str]]:
     Raises:
         DatasetError: no manifest there, not YAML, wrong format version or schema (as `load_dataset`).
     """
-    try:
-        dataset = load_dataset(path)
-    except DatasetError:
-        spec_path = Path(path) / DATASET_NAME if Path(path).is_dir() else Path(path)
-        spec = _parse_spec(spec_path)
-        if spec is None:
-            raise  # the loader's own error says what is wrong with the file
-        dataset = Dataset(spec, spec_path.resolve())
-        return dataset, problems(dataset)
-    return dataset, []
-
-
-def _parse_spec(path: Path) -> DatasetSpec | None:
-    """The manifest's schema-valid contents, or None where `load_dataset`'s error is the answer."""
-    try:
-        data = yaml.safe_load(path.read_text())
-        return DatasetSpec.model_validate(data)
-    except (OSError, yaml.YAMLError, ValidationError, TypeError):
-        return None
+    dataset = load_dataset(path, check_files=False)
+    return dataset, problems(dataset)
 
 
 # ----------------------------------------------------------------------------------------- checking
