@@ -401,7 +401,7 @@ class TartanDriveSceneLog(_FileLog):
             scene_dir: the scene folder.
             source: stream names, tolerances, depth scale, optional T_robot_camera; `scene_source()`
                 when None.
-            K: intrinsics overriding `TARTANDRIVE_K`.
+            K: intrinsics overriding `source.K`, which overrides `TARTANDRIVE_K`.
             require_depth: without a depth stream, raise unless False (then depth is all zeros).
 
         Raises:
@@ -515,7 +515,7 @@ class TartanDriveSceneLog(_FileLog):
             timestamps_s=stamps[idx],
             odom_poses=odom[idx],
             gt_poses_utm=None if gt is None else gt[idx],
-            K=_intrinsics(K, rgb_paths[0], notes),
+            K=_intrinsics(K if K is not None else source.K, rgb_paths[0], notes),
             T_robot_camera=T_rc,
             source=source,
             streams=streams,
@@ -680,7 +680,7 @@ class TartanDriveKittiLog(_FileLog):
             timestamps_s=stamps[idx],
             odom_poses=odom[idx],
             gt_poses_utm=None if gt is None else gt[idx],
-            K=_intrinsics(K, rgb_paths[0], notes),
+            K=_intrinsics(K if K is not None else source.K, rgb_paths[0], notes),
             T_robot_camera=_extrinsic(source),
             source=source,
             streams=streams,

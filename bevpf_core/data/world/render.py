@@ -34,7 +34,7 @@ from bevpf_core.data.world.scene import World
 from bevpf_core.data.world.shading import Textures, ground_albedo
 from bevpf_core.data.world.trails import DIST_UNIT_M
 
-__all__ = ["Camera", "GroundRenderer", "robot_attitude", "single_threaded"]
+__all__ = ["Camera", "GroundRenderer", "coarse_fine_grid", "robot_attitude", "single_threaded"]
 
 _NEAR_M = 0.05
 _MARCH_T0_M = 0.4
@@ -68,6 +68,26 @@ def single_threaded() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def coarse_fine_grid(height_px: int, width_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixel layout of coarse-to-fine ray marching: pixels (2i, 2j) are marched in full, every
+    other pixel brackets its hit between those of its four coarse neighbours.
+
+    Returns:
+        coarse_index: (hc, wc) int64 flat indices of the coarse pixels, hc = ⌈H/2⌉, wc = ⌈W/2⌉.
+        nb_rows, nb_cols: (H, W, 4) coarse-grid rows / columns of each pixel's four coarse neighbours.
+        is_coarse: (H·W,) bool, the pixel is a coarse one.
+    """
+    rows, cols = np.arange(height_px), np.arange(width_px)
+    hc, wc = (height_px + 1) // 2, (width_px + 1) // 2
+    coarse_index = (rows[::2, None] * width_px + cols[None, ::2]).astype(np.int64)
+    r0, c0 = rows // 2, cols // 2
+    r1, c1 = np.minimum(r0 + rows % 2, hc - 1), np.minimum(c0 + cols % 2, wc - 1)
+    nb_rows = np.stack(np.broadcast_arrays(r0[:, None], r0[:, None], r1[:, None], r1[:, None]), -1)
+    nb_cols = np.stack(np.broadcast_arrays(c0[None, :], c1[None, :], c0[None, :], c1[None, :]), -1)
+    is_coarse = ((rows[:, None] % 2 == 0) & (cols[None, :] % 2 == 0)).reshape(-1)
+    return coarse_index, nb_rows, nb_cols, is_coarse
 
 
 @dataclass(frozen=True)
@@ -172,14 +192,7 @@ class GroundRenderer:
         self._march_ts = _MARCH_T0_M * (_MARCH_T1_M / _MARCH_T0_M) ** (torch.arange(_MARCH_STEPS) / (_MARCH_STEPS - 1))
         # Coarse-to-fine marching: pixels (2i, 2j) are marched in full, the others bracket their hit
         # between those of their four coarse neighbours.
-        rows, cols = np.arange(cam.height_px), np.arange(cam.width_px)
-        hc, wc = (cam.height_px + 1) // 2, (cam.width_px + 1) // 2
-        self._coarse_index = (rows[::2, None] * cam.width_px + cols[None, ::2]).astype(np.int64)  # (hc, wc)
-        r0, c0 = rows // 2, cols // 2
-        r1, c1 = np.minimum(r0 + rows % 2, hc - 1), np.minimum(c0 + cols % 2, wc - 1)
-        self._nb_rows = np.stack(np.broadcast_arrays(r0[:, None], r0[:, None], r1[:, None], r1[:, None]), -1)
-        self._nb_cols = np.stack(np.broadcast_arrays(c0[None, :], c1[None, :], c0[None, :], c1[None, :]), -1)
-        self._is_coarse = ((rows[:, None] % 2 == 0) & (cols[None, :] % 2 == 0)).reshape(-1)
+        self._coarse_index, self._nb_rows, self._nb_cols, self._is_coarse = coarse_fine_grid(cam.height_px, cam.width_px)
         vignette = 1.0 - 0.25 * (x_n**2 + y_n**2) / max(1e-6, float((x_n**2 + y_n**2).max()))
         self._vignette = vignette.astype(np.float32)
 
