@@ -170,8 +170,13 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     overrides = list(args.overrides)
-    if args.dataset is not None and (args.live or args.map is not None):
-        raise ValueError("--dataset brings its recordings' maps: it takes no --map and no --live")
+    if args.dataset is not None and (args.live or args.map is not None or args.source != "default"):
+        raise ValueError("--dataset brings its recordings' maps and source configs: it takes no --map, "
+                         "--source or --live")
+    if args.dataset is not None:
+        from app.commands.eval import reject_source_overrides
+
+        reject_source_overrides(args.overrides)
     if args.log is None and args.map is not None and not args.live:
         raise ValueError("--map needs --log or --live (the demo brings its own map)")
     from app.console.demo import demo_model_path

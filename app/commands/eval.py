@@ -124,6 +124,18 @@ def resolve_eval_config(args: argparse.Namespace, map_path: Path):
     )
 
 
+def reject_source_overrides(overrides: list[str]) -> None:
+    """A dataset gives every recording its source config: `--set source.*` would be silently lost."""
+    from bevpf_core.config import ConfigError
+
+    for item in overrides:
+        if item.strip().startswith("source."):
+            raise ConfigError(
+                f"--set {item!r}: with a dataset each recording is read with its own source config; "
+                "set it in the dataset's 'source' field of the recording"
+            )
+
+
 def run(args: argparse.Namespace) -> int:
     from app.commands.run import parse_device, parse_frame_range
     from app.paths import config_dir
@@ -134,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.manifest.exists():
         raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
     dataset = load_dataset(args.manifest)
+    reject_source_overrides(args.overrides)
     if args.model is None and any(m in ("bevpf", "retrieval") for m in args.methods):
         from app.models import default_model
 

@@ -22,7 +22,7 @@ Experiments:
 
 --manifest is a dataset (dataset.yaml or its folder, docs/datasets.md); each route is read with its
 own source config and runs on its own map. Each map's aerial features are encoded once (tiles of the
-network's crop). Routes: the recordings of --splits (default: seen_test, unseen_test), narrowed to
+network's crop). Routes: the recordings of --splits (default: seen_test and unseen_test where the dataset has them), narrowed to
 --routes (which must lie in those splits, as in `bevpf eval`).
 
 Config: the checkpoint's filter settings (its learned tau_s) over configs/filter/default.yaml, or
@@ -75,8 +75,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
     parser.add_argument("--routes", type=_names, default=None, metavar="R1,R2,...",
                         help="only these recordings of --splits (default: all of them)")
-    parser.add_argument("--splits", type=_names, default=SPLITS, metavar="S1,S2,...",
-                        help=f"route splits (default: {','.join(SPLITS)})")
+    parser.add_argument("--splits", type=_names, default=None, metavar="S1,S2,...",
+                        help=f"route splits (default: those of {','.join(SPLITS)} the dataset has)")
     parser.add_argument("--frames", type=_counts, default=None, metavar="K[,K2,...]",
                         help="global-init: frames per search, compared (default 1,3,5); "
                              "kidnap: frames the recovery search uses (default: recovery.search_frames)")
@@ -109,7 +109,8 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--filter", args.filter]
     for item in args.overrides:
         parts += ["--set", item]
-    parts += ["--splits", ",".join(args.splits)]
+    if args.splits is not None:
+        parts += ["--splits", ",".join(args.splits)]
     if args.routes:
         parts += ["--routes", ",".join(args.routes)]
     if args.frames:
@@ -125,6 +126,7 @@ def _command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.commands.eval import reject_source_overrides
     from app.commands.run import parse_device, resolve_config
     from app.paths import config_dir
     from bevpf_core.data.dataset import load_dataset
@@ -148,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--frames for kidnap is the recovery search's frame count: one value, got {list(args.frames)}")
     device = parse_device(args.device)
     dataset = load_dataset(args.manifest)
+    reject_source_overrides(args.overrides)
     map_path = dataset.map_path(dataset.recordings[0].map)  # each route runs on its own map (RobustnessWorld)
     config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=args.overrides,
                                                filter=args.filter, model=args.model))
@@ -169,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
     )
     world = robustness.RobustnessWorld.open(
         args.manifest, net, splits=args.splits, routes=args.routes, device=device, search=search,
-        sources_dir=config_dir() / "sources", progress=not args.quiet,
+        sources_dir=config_dir() / "sources", map_config=config.map, progress=not args.quiet,
     )
     command = _command_line(args)
     if args.experiment == "global-init":

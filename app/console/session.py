@@ -839,11 +839,17 @@ class ConsoleSession:
         self.aerial_cache = aerial_cache
         self.data_root = None if data_root is None else Path(data_root).resolve()
         self.dataset = dataset
-        # A dataset's recordings are listed and opened with their own source configs.
-        self._sources: dict[Path, SourceConfig] = {}
+        # With a dataset, exactly its recordings on this console's map may be listed and opened (each
+        # with its own source config), wherever they lie: the operator chose the dataset at launch.
+        self._dataset_logs_allowed: dict[Path, tuple[Any, SourceConfig, int]] = {}
         if dataset is not None:
+            shown = Path(config.map.path).resolve()
             for rec in dataset.recordings:
-                self._sources[dataset.recording_path(rec).resolve()] = dataset.source_config(rec, sources_dir)
+                path = dataset.recording_path(rec).resolve()
+                if dataset.map_path(rec.map).resolve() == shown and path.exists():
+                    size = (sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir()
+                            else path.stat().st_size)
+                    self._dataset_logs_allowed[path] = (rec, dataset.source_config(rec, sources_dir), int(size))
         self.history_limit = int(history_limit)
         self.observation_keep = int(observation_keep)
         self.live = bool(live)
@@ -1068,23 +1074,12 @@ class ConsoleSession:
         return entries
 
     def _dataset_logs(self, max_entries: int) -> list[dict[str, Any]]:
-        """The dataset's recordings on this console's map that lie under the data root (`list_logs`)."""
-        dataset = self.dataset
-        assert dataset is not None
-        shown = Path(self.config.map.path).resolve()
-        entries = []
-        for rec in dataset.recordings:
-            path = dataset.recording_path(rec).resolve()
-            if dataset.map_path(rec.map).resolve() != shown or not path.exists():
-                continue
-            if self.data_root is None or not path.is_relative_to(self.data_root):
-                continue
-            size = sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
-            entries.append({"path": str(path.relative_to(self.data_root)), "name": rec.name, "kind": "recording",
-                            "size_bytes": int(size), "split": rec.split, "map": rec.map})
-            if len(entries) >= max_entries:
-                break
-        return entries
+        """The dataset's recordings on this console's map (`list_logs`); `path` is the recording's name."""
+        return [
+            {"path": rec.name, "name": rec.name, "kind": "recording", "size_bytes": size, "split": rec.split,
+             "map": rec.map}
+            for rec, _, size in list(self._dataset_logs_allowed.values())[:max_entries]
+        ]
 
     def trajectory_csv(self, snapshot: SessionSnapshot | None = None) -> str:
         """The trajectory up to the snapshot's frame as CSV in `runner.CSV_COLUMNS` (as `bevpf run` writes it)."""
@@ -1466,11 +1461,17 @@ class ConsoleSession:
     def _on_load_log(self, command: LoadLog, future: Future) -> str:
         if self.live:
             raise InvalidCommand("this console runs on a live source: it opens no logs")
+        if self.dataset is not None:
+            raw = command.path
+            if not isinstance(raw, str | Path) or not str(raw) or len(str(raw)) > 4096 or "\x00" in str(raw):
+                raise InvalidCommand(f"log must be a recording's name (at most 4096 characters), got {str(raw)[:80]!r}")
+            return self._load_dataset_log(str(raw))
         if self.data_root is None:
             raise InvalidCommand("no data root: start the console with --data-root DIR to open other logs")
         raw = command.path
         if not isinstance(raw, str | Path) or not str(raw) or len(str(raw)) > 4096 or "\x00" in str(raw):
             raise InvalidCommand(f"log path must be a non-empty path of at most 4096 characters, got {str(raw)[:80]!r}")
+
         try:
             path = Path(raw)
             path = (path if path.is_absolute() else self.data_root / path).resolve()
@@ -1485,6 +1486,26 @@ class ConsoleSession:
         self._switch_log(path)
         self._journal_op("load", log=str(path))
         text = f"opened {path.name} ({len(self._log)} frames)"
+        self._add_event(text)
+        return text
+
+    def _load_dataset_log(self, name: str) -> str:
+        """`LoadLog` on a dataset: a recording of it on this map, by name (or by its path)."""
+        by_name = {rec.name: path for path, (rec, _, _) in self._dataset_logs_allowed.items()}
+        path = by_name.get(name)
+        if path is None:
+            try:
+                candidate = Path(name).resolve()
+            except (OSError, RuntimeError, ValueError):
+                candidate = None
+            path = candidate if candidate in self._dataset_logs_allowed else None
+        if path is None:
+            known = ", ".join(by_name) or "none"
+            raise InvalidCommand(f"{name[:200]}: not a recording of dataset {self.dataset.name!r} on this map "
+                                 f"(its recordings here: {known})")
+        self._switch_log(path)
+        self._journal_op("load", log=str(path))
+        text = f"opened {self._dataset_logs_allowed[path][0].name} ({len(self._log)} frames)"
         self._add_event(text)
         return text
 
@@ -1508,6 +1529,12 @@ class ConsoleSession:
 
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such log")
+        allowed = self._dataset_logs_allowed.get(path.resolve())
+        if allowed is not None:  # a dataset's recording: its own source config, the dataset's map
+            log = open_log(path, allowed[1], require_depth=True)
+            if len(log) == 0:
+                raise InvalidCommand(f"{path}: the log has no frames")
+            return log
         if self.config.source.kind == "rosbag":
             sidecar = read_sidecar(path) or {}
             if sidecar.get("map_path"):
@@ -1519,7 +1546,7 @@ class ConsoleSession:
                         f"{path} was recorded on the map {map_path.resolve()}, but this console shows {shown}: "
                         "start a console with that map"
                     )
-        log = open_log(path, self._sources.get(path.resolve(), self.config.source), require_depth=True)
+        log = open_log(path, self.config.source, require_depth=True)
         epsg = log.metadata.get("utm_epsg")
         if epsg is not None and int(epsg) != self.geomap.epsg:
             if hasattr(log, "close"):

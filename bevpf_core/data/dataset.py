@@ -33,7 +33,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from bevpf_core.config.schema import SourceConfig
+from bevpf_core.config.schema import MapConfig, SourceConfig
+from bevpf_core.data.frame import ground_truth_poses
 
 __all__ = [
     "CONVENTIONAL_SPLITS",
@@ -44,13 +45,18 @@ __all__ = [
     "DatasetSpec",
     "MapSpec",
     "RecordingSpec",
+    "frames_on_map",
+    "ground_truth_reason",
     "load_dataset",
     "parse_frame_range",
+    "problems",
 ]
 
 DATASET_NAME = "dataset.yaml"
 """The manifest's file name; a folder given for a dataset means `<folder>/dataset.yaml`."""
 FORMAT_VERSION = 1
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$"
+"""Recording names, map keys and dataset names: they name folders (`runs/<recording>/…`), so no `/`."""
 CONVENTIONAL_SPLITS: tuple[str, ...] = ("train", "seen_test", "unseen_test")
 """Split names the tools order first and the evaluation's targets refer to; any other name is allowed."""
 
@@ -78,8 +84,8 @@ class MapSpec(_Record):
 class RecordingSpec(_Record):
     """One recording."""
 
-    name: str = Field(min_length=1)
-    """Unique in the dataset; names run folders and table rows."""
+    name: str = Field(pattern=NAME_PATTERN)
+    """Unique in the dataset; names run folders and table rows (letters, digits, `_`, `-`, `.`)."""
     path: str
     """The bag, bag folder, TartanDrive scene or KITTI folder, relative to the manifest's folder."""
     map: str
@@ -113,13 +119,23 @@ class DatasetSpec(_Record):
     """The contents of `dataset.yaml`."""
 
     format_version: int = FORMAT_VERSION
-    name: str = Field(min_length=1)
+    name: str = Field(pattern=NAME_PATTERN)
     description: str = ""
     maps: dict[str, MapSpec]
     """Map key → orthophoto."""
     recordings: list[RecordingSpec]
     provenance: str | None = None
     """A file beside the manifest saying how the data was made (e.g. `world.yaml`); never read by tools."""
+
+    @field_validator("maps")
+    @classmethod
+    def _map_keys(cls, value: dict[str, MapSpec]) -> dict[str, MapSpec]:
+        import re
+
+        bad = [k for k in value if not re.match(NAME_PATTERN, k)]
+        if bad:
+            raise ValueError(f"map keys {bad} must be letters, digits, '_', '-' or '.' (they name files)")
+        return value
 
     def save(self, path: Path | str) -> Path:
         """Write the manifest as YAML (deterministic; inline source configs written in full)."""
@@ -171,10 +187,12 @@ class Dataset:
 
     @property
     def name(self) -> str:
+        """The dataset's name."""
         return self.spec.name
 
     @property
     def recordings(self) -> list[RecordingSpec]:
+        """Every recording, in manifest order."""
         return list(self.spec.recordings)
 
     def where(self, rec: RecordingSpec | None = None, field: str | None = None) -> str:
@@ -191,6 +209,7 @@ class Dataset:
         return _resolve(self.root, self.spec.maps[key].path)
 
     def recording_path(self, rec: RecordingSpec) -> Path:
+        """The recording's file or folder (its `path`, relative to the manifest's folder)."""
         return _resolve(self.root, rec.path)
 
     def recording(self, name: str) -> RecordingSpec:
@@ -200,6 +219,7 @@ class Dataset:
         raise DatasetError(f"{self.path}: no recording named {name!r} (known: {', '.join(self.names())})")
 
     def names(self) -> list[str]:
+        """The recordings' names, in manifest order."""
         return [r.name for r in self.spec.recordings]
 
     def splits(self) -> list[str]:
@@ -208,6 +228,7 @@ class Dataset:
         return [s for s in CONVENTIONAL_SPLITS if s in present] + [s for s in present if s not in CONVENTIONAL_SPLITS]
 
     def in_split(self, split: str) -> list[RecordingSpec]:
+        """The recordings of one split, in manifest order."""
         return [r for r in self.spec.recordings if r.split == split]
 
     def select(self, splits: Sequence[str] | None = None, names: Sequence[str] | None = None) -> list[RecordingSpec]:
@@ -268,6 +289,8 @@ class Dataset:
         text = rec.source
         if text.endswith((".yaml", ".yml")):
             path = _resolve(self.root, text)
+        elif "/" in text or "\\" in text:
+            raise DatasetError(f"{self.where(rec, 'source')}: {text!r} is neither a name in configs/sources/ nor a .yaml file")
         elif sources_dir is None and text == "default":
             return SourceConfig()
         else:
@@ -336,11 +359,13 @@ class Dataset:
             )
         return start, stop
 
-    def open_maps(self, keys: Sequence[str] | None = None) -> dict[str, Any]:
-        """Open the maps (`GeoMap`, reprojected to UTM once), checking they share one UTM zone.
+    def open_maps(self, keys: Sequence[str] | None = None, map_config: MapConfig | None = None) -> dict[str, Any]:
+        """Open the maps (`GeoMap`, reprojected to UTM once and cached), checking they share one UTM zone.
 
         Args:
             keys: the maps to open (default: those some recording uses).
+            map_config: resolution and cache folder (its `path` is ignored); None: `GeoMap.open`'s
+                defaults (UTM maps at their native resolution).
 
         Raises:
             DatasetError: a map does not open, or the maps lie in different UTM zones.
@@ -348,21 +373,78 @@ class Dataset:
         from bevpf_core.geo.geomap import GeoMap
 
         keys = list(keys) if keys is not None else list(dict.fromkeys(r.map for r in self.spec.recordings))
+        options: dict[str, Any] = {}
+        if map_config is not None:
+            options = {"res_m_per_px": map_config.res_m_per_px, "cache_dir": map_config.cache_dir}
         maps: dict[str, Any] = {}
         for key in keys:
             path = self.map_path(key)
             try:
-                maps[key] = GeoMap.open(path)
+                maps[key] = GeoMap.open(path, **options)
             except (ValueError, OSError) as exc:
-                raise DatasetError(f"{self.path}: map {key!r} ({path}): {exc}") from exc
+                raise DatasetError(f"{self.path}: map {key!r}, field 'path' ({path}): {exc}") from exc
         zones = {key: int(m.epsg) for key, m in maps.items()}
         if len(set(zones.values())) > 1:
             listing = ", ".join(f"{k} → EPSG:{z}" for k, z in zones.items())
             raise DatasetError(
-                f"{self.path}: maps lie in different UTM zones ({listing}); a dataset is one area in one "
-                "zone: make one dataset per zone (bevpf train takes --data several times)"
+                f"{self.path}: field 'maps': maps lie in different UTM zones ({listing}); a dataset is one "
+                "area in one zone: make one dataset per zone (bevpf train takes --data several times)"
             )
         return maps
+
+    def usable_frames(self, rec: RecordingSpec, log: Any, geomap: Any) -> np.ndarray:
+        """The frames of the recording's range whose ground-truth position lies on valid map pixels.
+
+        Raises:
+            DatasetError: no ground truth (field 'split': the reason names the topic), no frame in
+                the range (field 'frames' / 'time_range_s'), or no pose of the range on its map (field 'map').
+        """
+        start, stop = self.frame_range(rec, log)
+        gt = ground_truth_poses(log)
+        if gt is None or not np.isfinite(gt).all(axis=1).any():
+            use = "training needs it" if rec.split == "train" else "the trajectory error needs it"
+            raise DatasetError(
+                f"{self.where(rec, 'split')}: no ground truth ({ground_truth_reason(log)}); split {rec.split!r}: {use}"
+            )
+        on_map = frames_on_map(gt, geomap)
+        on_map = on_map[(on_map >= start) & (on_map < stop)]
+        if not len(on_map):
+            west, south, east, north = geomap.bounds_utm
+            xy = gt[start:stop, :2][np.isfinite(gt[start:stop]).all(axis=1)]
+            track = (f"; track E {xy[:, 0].min():.0f}–{xy[:, 0].max():.0f}, N {xy[:, 1].min():.0f}–{xy[:, 1].max():.0f}"
+                     if len(xy) else "")
+            raise DatasetError(
+                f"{self.where(rec, 'map')}: off its map: none of its ground-truth poses in frames {start}:{stop} lies "
+                f"on valid pixels of map {rec.map!r} (map E {west:.0f}–{east:.0f}, N {south:.0f}–{north:.0f} in "
+                f"EPSG:{geomap.epsg}{track})"
+            )
+        return on_map
+
+
+def ground_truth_reason(log: Any) -> str:
+    """Why a log has no ground truth, naming the topic or the source-config field (from its metadata)."""
+    meta = getattr(log, "metadata", {}) or {}
+    missing = dict(meta.get("missing_topics", {}))
+    if "ground_truth" in missing:
+        return f"topic {missing['ground_truth']!r} (source config topics.ground_truth) is not in the bag"
+    topic = dict(meta.get("topics", {})).get("ground_truth")
+    if topic:
+        return f"no pose on topic {topic!r} (source config topics.ground_truth) lies within interp_tolerance_s of a frame"
+    if "topics" in meta or "format" in meta:
+        return "the source config sets no topics.ground_truth"
+    return "the recording has no ground-truth stream"
+
+
+def frames_on_map(gt_poses_utm: np.ndarray, geomap: Any) -> np.ndarray:
+    """Indices of the rows of (N, 3) UTM ground-truth poses (NaN rows: unknown) on valid pixels of `geomap`."""
+    gt = np.asarray(gt_poses_utm, dtype=np.float64)
+    known = np.isfinite(gt).all(axis=1)
+    cr = np.floor(geomap.utm_to_pixel(np.where(known[:, None], gt[:, :2], 0.0))).astype(np.int64)
+    height, width = geomap.shape[:2]
+    inside = known & (cr[:, 0] >= 0) & (cr[:, 0] < width) & (cr[:, 1] >= 0) & (cr[:, 1] < height)
+    ok = inside.copy()
+    ok[inside] = np.asarray(geomap.valid)[cr[inside, 1], cr[inside, 0]]
+    return np.flatnonzero(ok)
 
 
 def _resolve(root: Path, text: str) -> Path:

@@ -42,6 +42,7 @@ from bevpf_core.data.dataset import (
     Dataset,
     DatasetError,
     RecordingSpec,
+    ground_truth_reason,
     load_dataset,
     problems,
 )
@@ -562,26 +563,12 @@ def _odometry(log: Log, start: int, stop: int) -> np.ndarray | None:
     return np.stack([np.asarray(log[i].odom_pose, dtype=np.float64) for i in range(start, stop)])
 
 
-def _gt_reason(log: Log, dataset: Dataset, rec: RecordingSpec) -> str:
-    """Why a recording has no ground truth, naming the topic or the source-config field."""
-    meta = log.metadata
-    missing = dict(meta.get("missing_topics", {}))
-    if "ground_truth" in missing:
-        return f"topic {missing['ground_truth']!r} (source config topics.ground_truth) is not in the bag"
-    topic = dict(meta.get("topics", {})).get("ground_truth")
-    if topic:
-        return f"no pose on topic {topic!r} lies within interp_tolerance_s of a frame"
-    if "topics" in meta or "format" in meta:
-        return "the source config sets no topics.ground_truth"
-    return "the recording has no ground-truth stream"
-
-
 def _judge_ground_truth(
     report: RecordingReport, dataset: Dataset, rec: RecordingSpec, log: Log, covered: np.ndarray
 ) -> None:
     n, k = int(covered.size), int(covered.sum())
     if k == 0:
-        reason = _gt_reason(log, dataset, rec)
+        reason = ground_truth_reason(log)
         if rec.split == "train":
             use = "split 'train' needs ground truth to train on"
         else:

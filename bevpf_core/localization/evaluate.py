@@ -97,8 +97,8 @@ class EvalSpec:
         seeds: number of seeds per stochastic method (seeds 0 … seeds − 1).
         device: where the network and the particles live.
         aerial_cache: the runs' aerial cache policy ("reuse" or "per_frame").
-        start, stop: frame range of every route (slice semantics), within the recording's own range
-            in the dataset (`frames` / `time_range_s`), counted from the recording's first frame.
+        start, stop: frame range of every route (slice semantics), counted from the first frame of the
+            recording's own range in the dataset (`frames` / `time_range_s`) and kept inside it.
         recovery: run bevpf with lost-track detection and recovery (`RunSpec.recovery`).
         sources_dir: the folder of named source configs the dataset refers to (`configs/sources/`).
     """
@@ -729,7 +729,8 @@ def run_evaluation(
     else:
         model_sha256 = None
     routes = select_routes(dataset, spec.splits, spec.routes)
-    dataset.open_maps(list(dict.fromkeys(r.map for r in routes)))  # one UTM zone; reprojections cached
+    # One UTM zone; each map reprojected at the runs' resolution once (cached for the runs).
+    geomaps = dataset.open_maps(list(dict.fromkeys(r.map for r in routes)), config.map)
 
     out_dir = Path(out_dir)
     ground_truth: dict[str, Trajectory] = {}
@@ -743,6 +744,7 @@ def run_evaluation(
             continue
         try:
             ranges[route.name] = dataset.frame_range(route, log)
+            dataset.usable_frames(route, log, geomaps[route.map])  # ground truth, on its map
             ground_truth[route.name] = ground_truth_trajectory(log)
         except (DatasetError, ValueError) as exc:
             problems.append(exc.args[0] if isinstance(exc, DatasetError) else f"{dataset.where(route)}: {exc}")

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bevpf_core.config.schema import BevpfConfig
+from bevpf_core.config.schema import BevpfConfig, MapConfig
 from bevpf_core.data.frame import Frame
 from bevpf_core.data.dataset import Dataset, DatasetError, RecordingSpec, load_dataset
 from bevpf_core.filter.particle_filter import ParticleFilter
@@ -134,6 +134,7 @@ class RobustnessWorld:
         device: str = "cpu",
         search: GlobalInitConfig | None = None,
         sources_dir: Path | None = None,
+        map_config: MapConfig | None = None,
         progress: bool = False,
     ) -> RobustnessWorld:
         """Open a dataset, select routes (`Dataset.select`, as `bevpf eval`), encode their maps' features.
@@ -141,19 +142,23 @@ class RobustnessWorld:
         Args:
             manifest_path: `dataset.yaml` or its folder.
             net: the network (on `device`).
-            splits: splits to keep (None: all); `routes` narrows them and must lie in them.
+            splits: splits to keep (None: those of `DEFAULT_SPLITS` the dataset has, else all);
+                `routes` narrows them and must lie in them.
             routes: recording names to keep.
             device: the network's device.
             search: its `tile_px` / `overlap_px` are used for the map features.
             sources_dir: see `Dataset.source_config`.
+            map_config: resolution and cache of the maps (`Dataset.open_maps`), as the runs use them.
             progress: tqdm bar while encoding.
 
         Raises:
             DatasetError: a bad manifest, an unknown route or split, or nothing selected.
         """
         dataset = load_dataset(manifest_path)
+        if splits is None:  # the conventional test splits the dataset has
+            splits = [s for s in DEFAULT_SPLITS if s in dataset.splits()] or None
         selected = dataset.select(splits, routes)
-        geomaps = dataset.open_maps(list(dict.fromkeys(r.map for r in selected)))
+        geomaps = dataset.open_maps(list(dict.fromkeys(r.map for r in selected)), map_config)
         search = GlobalInitConfig() if search is None else search
         views = {}
         for key, geomap in geomaps.items():
@@ -172,12 +177,22 @@ class RobustnessWorld:
         """Seconds spent encoding the maps' features."""
         return float(sum(v.features.compute_s for v in self.views.values()))
 
-    def open_log(self, route: RecordingSpec) -> Any:
-        """The route's log, read with its source config (close it after use)."""
+    def open_log(self, route: RecordingSpec) -> tuple[Any, int, int]:
+        """The route's log, read with its source config (close it after use), and its frame range
+        [start, stop) in the dataset.
+
+        Raises:
+            DatasetError: it does not open, has no ground truth to score against, or is off its map.
+        """
         log = self.dataset.open_recording(route, self.sources_dir)
-        if getattr(log, "gt_poses_utm", None) is None:
-            raise DatasetError(f"{self.dataset.where(route)} has no ground truth: cannot score it")
-        return log
+        try:
+            self.dataset.usable_frames(route, log, self.views[route.map].geomap)
+            start, stop = self.dataset.frame_range(route, log)
+        except DatasetError:
+            if hasattr(log, "close"):
+                log.close()
+            raise
+        return log, start, stop
 
 
 def _errors(geomap: GeoMap, estimate: Estimate, frame: Frame) -> tuple[float, float]:
@@ -351,11 +366,12 @@ def run_global_init(
     trials: list[GlobalInitTrial] = []
     plan = []
     logs = {}
-    for route in world.routes:
-        log = logs[route.name] = world.open_log(route)
-        for start in _evenly(0, len(log) - spec.horizon_frames, spec.starts_per_route):
-            plan += [(route, start, k) for k in spec.frame_counts]
     try:
+        for route in world.routes:
+            log, first, stop = world.open_log(route)
+            logs[route.name] = log
+            for start in _evenly(first, stop - spec.horizon_frames, spec.starts_per_route):
+                plan += [(route, start, k) for k in spec.frame_counts]
         for route, start, k in tqdm(plan, desc="global init", unit="trial", disable=not progress):
             trials.append(_global_init_trial(world.view(route), logs[route.name], route, start, k, spec, config, search))
     finally:
@@ -614,14 +630,13 @@ def run_kidnap(
     trials: list[KidnapTrial] = []
     plan = []
     logs = {}
-    for index, route in enumerate(world.routes):
-        log = logs[route.name] = world.open_log(route)
-        hi = len(log) - spec.recover_within - spec.hold_frames
-        for kidnap in _evenly(spec.track_frames, hi, spec.kidnaps_per_route + 2)[1:-1] or _evenly(
-            spec.track_frames, hi, 1
-        ):
-            plan += [(route, index, kidnap, on) for on in (True, False)]
     try:
+        for index, route in enumerate(world.routes):
+            log, first, stop = world.open_log(route)
+            logs[route.name] = log
+            lo, hi = first + spec.track_frames, stop - spec.recover_within - spec.hold_frames
+            for kidnap in _evenly(lo, hi, spec.kidnaps_per_route + 2)[1:-1] or _evenly(lo, hi, 1):
+                plan += [(route, index, kidnap, on) for on in (True, False)]
         for route, index, kidnap, on in tqdm(plan, desc="kidnap", unit="trial", disable=not progress):
             trials.append(
                 _kidnap_trial(world.view(route), logs[route.name], route, index, kidnap, on, spec, config, recovery, search)

@@ -30,7 +30,7 @@ from torch.utils.data import Dataset as TorchDataset
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
 from bevpf_core.data.dataset import Dataset, DatasetError, load_dataset
-from bevpf_core.data.frame import Log, ground_truth_poses
+from bevpf_core.data.frame import Log
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.training.augment import color_jitter, crop_center_offset, depth_dropout, resampled_crop
 from bevpf_core.training.negatives import NegativeSamplingError, sample_negative_poses, wrap_angle_np
@@ -45,7 +45,6 @@ __all__ = [
     "make_sample",
     "positive_inside_crop",
     "prepare_ground",
-    "usable_frames",
 ]
 
 
@@ -327,7 +326,11 @@ class TrainingData:
         problems: list[str] = []
         for dataset in loaded:
             chosen = [r for r in dataset.recordings if splits is None or r.split in splits]
-            opened = dataset.open_maps(list(dict.fromkeys(r.map for r in chosen)))
+            try:
+                opened = dataset.open_maps(list(dict.fromkeys(r.map for r in chosen)))
+            except DatasetError as exc:
+                problems.append(str(exc))
+                continue
             index = {}
             for key, geomap in opened.items():
                 index[key] = len(maps)
@@ -335,18 +338,14 @@ class TrainingData:
             for rec in chosen:
                 try:
                     log = dataset.open_recording(rec, sources_dir)
-                    start, stop = dataset.frame_range(rec, log)
-                    frames = usable_frames(log, opened[rec.map], dataset.where(rec))
                 except DatasetError as exc:
                     problems.append(str(exc))
                     continue
-                frames = frames[(frames >= start) & (frames < stop)]
-                if not len(frames):
-                    problems.append(
-                        f"{dataset.where(rec)} (split {rec.split}): none of its ground-truth poses in frames "
-                        f"{start}:{stop} lie on the valid pixels of map {rec.map!r} ({dataset.map_path(rec.map)}): "
-                        "the recording is off its map (wrong map, or ground truth in another zone or frame)"
-                    )
+                try:
+                    frames = dataset.usable_frames(rec, log, opened[rec.map])
+                except DatasetError as exc:
+                    _close(log)
+                    problems.append(str(exc))
                     continue
                 name = f"{dataset.name}/{rec.name}" if prefix else rec.name
                 routes.append(RouteFrames(name, rec.split, log, index[rec.map], frames))
@@ -391,26 +390,6 @@ def _close(log: Log) -> None:
     close = getattr(log, "close", None)
     if close is not None:
         close()
-
-
-def usable_frames(log: Log, geomap: GeoMap, where: str = "") -> np.ndarray:
-    """Indices of the frames whose ground-truth position lies on the map's valid pixels.
-
-    Raises:
-        DatasetError: the log has no ground truth.
-    """
-    gt = ground_truth_poses(log)
-    if gt is None or not np.isfinite(gt).all(axis=1).any():
-        raise DatasetError(
-            f"{where}: no ground-truth poses (source config topics.ground_truth); training and evaluation need them"
-        )
-    known = np.isfinite(gt).all(axis=1)
-    cr = np.floor(geomap.utm_to_pixel(np.where(known[:, None], gt[:, :2], 0.0))).astype(np.int64)
-    height, width = geomap.shape
-    inside = known & (cr[:, 0] >= 0) & (cr[:, 0] < width) & (cr[:, 1] >= 0) & (cr[:, 1] < height)
-    ok = inside.copy()
-    ok[inside] = geomap.valid[cr[inside, 1], cr[inside, 0]]
-    return np.flatnonzero(ok)
 
 
 class PoseSampleDataset(TorchDataset):

@@ -98,7 +98,6 @@ def test_argument_errors_are_one_line_and_name_the_argument(world, tiny_checkpoi
     base = ["eval", "--out", str(tmp_path / "out")]
     assert "--manifest" in _error(capsys, [*base, "--manifest", str(tmp_path / "nope.yaml")])
     assert "no such checkpoint" in _error(capsys, [*base, "--manifest", manifest, "--model", str(tmp_path / "x.pt")])
-    assert "--model is required for the methods bevpf, retrieval" in _error(capsys, [*base, "--manifest", manifest])
     line = _error(capsys, [*base, "--manifest", manifest, "--methods", "bevpf,ekf", "--model", str(tiny_checkpoint)])
     assert "'ekf'" in line and "known: bevpf, dead_reckoning, retrieval, gps" in line
     line = _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--splits", "val"])

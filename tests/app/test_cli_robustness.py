@@ -115,7 +115,10 @@ def test_missing_inputs_and_unknown_routes(world, checkpoint, tmp_path, capsys):
                      "--out", str(tmp_path / "x"), "--splits", "train", "--routes", "route_99"]) == 2
     assert "unknown recording(s) 'route_99'" in capsys.readouterr().err
     assert cli.main(["robustness", "kidnap", "--manifest", manifest, "--model", str(checkpoint),
-                     "--out", str(tmp_path / "x")]) == 2  # the world has only a train route
+                     "--splits", "seen_test,unseen_test", "--out", str(tmp_path / "x")]) == 2  # only a train route
     assert "split(s) 'seen_test', 'unseen_test' have no recordings (its splits: train)" in capsys.readouterr().err
+    assert cli.main(["robustness", "kidnap", "--manifest", manifest, "--model", str(checkpoint),
+                     "--set", "source.max_depth_m=20", "--out", str(tmp_path / "x")]) == 2
+    assert "each recording is read with its own source config" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["robustness", "teleport", "--manifest", manifest, "--model", str(checkpoint), "--out", "x"])

@@ -119,7 +119,7 @@ def test_argument_errors_are_one_line_and_name_the_argument(world, lite_checkpoi
         assert "--init" in line and bad in line
     assert "--init global needs --method bevpf" in error("--log", bag, *dead, "--init", "global")
     assert "--filter 'nope'" in error("--log", bag, *dead, "--filter", "nope")
-    assert "--model" in error("--log", bag)
+    assert "--model" in error("--log", bag, "--model", str(tmp_path / "nope.pt"))
     line = error("--log", bag, "--model", str(tmp_path / "none.pt"))
     assert "--model" in line and "none.pt" in line
     assert "filter.tau" in error("--log", bag, *dead, "--set", "filter.tau=1")

@@ -255,7 +255,7 @@ def test_console_command_arguments_are_checked(console_world, capsys):
 
     log = str(console_world / "bags" / "route_00")
     assert cli.main(["console", "--dataset", str(console_world), "--map", str(console_world / "aerial.tif")]) == 2
-    assert "--dataset brings its recordings' maps" in capsys.readouterr().err
+    assert "--dataset brings its recordings' maps and source configs" in capsys.readouterr().err
     assert cli.main(["console", "--dataset", str(console_world), "--log", "route_99"]) == 2
     assert "no recording named 'route_99' (known: route_00, route_01)" in capsys.readouterr().err
     assert cli.main(["console", "--dataset", str(console_world / "nope")]) == 2

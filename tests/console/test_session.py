@@ -344,3 +344,24 @@ def test_global_localise_starts_from_the_given_particles(make_session):
     # Dead reckoning is anchored at the first estimate.
     np.testing.assert_allclose(snap.history.odom_utm[0], snap.history.est_utm[0], atol=1e-6)
     assert run(session, StepForward()).frame_index == 1
+
+
+def test_a_dataset_lists_and_opens_exactly_its_recordings_on_the_map(make_session, console_world, tmp_path):
+    from app.console.session import InvalidCommand
+    from bevpf_core.data.dataset import DatasetSpec, MapSpec, RecordingSpec, load_dataset
+
+    # A dataset elsewhere whose recordings are the world's bags: one on this map, one on another map.
+    (tmp_path / "other.tif").write_bytes((console_world / "aerial.tif").read_bytes())
+    DatasetSpec(name="mine", maps={"here": MapSpec(path=str(console_world / "aerial.tif")),
+                                   "there": MapSpec(path="other.tif")},
+                recordings=[RecordingSpec(name="drive_b", path=str(console_world / "bags" / "route_01"), map="here",
+                                          split="unseen_test"),
+                            RecordingSpec(name="drive_c", path=str(console_world / "bags" / "route_00"), map="there",
+                                          split="train")]).save(tmp_path / "dataset.yaml")
+    session = make_session(dataset=load_dataset(tmp_path), data_root=tmp_path)
+    assert [(e["path"], e["split"], e["kind"]) for e in session.list_logs()] == [("drive_b", "unseen_test", "recording")]
+    snap = run(session, LoadLog("drive_b"))
+    assert snap.num_frames == len(read_log_stamps(console_world / "bags" / "route_01"))
+    for name in ("drive_c", str(console_world / "bags" / "route_00"), "../bags/route_00"):  # another map; not listed
+        with pytest.raises(InvalidCommand, match="not a recording of dataset 'mine' on this map"):
+            run(session, LoadLog(name))

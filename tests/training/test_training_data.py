@@ -63,7 +63,7 @@ def test_every_unusable_recording_is_named(farm):
         TrainingData.open(path, splits=["train", "seen_test"])
     lines = str(err.value).splitlines()
     where = f"{path.resolve()}: recording"
-    assert any(f"{where} 'nogt'" in line and "no ground-truth poses" in line and "topics.ground_truth" in line
+    assert any(f"{where} 'nogt', field 'split'" in line and "no ground truth" in line and "topics.ground_truth" in line
                for line in lines), lines
     assert any(f"{where} 'away'" in line and "off its map" in line for line in lines), lines
     assert any(f"{where} 'topic'" in line and "/front/image" in line for line in lines), lines
