@@ -67,7 +67,11 @@ def test_init_check_finetune_eval_on_a_real_photo(drape, tiny_model_config, caps
     log = open_log(bags / "route_01")
     source = write_tartandrive_scene(log, user / "scenes" / "route_01")
     data = yaml.safe_load(manifest.read_text())
-    data["recordings"].append({"name": "scene_01", "path": "scenes/route_01", "map": data["recordings"][0]["map"],
+    # ... on a second map of the dataset (the same photo, a copy: another orthophoto of the same area).
+    (user / "maps").mkdir()
+    (user / "maps" / "copy.tif").write_bytes((root / "drape" / "map.tif").read_bytes())
+    data["maps"]["copy"] = {"path": "maps/copy.tif"}
+    data["recordings"].append({"name": "scene_01", "path": "scenes/route_01", "map": "copy",
                                "split": "seen_test", "source": source})
     manifest.write_text(yaml.safe_dump(data, sort_keys=False))
     dataset = load_dataset(manifest)
@@ -100,7 +104,10 @@ def test_init_check_finetune_eval_on_a_real_photo(drape, tiny_model_config, caps
     ev = root / "eval"
     assert cli.main(["eval", "--manifest", str(manifest), "--model", str(run / "weights.pt"),
                      "--methods", "bevpf,dead_reckoning", "--frames", "0:6", "--set", "filter.num_particles=16",
-                     "--threads", "1", "--no-plot", "--quiet", "--out", str(ev)]) == 0
+                     "--threads", "1", "--quiet", "--out", str(ev)]) == 0
+    # One trajectory figure per split and map: the scene drove the second map.
+    assert {p.name for p in ev.glob("trajectories_*.png")} == {
+        "trajectories_train_map.png", "trajectories_unseen_test_map.png", "trajectories_seen_test_copy.png"}
     with (ev / "results.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert {(r["route"], r["split"], r["method"]) for r in rows} == {
@@ -114,7 +121,7 @@ def test_init_check_finetune_eval_on_a_real_photo(drape, tiny_model_config, caps
     scene_run = json.loads((ev / "runs" / "scene_01" / "bevpf" / "seed0" / "summary.json").read_text())
     assert scene_run["frames"] == 6
     config = yaml.safe_load((ev / "runs" / "scene_01" / "bevpf" / "seed0" / "config.yaml").read_text())
-    assert config["source"]["kind"] == "tartandrive_scene" and Path(config["map"]["path"]).name == "map.tif"
+    assert config["source"]["kind"] == "tartandrive_scene" and Path(config["map"]["path"]).name == "copy.tif"
     tau = torch.load(run / "weights.pt", weights_only=True)["inference"]["filter"]["tau_s"]
     assert config["filter"]["tau_s"] == pytest.approx(tau)
 

@@ -12,8 +12,9 @@ HELP = "Generate a synthetic off-road world, drape a real aerial photo into a da
 
 GENERATE_EPILOG = """\
 Writes OUT/aerial.tif (UTM orthophoto), OUT/bags/route_NN (ROS 2 mcap bags with RGB-D, wheel
-odometry, ground truth and GPS), OUT/manifest.yaml (parameters, routes, splits) and
-OUT/contact_sheet.png. The output depends only on the preset and the seed.
+odometry, ground truth and GPS), OUT/dataset.yaml (the dataset: the map and the routes with their
+splits, for train / eval / robustness / console), OUT/world.yaml (the generator's record: parameters,
+per-route statistics) and OUT/contact_sheet.png. The output depends only on the preset and the seed.
 
 Presets: demo (1 km², 8 routes of 0.5-0.9 km at 3 Hz, a few minutes on 2 cores),
 small (300 m, 4 short routes, 96x72 images, seconds), canopy (500 m under dense forest).

@@ -2,8 +2,8 @@
 # on ground views draped on several real orthophotos (bevpf world drape), on CPUs. See models/lite_real.md.
 # Schema: bevpf_core.config.training.TrainingConfig. As configs/training/lite.yaml except where marked
 # "lite_real:"; "lite:" marks lite's own differences from default.yaml (the published recipe).
-epochs: 3                     # lite_real: 3 × 500 steps ≈ 1 h on 2 CPU cores
-max_steps_per_epoch: 500       # lite_real
+epochs: 3                     # lite_real: 3 × 400 steps ≈ 45 min on 2 CPU cores
+max_steps_per_epoch: 400       # lite_real
 batch_size: 4
 frame_stride: 1
 lr: 5.0e-4                    # lite_real: half of lite's from-scratch rate (the weights start trained)

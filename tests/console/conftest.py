@@ -78,7 +78,7 @@ def _one_torch_thread():
 
 @pytest.fixture(scope="session")
 def console_world(tmp_path_factory) -> Path:
-    """The world folder (manifest.yaml, aerial.tif, bags/route_00, bags/route_01)."""
+    """The world folder (dataset.yaml, world.yaml, aerial.tif, bags/route_00, bags/route_01)."""
     return two_route_world(tmp_path_factory.mktemp("console") / "world")
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from bevpf_core.data.rosbag_reader import read_sidecar
-from bevpf_core.data.world.generate import MANIFEST_NAME, generate_world, load_manifest
+from bevpf_core.data.dataset import DATASET_NAME, load_dataset
+from bevpf_core.data.world.generate import WORLD_RECORD_NAME, generate_world, load_world_record
 from bevpf_core.data.world.presets import WorldConfig, preset
 
 SEED = 3
@@ -33,7 +34,8 @@ def test_a_subset_of_routes_is_the_same_as_in_the_whole_world(tmp_path):
         assert route == by_name[route.name]  # frames_sha256, start time, splits, lengths, odometry errors
         assert read_sidecar(tmp_path / "part" / route.bag) == read_sidecar(tmp_path / "whole" / route.bag)
     assert sorted(p.name for p in (tmp_path / "part" / "bags").iterdir() if p.is_dir()) == sorted(chosen)
-    assert load_manifest(tmp_path / "part") == part
+    assert load_world_record(tmp_path / "part") == part
+    assert load_dataset(tmp_path / "part").names() == [names[1], names[-1]]
     assert part.map == whole.map and part.config == whole.config
     assert (tmp_path / "part" / "aerial.tif").read_bytes() == (tmp_path / "whole" / "aerial.tif").read_bytes()
 
@@ -42,7 +44,7 @@ def test_unknown_or_empty_route_lists_are_errors_before_anything_is_written(tmp_
     out = tmp_path / "world"
     with pytest.raises(ValueError, match=r"routes: 'route_42' not in the 'small' world \(its routes: route_00, "):
         generate_world("small", SEED, out, workers=1, progress=False, routes=["route_00", "route_42"])
-    assert not (out / MANIFEST_NAME).exists() and not (out / "aerial.tif").exists()
+    assert not any((out / name).exists() for name in (DATASET_NAME, WORLD_RECORD_NAME, "aerial.tif"))
     for bad in ([], "route_00"):
         with pytest.raises(ValueError, match="routes: expected a non-empty list of route names"):
             generate_world("small", SEED, tmp_path / "other", workers=1, progress=False, routes=bad)

@@ -16,7 +16,7 @@ from tests.worlds import small_world
 
 @pytest.fixture(scope="session")
 def world(tmp_path_factory) -> Path:
-    """The folder of the one-route world (manifest.yaml, aerial.tif, bags/route_00)."""
+    """The folder of the one-route world (dataset.yaml, world.yaml, aerial.tif, bags/route_00)."""
     return small_world(tmp_path_factory.mktemp("localization") / "world", "localization_test")
 
 
