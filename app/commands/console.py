@@ -206,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
             rec = dataset.recording(str(args.log))
         else:
             rec = next((r for r in recordings if r.split == "unseen_test"), recordings[0])
-        log, map_path = dataset.recording_path(rec), dataset.map_path(rec.map)
+        log, map_path = dataset.recording_path(rec).resolve(), dataset.map_path(rec.map).resolve()
         source = dataset.source_config(rec, config_dir() / "sources")
         if args.model is None:
             args.model = default_model(dataset=args.dataset)

@@ -88,6 +88,12 @@ def inference_settings(temperature: float) -> dict[str, dict[str, Any]]:
     return {"filter": {"tau_s": round(float(temperature), 4)}}
 
 
+def _criterion_inference(criterion: nn.Module) -> dict[str, dict[str, Any]]:
+    """`inference_settings` of a criterion with a learnable temperature (`BevPatchCriterion`); {} otherwise."""
+    temperature = getattr(criterion, "temperature", None)
+    return inference_settings(temperature.temperature) if hasattr(temperature, "temperature") else {}
+
+
 def git_revision(where: Path | None = None) -> str:
     """`git rev-parse HEAD` of the repository holding `where` (default: this package), or "unknown"."""
     cwd = Path(where) if where is not None else Path(__file__).resolve().parent
@@ -148,7 +154,7 @@ def save_training_checkpoint(
             "epoch": int(epoch),
             "step": int(step),
             "history": list(history),
-            "inference": inference_settings(criterion.temperature.temperature),
+            "inference": _criterion_inference(criterion),
             "model": model.state_dict(),
             "criterion": criterion.state_dict(),
             "optimizer": optimizer.state_dict(),
