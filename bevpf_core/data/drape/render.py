@@ -35,7 +35,7 @@ from torch import Tensor
 
 from bevpf_core.data.drape.heights import HeightModel
 from bevpf_core.data.world.raster import tileable_noise
-from bevpf_core.data.world.render import Camera, coarse_fine_grid
+from bevpf_core.data.world.render import Camera, attitude_on_slope, coarse_fine_grid
 from bevpf_core.geo.geomap import GeoMap
 
 __all__ = ["Appearance", "DrapeRenderer"]
@@ -209,17 +209,7 @@ class DrapeRenderer:
         z = float(self.terrain_at(np.array(x), np.array(y)))
         gx = float(self.terrain_at(np.array(x + 1.0), np.array(y)) - self.terrain_at(np.array(x - 1.0), np.array(y))) / 2
         gy = float(self.terrain_at(np.array(x), np.array(y + 1.0)) - self.terrain_at(np.array(x), np.array(y - 1.0))) / 2
-        c, s = np.cos(yaw), np.sin(yaw)
-        forward = np.array([c, s, c * gx + s * gy])
-        left = np.array([-s, c, -s * gx + c * gy])
-        forward /= np.linalg.norm(forward)
-        up = np.cross(forward, left)
-        up /= np.linalg.norm(up)
-        left = np.cross(up, forward)
-        T = np.eye(4)
-        T[:3, :3] = np.column_stack([forward, left, up])
-        T[:3, 3] = [x, y, z]
-        return T
+        return attitude_on_slope(x, y, z, yaw, gx, gy)
 
     def camera_pose(self, pose_local: np.ndarray) -> np.ndarray:
         """T_map_camera (4, 4) float64 for a robot at map-local SE(2) pose (x, y, θ)."""

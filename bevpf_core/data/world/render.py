@@ -34,7 +34,7 @@ from bevpf_core.data.world.scene import World
 from bevpf_core.data.world.shading import Textures, ground_albedo
 from bevpf_core.data.world.trails import DIST_UNIT_M
 
-__all__ = ["Camera", "GroundRenderer", "coarse_fine_grid", "robot_attitude", "single_threaded"]
+__all__ = ["Camera", "GroundRenderer", "attitude_on_slope", "coarse_fine_grid", "robot_attitude", "single_threaded"]
 
 _NEAR_M = 0.05
 _MARCH_T0_M = 0.4
@@ -135,9 +135,15 @@ def robot_attitude(world: World, pose_local: np.ndarray) -> np.ndarray:
     x, y, yaw = (float(v) for v in pose_local)
     z = float(world.terrain.height(np.array(x), np.array(y)))
     gx, gy = world.terrain.gradient(np.array(x), np.array(y), step_m=1.0)
-    c, s = np.cos(yaw), np.sin(yaw)
-    forward = np.array([c, s, c * float(gx) + s * float(gy)])
-    left = np.array([-s, c, -s * float(gx) + c * float(gy)])
+    return attitude_on_slope(x, y, z, yaw, float(gx), float(gy))
+
+
+def attitude_on_slope(x: float, y: float, z: float, yaw_rad: float, dz_dx: float, dz_dy: float) -> np.ndarray:
+    """T_world_robot (4, 4) float64 of a robot at (x, y) with heading `yaw_rad`, standing at height z on
+    ground of gradient (dz/dx, dz/dy): its x axis climbs the slope along its heading, y across it."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    forward = np.array([c, s, c * dz_dx + s * dz_dy])
+    left = np.array([-s, c, -s * dz_dx + c * dz_dy])
     forward /= np.linalg.norm(forward)
     up = np.cross(forward, left)
     up /= np.linalg.norm(up)
