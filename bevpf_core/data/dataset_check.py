@@ -350,7 +350,7 @@ def check_dataset(
         sources_dir: the folder of named source configs (the app's `configs/sources/`).
         sample_frames: frames decoded per recording (depth validity, image size, contact sheet); ≥ 1.
         splits, names: narrow the recordings as `Dataset.select` does (default: all).
-        static_problems: the manifest's `problems` when it was read with `load_dataset_for_check`;
+        static_problems: the manifest's `problems` (default: computed here, `problems(dataset)`);
             each is filed under its recording (which is then not opened when its path or source is
             at fault) or, naming no recording, under the dataset.
         progress: wraps the iteration over recordings (e.g. `tqdm`); None: no progress display.
@@ -365,7 +365,7 @@ def check_dataset(
     if sample_frames < 1:
         raise ValueError(f"sample_frames must be at least 1, got {sample_frames}")
     selected = dataset.select(splits, names) if (splits or names) else dataset.recordings
-    static = list(static_problems or [])
+    static = list(static_problems) if static_problems is not None else problems(dataset)
     report = DatasetReport(manifest=str(dataset.path), name=dataset.name)
     maps = _check_maps(dataset, report)
     claimed: set[str] = set()
