@@ -67,6 +67,7 @@ from bevpf_core.data.world.presets import (
     GpsConfig,
     OdometryConfig,
 )
+from bevpf_core.data.world.generate import frame_index, render_frame
 from bevpf_core.data.world.raster import stream_rng
 from bevpf_core.data.world.render import Camera, single_threaded
 from bevpf_core.data.world.sensors import simulate_gps, simulate_odometry
@@ -354,24 +355,12 @@ class DrapeRouteLog:
         return len(self._route.t_s)
 
     def __getitem__(self, index: int) -> Frame:
-        n = len(self)
-        if not -n <= index < n:
-            raise IndexError(f"{self._route.name}: frame {index} out of range (0..{n - 1})")
-        index %= n
+        index = frame_index(index, len(self), self._route.name)
         rng = stream_rng(self._seed, f"drape/{self._route.name}/frame/{index}")
-        rgb, depth = self._renderer.render(self._route.pose_local[index], rng)
-        cam = self._renderer.camera
-        return Frame(
-            timestamp_s=float(self.timestamps_s[index]),
-            rgb=rgb,
-            depth_m=depth,
-            K=cam.K.copy(),
-            T_robot_camera=cam.T_robot_camera.copy(),
-            odom_pose=self._odom[index].copy(),
-            gt_pose_utm=self._gt_utm[index].copy(),
-            gps=GpsFix(self._gps[index].copy(), self._gps_cov.copy(), self._epsg),
-            index=index,
-        )
+        gps = GpsFix(self._gps[index].copy(), self._gps_cov.copy(), self._epsg)
+        return render_frame(self._renderer, self._route.pose_local[index], rng, index=index,
+                            timestamp_s=float(self.timestamps_s[index]), odom_pose=self._odom[index],
+                            gt_pose_utm=self._gt_utm[index], gps=gps)
 
 
 def _frame_digest(digest: Any, frame: Frame) -> None:

@@ -313,25 +313,52 @@ class RouteLog:
         return len(self._route.t_s)
 
     def __getitem__(self, index: int) -> Frame:
-        n = len(self)
-        if not -n <= index < n:
-            raise IndexError(f"{self._route.name}: frame {index} out of range (0..{n - 1})")
-        index %= n
+        index = frame_index(index, len(self), self._route.name)
         world = self._assets.world
         rng = stream_rng(world.seed, f"{self._route.name}/frame/{index}")
-        rgb, depth = self._renderer.render(self._route.pose_local[index], rng)
-        cam = self._renderer.camera
-        return Frame(
-            timestamp_s=float(self.timestamps_s[index]),
-            rgb=rgb,
-            depth_m=depth,
-            K=cam.K.copy(),
-            T_robot_camera=cam.T_robot_camera.copy(),
-            odom_pose=self._sensors.odom_pose[index].copy(),
-            gt_pose_utm=self._gt_utm[index].copy(),
-            gps=GpsFix(self._sensors.gps_xy_utm[index].copy(), self._sensors.gps_cov_xy_m2.copy(), world.config.epsg),
-            index=index,
-        )
+        gps = GpsFix(self._sensors.gps_xy_utm[index].copy(), self._sensors.gps_cov_xy_m2.copy(), world.config.epsg)
+        return render_frame(self._renderer, self._route.pose_local[index], rng, index=index,
+                            timestamp_s=float(self.timestamps_s[index]), odom_pose=self._sensors.odom_pose[index],
+                            gt_pose_utm=self._gt_utm[index], gps=gps)
+
+
+def frame_index(index: int, n: int, name: str) -> int:
+    """`index` of a log of `n` frames as 0 … n − 1 (negative indices count from the end).
+
+    Raises:
+        IndexError: out of range (the message names the log).
+    """
+    if not -n <= index < n:
+        raise IndexError(f"{name}: frame {index} out of range (0..{n - 1})")
+    return index % n
+
+
+def render_frame(
+    renderer: Any,
+    pose_local: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    index: int,
+    timestamp_s: float,
+    odom_pose: np.ndarray,
+    gt_pose_utm: np.ndarray,
+    gps: GpsFix | None,
+) -> Frame:
+    """One `Frame` rendered by a ground renderer (any with `render(pose_local, rng) -> (rgb, depth)`
+    and `camera`) at map-local pose (3,), with its odometry, ground truth (UTM) and GPS."""
+    rgb, depth = renderer.render(pose_local, rng)
+    cam = renderer.camera
+    return Frame(
+        timestamp_s=timestamp_s,
+        rgb=rgb,
+        depth_m=depth,
+        K=cam.K.copy(),
+        T_robot_camera=cam.T_robot_camera.copy(),
+        odom_pose=np.array(odom_pose, copy=True),
+        gt_pose_utm=np.array(gt_pose_utm, copy=True),
+        gps=gps,
+        index=index,
+    )
 
 
 def frame_digest(digest: Any, frame: Frame) -> None:
