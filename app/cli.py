@@ -9,10 +9,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.commands import ate, bench, console, dataset, export, log, replay, robustness, run, train, world
+from app.commands import ate, bench, console, dataset, export, log, map, replay, robustness, run, train, world
 from app.commands import eval as eval_command
 
-COMMANDS = [ate, log, dataset, train, world, run, eval_command, robustness, bench, export, replay, console]
+COMMANDS = [ate, log, dataset, map, train, world, run, eval_command, robustness, bench, export, replay, console]
 
 
 def build_parser() -> argparse.ArgumentParser:

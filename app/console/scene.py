@@ -793,7 +793,7 @@ class MapScene:
         self._tiles = []
         self._geomap = geomap
         self._geometry_cache = None
-        image = np.asarray(geomap.image)
+        image = geomap.full_raster()[0]
         height, width = image.shape[:2]
         step = max(1, math.ceil(max(height, width) / self.max_display_px))  # display decimation
         res = geomap.res_m_per_px

@@ -55,6 +55,8 @@ class MapConfig(Schema):
     path: Path | None = Field(None, description="GeoTIFF of the orthophoto (any CRS; reprojected to UTM).")
     res_m_per_px: float = Field(0.3, gt=0, description="Resolution after reprojection to UTM.")
     cache_dir: Path | None = Field(None, description="Where reprojected maps are cached; None: beside the input.")
+    block_cache_mb: float = Field(256.0, ge=0, allow_inf_nan=False,
+                                  description="Byte budget (MiB) of the map's decoded-block cache.")
 
 
 class TopicsConfig(Schema):

@@ -440,11 +440,7 @@ def frames_on_map(gt_poses_utm: np.ndarray, geomap: Any) -> np.ndarray:
     gt = np.asarray(gt_poses_utm, dtype=np.float64)
     known = np.isfinite(gt).all(axis=1)
     cr = np.floor(geomap.utm_to_pixel(np.where(known[:, None], gt[:, :2], 0.0))).astype(np.int64)
-    height, width = geomap.shape[:2]
-    inside = known & (cr[:, 0] >= 0) & (cr[:, 0] < width) & (cr[:, 1] >= 0) & (cr[:, 1] < height)
-    ok = inside.copy()
-    ok[inside] = np.asarray(geomap.valid)[cr[inside, 1], cr[inside, 0]]
-    return np.flatnonzero(ok)
+    return np.flatnonzero(known & geomap.valid_at(cr))
 
 
 def _resolve(root: Path, text: str) -> Path:

@@ -402,7 +402,7 @@ def _check_maps(dataset: Dataset, report: DatasetReport) -> dict[str, GeoMap]:
         entry.shape_hw = (int(geomap.shape[0]), int(geomap.shape[1]))
         entry.res_m_per_px = float(geomap.res_m_per_px)
         entry.bounds_utm = tuple(float(v) for v in geomap.bounds_utm)
-        entry.valid_share = float(np.asarray(geomap.valid).mean())
+        entry.valid_share = float(geomap.overview(_MAP_MAX_PX)[1].mean())
     used = {r.map for r in dataset.spec.recordings}
     zones = {key: int(m.epsg) for key, m in opened.items() if key in used}
     if len(set(zones.values())) > 1:
@@ -592,11 +592,7 @@ def _judge_zone(report: RecordingReport, dataset: Dataset, rec: RecordingSpec, m
 def _inside_share(geomap: GeoMap, xy_utm: np.ndarray) -> float:
     """Share of (N, 2) UTM positions on valid pixels of the map."""
     cr = np.floor(geomap.utm_to_pixel(xy_utm)).astype(np.int64)
-    h, w = geomap.shape[:2]
-    inside = (cr[:, 0] >= 0) & (cr[:, 0] < w) & (cr[:, 1] >= 0) & (cr[:, 1] < h)
-    on_valid = np.zeros(len(cr), dtype=bool)
-    on_valid[inside] = np.asarray(geomap.valid)[cr[inside, 1], cr[inside, 0]]
-    return float(on_valid.mean()) if len(cr) else 0.0
+    return float(geomap.valid_at(cr).mean()) if len(cr) else 0.0
 
 
 def _judge_inside(report: RecordingReport, dataset: Dataset, rec: RecordingSpec, geomap: GeoMap, xy: np.ndarray) -> None:
@@ -798,9 +794,9 @@ def _split_colours(splits: Sequence[str]) -> dict[str, str]:
 
 
 def _map_backdrop(geomap: GeoMap) -> np.ndarray:
-    """The map's image, shrunk to ≤ 1600 px, invalid pixels light grey."""
-    image = np.array(geomap.image)
-    image[~np.asarray(geomap.valid)] = (220, 220, 220)
+    """The map's image, shrunk to ≤ 1600 px (read from its overviews), invalid pixels light grey."""
+    image, valid, _ = geomap.overview(2 * _MAP_MAX_PX)
+    image[~valid] = (220, 220, 220)
     scale = min(1.0, _MAP_MAX_PX / max(image.shape[:2]))
     return cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else image
 

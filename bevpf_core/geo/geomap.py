@@ -17,13 +17,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bevpf_core.geo.geotiff import MapSource, Resolution, load_utm_raster, save_geotiff
+from bevpf_core.geo.geotiff import MapSource, Resolution, inspect_geotiff, open_geotiff, save_geotiff
+from bevpf_core.geo.prepare import open_utm_file
+from bevpf_core.geo.raster import DEFAULT_CACHE_MB, ArraySource, BlockCache, FileSource, PixelSource, level_shape
 from bevpf_core.geo.utm import is_utm_epsg, latlon_to_utm, utm_to_latlon, utm_zone_name
 
 if TYPE_CHECKING:
     from bevpf_core.config.schema import MapConfig
 
-__all__ = ["GeoMap", "MapCrop"]
+__all__ = ["FULL_RASTER_MAX_PX", "GeoMap", "MapCrop"]
+
+FULL_RASTER_MAX_PX = 2**28
+"""Most pixels `GeoMap.full_raster` reads at once (268 Mpx, 0.8 GB of RGB: about 15 km² at 0.25 m/px)."""
 
 
 def _points(xy, name: str) -> np.ndarray:
@@ -87,13 +92,17 @@ class MapCrop:
 class GeoMap:
     """A geo-referenced orthophoto as a north-up raster with square metric pixels in a WGS 84 UTM zone.
 
-    Open a GeoTIFF with `GeoMap.open` (any CRS; non-UTM maps are reprojected once and cached), or build
-    one from arrays. The image and mask are read-only, so one map can be shared between threads.
+    Open a GeoTIFF with `GeoMap.open` (any CRS; maps not on a UTM grid are converted once into a cached
+    Cloud-Optimized GeoTIFF), or build one from arrays. Pixels are read by windows (`read`, `crop`,
+    `overview`, `valid_at`) through a cache of decoded blocks with a byte budget, so a map of any size
+    costs about that budget in memory; zoomed-out reads come from the file's overviews. One map can be
+    shared between threads.
 
     Convention: pixel `(c, r)` has its centre at continuous pixel coordinates `(c + 0.5, r + 0.5)`;
     `(0, 0)` is the north-west corner at UTM `(west, north)`; `x_utm = west + col · res`,
     `y_utm = north − row · res`. Map-local coordinates are `utm − origin_utm`, with `origin_utm` the
-    centre of `bounds_utm`.
+    centre of `bounds_utm`. Level k of the map has one pixel per `2**k × 2**k` map pixels
+    (`bevpf_core.geo.raster`).
 
     Args:
         image: (H, W, 3) uint8 RGB, row 0 north.
@@ -115,10 +124,6 @@ class GeoMap:
         res_m_per_px: float,
         source: MapSource | None = None,
     ) -> None:
-        self._init(image, valid, epsg, west_utm, north_utm, res_m_per_px, source, copy=True)
-
-    def _init(self, image, valid, epsg, west_utm, north_utm, res_m_per_px, source, *, copy: bool) -> None:
-        """Validate and store; `copy=False` takes ownership of fresh arrays (no second copy of a big map)."""
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
             raise ValueError(
@@ -131,29 +136,33 @@ class GeoMap:
             raise ValueError(
                 f"GeoMap valid must be a {image.shape[:2]} bool array, got {valid.shape} {valid.dtype}"
             )
+        image, valid = image.copy(), valid.copy()
+        image[~valid] = 0
+        image.setflags(write=False)
+        valid.setflags(write=False)
+        self._init(ArraySource(image, valid), epsg, west_utm, north_utm, res_m_per_px, source, DEFAULT_CACHE_MB)
+
+    def _init(self, pixels: PixelSource, epsg, west_utm, north_utm, res_m_per_px, source, cache_mb: float) -> None:
         if not is_utm_epsg(int(epsg)):
             raise ValueError(f"GeoMap epsg must be a WGS 84 UTM zone (326zz / 327zz), got EPSG:{epsg}")
         if not (np.isfinite(res_m_per_px) and res_m_per_px > 0):
             raise ValueError(f"GeoMap res_m_per_px must be positive, got {res_m_per_px}")
         if not (np.isfinite(west_utm) and np.isfinite(north_utm)):
             raise ValueError(f"GeoMap origin ({west_utm}, {north_utm}) is not finite")
-        if copy:
-            image, valid = image.copy(), valid.copy()
-        image[~valid] = 0
-        image.setflags(write=False)
-        valid.setflags(write=False)
-        self._image = image
-        self._valid = valid
+        self._pixels = pixels
+        self._blocks = BlockCache(pixels, cache_mb)
+        self._shape = pixels.shape
         self._epsg = int(epsg)
         self._res = float(res_m_per_px)
         self._west = float(west_utm)
         self._north = float(north_utm)
-        height, width = image.shape[:2]
+        height, width = self._shape
         self._origin_utm = np.array(
             [self._west + width * self._res / 2, self._north - height * self._res / 2]
         )
         self._origin_utm.setflags(write=False)
         self._source = source
+        self._open_args: dict | None = None
 
     # ------------------------------------------------------------------------------------ construction
 
@@ -164,48 +173,173 @@ class GeoMap:
         *,
         res_m_per_px: Resolution = "auto",
         cache_dir: str | os.PathLike | None = None,
+        cache_mb: float = DEFAULT_CACHE_MB,
     ) -> GeoMap:
-        """Open a GeoTIFF orthophoto in any CRS as a north-up UTM map.
+        """Open a GeoTIFF orthophoto in any CRS as a north-up UTM map, read by windows.
 
         Args:
             path: an 8-bit RGB, RGBA (alpha → invalid), grey or grey + alpha GeoTIFF; no-data → invalid.
+                A tiled GeoTIFF with overviews (`bevpf map prepare` writes one) opens at once whatever
+                its size; a stripped one without overviews works too, zoomed-out views are slower.
             res_m_per_px: "auto" (default): UTM maps keep their native resolution, other maps are
                 reprojected at 0.3 m/px; None: the native metric resolution for every map (the true
                 ground size of the source pixels); a float: exactly that resolution (UTM maps resampled
                 when different). `res_m_per_px` of the result always holds the resolution in use.
-            cache_dir: folder of the reprojection cache; None: `.bevpf-cache` beside the input, or the
+            cache_dir: folder of the conversion cache; None: `.bevpf-cache` beside the input, or the
                 user cache folder when that is not writable.
+            cache_mb: byte budget (MiB) of the decoded-block cache.
 
         Returns:
-            The map; its `source` tells how it was loaded (reprojected, from the cache, …).
+            The map; its `source` tells how it was loaded (converted, from the cache, …).
 
         Raises:
-            FileNotFoundError, ValueError: see `bevpf_core.geo.geotiff.load_utm_raster`.
+            FileNotFoundError, ValueError: the file is missing or not a supported orthophoto (see
+                `bevpf_core.geo.geotiff.inspect_geotiff`); every message names the file.
         """
-        r = load_utm_raster(path, res_m_per_px=res_m_per_px, cache_dir=cache_dir)
+        file, source = open_utm_file(path, res_m_per_px=res_m_per_px, cache_dir=cache_dir)
+        with open_geotiff(file) as ds:
+            info = inspect_geotiff(ds, file)
+            transform = ds.transform
         geomap = cls.__new__(cls)
-        geomap._init(r.image, r.valid, r.epsg, r.west_utm, r.north_utm, r.res_m_per_px, r.source, copy=False)
+        geomap._init(FileSource(file, info.bands), info.epsg, transform.c, transform.f, transform.a, source, cache_mb)
+        geomap._open_args = {"path": Path(path), "res_m_per_px": res_m_per_px, "cache_dir": cache_dir,
+                             "cache_mb": cache_mb}
         return geomap
 
     @classmethod
     def from_config(cls, config: MapConfig) -> GeoMap:
-        """Open the map of a `MapConfig` (`path`, `res_m_per_px`, `cache_dir`).
+        """Open the map of a `MapConfig` (`path`, `res_m_per_px`, `cache_dir`, `block_cache_mb`).
 
         `MapConfig.res_m_per_px` is a number, so every map — UTM ones included — comes out at exactly
         that resolution (see `open`).
         """
         if config.path is None:
             raise ValueError("map.path is not set: give the orthophoto GeoTIFF (--map or --set map.path=...)")
-        return cls.open(config.path, res_m_per_px=config.res_m_per_px, cache_dir=config.cache_dir)
+        return cls.open(config.path, res_m_per_px=config.res_m_per_px, cache_dir=config.cache_dir,
+                        cache_mb=config.block_cache_mb)
+
+    def __getstate__(self) -> dict:
+        """Pickled as its opening arguments (a file map is reopened) or its arrays (an in-memory map)."""
+        if self._open_args is not None:
+            return {"open": self._open_args}
+        pixels = self._pixels
+        assert isinstance(pixels, ArraySource)
+        return {"arrays": (pixels.image, pixels.valid), "epsg": self._epsg, "west": self._west,
+                "north": self._north, "res": self._res, "source": self._source}
+
+    def __setstate__(self, state: dict) -> None:
+        if "open" in state:
+            self.__dict__.update(GeoMap.open(**state["open"]).__dict__)
+            return
+        image, valid = state["arrays"]
+        self.__init__(image, valid, epsg=state["epsg"], west_utm=state["west"], north_utm=state["north"],
+                      res_m_per_px=state["res"], source=state["source"])
+
+    def close(self) -> None:
+        """Release the file (a file map); later reads fail. In-memory maps need no closing."""
+        if isinstance(self._pixels, FileSource):
+            self._pixels.close()
+
+    def __enter__(self) -> GeoMap:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the map as an RGBA GeoTIFF (alpha = `valid`) with `save_geotiff`."""
-        return save_geotiff(path, self._image, self._valid, self._epsg, self._west, self._north, self._res)
+        """Write the map as an RGBA GeoTIFF (alpha = `valid`) with `save_geotiff` (maps that fit in memory)."""
+        image, valid = self.full_raster()
+        return save_geotiff(path, image, valid, self._epsg, self._west, self._north, self._res)
 
     def __repr__(self) -> str:
         height, width = self.shape
         source = f", source={str(self._source.path)!r}" if self._source else ""
         return f"GeoMap(zone={self.zone}, shape=({height}, {width}), res_m_per_px={self._res:.4f}{source})"
+
+    # ------------------------------------------------------------------------------------------ pixels
+
+    def read(self, col0: int, row0: int, width: int, height: int, level: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """A window of the map, at full resolution (level 0) or decimated by `2**level`.
+
+        Args:
+            col0, row0: the window's north-west pixel, in the pixels of `level` (may be negative).
+            width, height: its size in those pixels.
+            level: 0 for map pixels; k for one pixel per `2**k × 2**k` map pixels (area average).
+
+        Returns:
+            `(image (height, width, 3) uint8, valid (height, width) bool)`, fresh arrays; beyond the map
+            the image is 0 and `valid` False.
+        """
+        if width < 0 or height < 0 or level < 0:
+            raise ValueError(f"GeoMap.read: width, height and level must be >= 0, got {width}, {height}, {level}")
+        return self._blocks.read(int(col0), int(row0), int(width), int(height), int(level))
+
+    def level_shape(self, level: int) -> tuple[int, int]:
+        """(H, W) of the map at `level` (see `read`)."""
+        return level_shape(self._shape, level)
+
+    def level_for(self, max_px: int) -> int:
+        """The finest level at which the whole map fits in `max_px` on its longer side."""
+        level = 0
+        while max(self.level_shape(level)) > max_px and (1 << level) < max(self._shape):
+            level += 1
+        return level
+
+    def overview(self, max_px: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """The whole map at `level_for(max_px)`: `(image, valid, level)` (for figures and thumbnails)."""
+        level = self.level_for(max_px)
+        height, width = self.level_shape(level)
+        image, valid = self.read(0, 0, width, height, level)
+        return image, valid, level
+
+    def read_fitting(self, col0: int, row0: int, col1: int, row1: int, max_px: int
+                     ) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+        """The map pixels `[col0, col1) × [row0, row1)` at the finest level that fits `max_px` per side.
+
+        Returns:
+            `(image, valid, (c0, r0, c1, r1))`: the pixels read and the map-pixel window they cover
+            (the asked window widened to the level's pixel grid).
+        """
+        span = max(col1 - col0, row1 - row0, 1)
+        level = 0
+        while -(-span // (1 << level)) > max_px:
+            level += 1
+        step = 1 << level
+        lc0, lr0 = col0 // step, row0 // step
+        lc1, lr1 = -(-col1 // step), -(-row1 // step)
+        image, valid = self.read(lc0, lr0, lc1 - lc0, lr1 - lr0, level)
+        return image, valid, (lc0 * step, lr0 * step, lc1 * step, lr1 * step)
+
+    def valid_at(self, cr) -> np.ndarray:
+        """Validity of integer pixels `cr` (..., 2) (col, row): False beyond the map and where it has no data."""
+        return self._blocks.valid_at(np.asarray(cr))
+
+    def full_raster(self, max_pixels: int = FULL_RASTER_MAX_PX) -> tuple[np.ndarray, np.ndarray]:
+        """The whole map at full resolution, for whole-map work on small maps (draping a world).
+
+        Raises:
+            ValueError: the map has more than `max_pixels` pixels (read it by windows instead).
+        """
+        height, width = self._shape
+        if height * width > max_pixels:
+            raise ValueError(
+                f"{self!r} has {height * width / 1e6:.0f} Mpx, more than the {max_pixels / 1e6:.0f} Mpx read "
+                f"whole; this operation needs a smaller map (crop it, e.g. `gdal_translate -srcwin`)"
+            )
+        if isinstance(self._pixels, ArraySource):
+            return self._pixels.image, self._pixels.valid
+        return self.read(0, 0, width, height)
+
+    @property
+    def overviews(self) -> tuple[int, ...]:
+        """Decimation factors of the file's overviews (empty for in-memory maps and files without)."""
+        return self._pixels.overviews if isinstance(self._pixels, FileSource) else ()
+
+    @property
+    def cache_stats(self) -> dict[str, int]:
+        """Block cache counters: `hits`, `misses`, `bytes` held now and `budget` bytes."""
+        return {"hits": self._blocks.hits, "misses": self._blocks.misses, "bytes": self._blocks.nbytes,
+                "budget": self._blocks.budget_bytes}
 
     # ------------------------------------------------------------------------------------- properties
 
@@ -215,19 +349,9 @@ class GeoMap:
         return self._source
 
     @property
-    def image(self) -> np.ndarray:
-        """(H, W, 3) uint8 RGB, read-only, row 0 north; 0 where `valid` is False."""
-        return self._image
-
-    @property
-    def valid(self) -> np.ndarray:
-        """(H, W) bool, read-only: False where the source had no data or no coverage."""
-        return self._valid
-
-    @property
     def shape(self) -> tuple[int, int]:
         """(H, W) in pixels."""
-        return (int(self._image.shape[0]), int(self._image.shape[1]))
+        return self._shape
 
     @property
     def epsg(self) -> int:
@@ -334,14 +458,7 @@ class GeoMap:
         col0 = int(np.floor(col_c - size / 2 + 0.5))  # nearest integer offset: round half up
         row0 = int(np.floor(row_c - size / 2 + 0.5))
 
-        height, width = self.shape
-        c_lo, c_hi = max(col0, 0), min(col0 + size, width)
-        r_lo, r_hi = max(row0, 0), min(row0 + size, height)
-        image = np.zeros((size, size, 3), dtype=np.uint8)
-        valid = np.zeros((size, size), dtype=bool)
-        if c_lo < c_hi and r_lo < r_hi:
-            image[r_lo - row0 : r_hi - row0, c_lo - col0 : c_hi - col0] = self._image[r_lo:r_hi, c_lo:c_hi]
-            valid[r_lo - row0 : r_hi - row0, c_lo - col0 : c_hi - col0] = self._valid[r_lo:r_hi, c_lo:c_hi]
+        image, valid = self.read(col0, row0, size, size)
 
         T_local_crop = self.T_local_pixel
         T_local_crop[:2, 2] += T_local_crop[:2, :2] @ np.array([col0, row0], dtype=np.float64)

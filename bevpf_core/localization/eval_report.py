@@ -344,10 +344,10 @@ def _draw_on_map(ax, geomap, layers: Mapping[str, tuple[Trajectory, dict[str, An
     c0, c1 = int(np.clip(np.floor(c0), 0, width)), int(np.clip(np.ceil(c1), 0, width))
     r0, r1 = int(np.clip(np.floor(r0), 0, height)), int(np.clip(np.ceil(r1), 0, height))
     if c1 > c0 and r1 > r0:
-        stride = max(1, int(np.ceil(max(c1 - c0, r1 - r0) / max_image_px)))
+        image, _, (c0, r0, c1, r1) = geomap.read_fitting(c0, r0, c1, r1, max_image_px)
         west, north = geomap.pixel_to_utm(np.array([c0, r0], dtype=np.float64))
         east, south = geomap.pixel_to_utm(np.array([c1, r1], dtype=np.float64))
-        ax.imshow(geomap.image[r0:r1:stride, c0:c1:stride], origin="upper", interpolation="bilinear",
+        ax.imshow(image, origin="upper", interpolation="bilinear",
                   extent=(west - lo[0], east - lo[0], south - lo[1], north - lo[1]))
     for label, (traj, style) in layers.items():
         if len(traj) == 0:

@@ -205,7 +205,7 @@ class MapFeatureCache:
             )
         T_local_crop = geomap.T_local_pixel
         crop = MapCrop(
-            image=geomap.image, valid=geomap.valid, T_local_crop=T_local_crop,
+            image=geomap.full_raster()[0], valid=geomap.full_raster()[1], T_local_crop=T_local_crop,
             T_crop_local=np.linalg.inv(T_local_crop), offset_px=(0, 0), res_m_per_px=geomap.res_m_per_px,
         )
         self.stats = CacheStats()
@@ -295,7 +295,7 @@ def encode_map_features(
                 ]
                 bar.update()
     assert F_map is not None
-    valid = torch.from_numpy(np.array(geomap.valid, dtype=np.float32)).to(device)
+    valid = torch.from_numpy(np.array(geomap.full_raster()[1], dtype=np.float32)).to(device)
     valid = F.pad(valid, (0, feat_w * stride - width, 0, feat_h * stride - height))[None, None]
     search_mask = F.avg_pool2d(valid, stride)[0, 0] >= 0.5  # (H_f, W_f)
     scale = torch.diag(torch.tensor([float(stride), float(stride), 1.0], dtype=torch.float64))

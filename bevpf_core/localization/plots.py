@@ -67,8 +67,7 @@ def plot_run_on_map(
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     if c1 > c0 and r1 > r0:
-        stride = max(1, int(np.ceil(max(c1 - c0, r1 - r0) / max_image_px)))
-        image = geomap.image[r0:r1:stride, c0:c1:stride]
+        image, _, (c0, r0, c1, r1) = geomap.read_fitting(c0, r0, c1, r1, max_image_px)
         west, north = geomap.pixel_to_utm(np.array([c0, r0], dtype=np.float64))
         east, south = geomap.pixel_to_utm(np.array([c1, r1], dtype=np.float64))
         extent = (west - origin[0], east - origin[0], south - origin[1], north - origin[1])

@@ -184,7 +184,7 @@ def test_the_page_loads_and_the_map_renders_the_orthophoto_north_up(ui, console)
     geomap = console.session.geomap
     camera = ui.client.camera
     blur = lambda image: cv2.GaussianBlur(image.astype(np.float32), (0, 0), 2.0)  # noqa: E731
-    drawn, ortho = blur(shot), blur(np.asarray(geomap.image))
+    drawn, ortho = blur(shot), blur(geomap.full_raster()[0])
     height, width = shot.shape[:2]
     errors, flipped_errors = [], []
     for v in np.linspace(0.15, 0.85, 25):

@@ -178,7 +178,7 @@ def test_tiles_cover_the_map_north_up(make_session, viser_server):
             np.testing.assert_allclose(tile.wxyz, [0.0, 1.0, 0.0, 0.0])  # rows run south
             assert max(tile.image.shape[:2]) <= 256
         top_left = next(t for t in scene._tiles if t.name.endswith("tile_0_0"))
-        np.testing.assert_array_equal(top_left.image, geomap.image[:256, :256])
+        np.testing.assert_array_equal(top_left.image, geomap.full_raster()[0][:256, :256])
         assert top_left.position[0] < 0 < top_left.position[1]  # north-west of the origin
     finally:
         scene.close()

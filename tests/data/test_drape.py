@@ -189,7 +189,7 @@ def test_plain_image_needs_res_and_anchor(tmp_path):
     geomap, _ = load_photo(jpg, res_m=0.6, anchor="35.718364,-120.768526@0,0")
     west, _, _, north = geomap.bounds_utm
     assert (west, north) == pytest.approx((float(e), float(n)), abs=0.01)  # or the given pixel
-    assert np.array_equal(geomap.image, cv2.imread(str(jpg))[..., ::-1])  # the pixels as they are
+    assert np.array_equal(geomap.full_raster()[0], cv2.imread(str(jpg))[..., ::-1])  # the pixels as they are
     rc = cli.main(["world", "drape", "--map", str(jpg), "--out", str(tmp_path / "o"), "--quiet"])
     assert rc == 2 and not (tmp_path / "o").exists()
 

@@ -20,7 +20,7 @@ from bevpf_core.data.world.generate import (
 )
 from bevpf_core.data.world.presets import preset
 from bevpf_core.data.world.routes import plan_routes
-from bevpf_core.geo.geotiff import load_utm_raster
+from bevpf_core.geo import GeoMap
 
 SEED = 7
 
@@ -45,8 +45,8 @@ def test_two_generations_are_identical(worlds):
     hashes = [r.frames_sha256 for r in manifest.routes]
     assert len(set(hashes)) == len(hashes) and all(len(h) == 64 for h in hashes)
     # The orthophotos are the same pixels too.
-    img_a = load_utm_raster(a / manifest.map.path).image
-    np.testing.assert_array_equal(img_a, load_utm_raster(b / manifest.map.path).image)
+    img_a = GeoMap.open(a / manifest.map.path).full_raster()[0]
+    np.testing.assert_array_equal(img_a, GeoMap.open(b / manifest.map.path).full_raster()[0])
 
 
 @pytest.mark.slow
@@ -77,11 +77,13 @@ def test_manifest_describes_the_world(worlds):
 @pytest.mark.slow
 def test_orthophoto_is_a_utm_geotiff(worlds):
     manifest, a, _ = worlds
-    raster = load_utm_raster(a / manifest.map.path)
+    raster = GeoMap.open(a / manifest.map.path)
     assert raster.epsg == 32617
     assert raster.res_m_per_px == pytest.approx(0.3)
-    assert (raster.west_utm, raster.north_utm) == (603000.0, 4479000.0)
-    assert raster.image.shape == (1000, 1000, 3) and raster.valid.all()
+    west, _, _, north = raster.bounds_utm
+    assert (west, north) == (603000.0, 4479000.0)
+    image, valid = raster.full_raster()
+    assert image.shape == (1000, 1000, 3) and valid.all()
 
 
 @pytest.mark.slow

@@ -74,7 +74,7 @@ def _match_source_patches(path: Path, geomap: GeoMap, half_px: int = 32) -> tupl
         to_utm = Transformer.from_crs(ds.crs, f"EPSG:{geomap.epsg}", always_xy=True)
         src_transform = ds.transform
     grey_src = cv2.cvtColor(source, cv2.COLOR_RGB2GRAY)
-    grey_map = cv2.cvtColor(np.ascontiguousarray(geomap.image), cv2.COLOR_RGB2GRAY)
+    grey_map = cv2.cvtColor(np.ascontiguousarray(geomap.full_raster()[0]), cv2.COLOR_RGB2GRAY)
     height, width = grey_src.shape
     errors, scores = [], []
     for c, r in ((width // 2, height // 2), (width // 4, height // 4), (3 * width // 4, height // 5),
@@ -109,7 +109,7 @@ def test_mercator_map_goes_to_zone_22s_at_0_3_m(real_data_dir, cache_dir):
     assert west <= corners[:, 0].min() < west + 0.3 and east - 0.3 < corners[:, 0].max() <= east
     assert south <= corners[:, 1].min() < south + 0.3 and north - 0.3 < corners[:, 1].max() <= north
     assert geomap.shape == (round((north - south) / 0.3), round((east - west) / 0.3))
-    assert 0.97 < geomap.valid.mean() < 1.0  # a sliver of padding: Mercator's grid is slightly rotated
+    assert 0.97 < geomap.full_raster()[1].mean() < 1.0  # a sliver of padding: Mercator's grid is slightly rotated
 
 
 def test_mercator_native_metric_resolution_is_0_096_not_0_1(real_data_dir, cache_dir):
@@ -134,10 +134,10 @@ def test_rd_new_map_goes_to_the_zone_of_its_centre(real_data_dir, cache_dir):
     assert west <= corners[:, 0].min() < west + res and east - res < corners[:, 0].max() <= east
     assert south <= corners[:, 1].min() < south + res and north - res < corners[:, 1].max() <= north
     # The source's 250 m × 250 m square sits rotated (~1.9°) in the UTM grid: padding is invalid.
-    assert geomap.valid.sum() * res**2 == pytest.approx(250.0 * 250.0, rel=0.01)
-    assert not geomap.valid[0, 0] and not geomap.valid[-1, -1]
-    assert geomap.valid[geomap.shape[0] // 2, geomap.shape[1] // 2]
-    assert not geomap.image[~geomap.valid].any()
+    assert geomap.full_raster()[1].sum() * res**2 == pytest.approx(250.0 * 250.0, rel=0.01)
+    assert not geomap.full_raster()[1][0, 0] and not geomap.full_raster()[1][-1, -1]
+    assert geomap.full_raster()[1][geomap.shape[0] // 2, geomap.shape[1] // 2]
+    assert not geomap.full_raster()[0][~geomap.full_raster()[1]].any()
 
 
 @pytest.mark.parametrize("name", [MERCATOR, RD_NEW], ids=["mercator", "rd-new"])
@@ -159,10 +159,10 @@ def test_utm_50s_rgba_map_is_used_as_is_with_alpha_as_mask(real_data_dir, cache_
         alpha = ds.read(4)
         rgb = np.moveaxis(ds.read([1, 2, 3]), 0, -1)
     assert geomap.shape == (758, 686)
-    np.testing.assert_array_equal(geomap.valid, alpha > 0)
-    np.testing.assert_array_equal(geomap.image[geomap.valid], rgb[alpha > 0])
-    assert not geomap.valid[0, 0] and not geomap.valid[-1, -1] and geomap.valid[379, 343]
-    assert geomap.valid.mean() == pytest.approx(0.8756, abs=0.0005)
+    np.testing.assert_array_equal(geomap.full_raster()[1], alpha > 0)
+    np.testing.assert_array_equal(geomap.full_raster()[0][geomap.full_raster()[1]], rgb[alpha > 0])
+    assert not geomap.full_raster()[1][0, 0] and not geomap.full_raster()[1][-1, -1] and geomap.full_raster()[1][379, 343]
+    assert geomap.full_raster()[1].mean() == pytest.approx(0.8756, abs=0.0005)
     # Southern hemisphere: false northing 10 000 km; the centre is at about 8.585° S, 115.161° E.
     lat, lon = geomap.local_to_latlon([0.0, 0.0])
     assert lat == pytest.approx(-8.5850, abs=2e-4) and lon == pytest.approx(115.1608, abs=2e-4)
@@ -241,11 +241,11 @@ def test_map_arrays_are_read_only_and_invalid_pixels_zeroed():
     valid = np.ones((4, 5), bool)
     valid[0, 0] = False
     m = GeoMap(image, valid, epsg=32750, west_utm=297_000.0, north_utm=9_050_000.0, res_m_per_px=1.0)
-    assert not m.image[0, 0].any() and image[0, 0, 0] == 200  # the caller's array is untouched
+    assert not m.full_raster()[0][0, 0].any() and image[0, 0, 0] == 200  # the caller's array is untouched
     with pytest.raises(ValueError, match="read-only"):
-        m.image[1, 1] = 0
+        m.full_raster()[0][1, 1] = 0
     with pytest.raises(ValueError, match="read-only"):
-        m.valid[1, 1] = False
+        m.full_raster()[1][1, 1] = False
     with pytest.raises(ValueError, match="UTM zone"):
         GeoMap(image, valid, epsg=3857, west_utm=0.0, north_utm=0.0, res_m_per_px=1.0)
 
@@ -305,8 +305,8 @@ def test_crop_keeps_the_map_invalid_pixels_invalid(real_data_dir, cache_dir):
     crop = geomap.crop([0.0, 0.0], 768)  # bigger than the 686 × 758 map: padding on every side
     col0, row0 = crop.offset_px
     inside = crop.valid[-row0 : -row0 + 758, -col0 : -col0 + 686]
-    np.testing.assert_array_equal(inside, geomap.valid)
-    assert crop.valid.sum() == geomap.valid.sum()
+    np.testing.assert_array_equal(inside, geomap.full_raster()[1])
+    assert crop.valid.sum() == geomap.full_raster()[1].sum()
 
 
 def test_crop_of_a_saved_gradient_geotiff(tmp_path):

@@ -13,7 +13,7 @@ import rasterio
 from rasterio.enums import ColorInterp
 from rasterio.transform import Affine
 
-from bevpf_core.geo import GeoMap, load_utm_raster, save_geotiff
+from bevpf_core.geo import GeoMap, save_geotiff
 
 EPSG_19N = 32619
 WEST, NORTH = 326_000.0, 4_694_000.0  # UTM 19N, near Boston
@@ -61,9 +61,9 @@ def test_save_geotiff_writes_tiled_deflate_rgba_that_reads_back_exactly(tmp_path
 
     geomap = GeoMap.open(path)
     assert not geomap.source.reprojected and geomap.source.cache_path is None
-    np.testing.assert_array_equal(geomap.valid, valid)
-    np.testing.assert_array_equal(geomap.image[valid], image[valid])
-    assert not geomap.image[~valid].any()  # invalid pixels are zeroed
+    np.testing.assert_array_equal(geomap.full_raster()[1], valid)
+    np.testing.assert_array_equal(geomap.full_raster()[0][valid], image[valid])
+    assert not geomap.full_raster()[0][~valid].any()  # invalid pixels are zeroed
     assert geomap.bounds_utm == (WEST, NORTH - 300 * 0.3, WEST + 400 * 0.3, NORTH)
 
 
@@ -73,8 +73,8 @@ def test_save_geotiff_without_mask_writes_rgb_all_valid(tmp_path):
     with rasterio.open(path) as ds:
         assert ds.count == 3
     geomap = GeoMap.open(path)
-    assert geomap.valid.all() and geomap.zone == "50S"
-    np.testing.assert_array_equal(geomap.image, image)
+    assert geomap.full_raster()[1].all() and geomap.zone == "50S"
+    np.testing.assert_array_equal(geomap.full_raster()[0], image)
 
 
 @pytest.mark.parametrize(
@@ -164,12 +164,12 @@ def test_grey_with_nodata_is_replicated_to_rgb_and_nodata_is_invalid(tmp_path):
     path = _write_raw(tmp_path / "grey.tif", grey, crs=f"EPSG:{EPSG_19N}",
                       transform=from_origin(WEST, NORTH, 0.5, 0.5), nodata=0)
     geomap = GeoMap.open(path)
-    assert geomap.image.shape == (20, 30, 3)
-    np.testing.assert_array_equal(geomap.image[..., 0], geomap.image[..., 2])
-    np.testing.assert_array_equal(geomap.image[..., 1], grey[0])
+    assert geomap.full_raster()[0].shape == (20, 30, 3)
+    np.testing.assert_array_equal(geomap.full_raster()[0][..., 0], geomap.full_raster()[0][..., 2])
+    np.testing.assert_array_equal(geomap.full_raster()[0][..., 1], grey[0])
     expected_valid = grey[0] != 0
-    np.testing.assert_array_equal(geomap.valid, expected_valid)
-    assert geomap.valid.sum() == 20 * 30 - 5 * 7
+    np.testing.assert_array_equal(geomap.full_raster()[1], expected_valid)
+    assert geomap.full_raster()[1].sum() == 20 * 30 - 5 * 7
 
 
 def test_grey_plus_alpha_is_read_as_grey_with_alpha_mask(tmp_path):
@@ -181,8 +181,8 @@ def test_grey_plus_alpha_is_read_as_grey_with_alpha_mask(tmp_path):
     with rasterio.open(path, "r+") as ds:
         ds.colorinterp = [ColorInterp.gray, ColorInterp.alpha]
     geomap = GeoMap.open(path)
-    assert geomap.valid.sum() == 7 * 12 and not geomap.valid[:3].any()
-    assert (geomap.image[3:] == 77).all() and not geomap.image[:3].any()
+    assert geomap.full_raster()[1].sum() == 7 * 12 and not geomap.full_raster()[1][:3].any()
+    assert (geomap.full_raster()[0][3:] == 77).all() and not geomap.full_raster()[0][:3].any()
 
 
 def test_rgb_nodata_marks_only_pixels_where_every_band_is_nodata(tmp_path):
@@ -192,7 +192,7 @@ def test_rgb_nodata_marks_only_pixels_where_every_band_is_nodata(tmp_path):
     path = _write_raw(tmp_path / "nd.tif", bands, crs=f"EPSG:{EPSG_19N}",
                       transform=from_origin(WEST, NORTH, 0.5, 0.5), nodata=0)
     geomap = GeoMap.open(path)
-    assert not geomap.valid[0, 0] and geomap.valid[1, 1] and geomap.valid.sum() == 63
+    assert not geomap.full_raster()[1][0, 0] and geomap.full_raster()[1][1, 1] and geomap.full_raster()[1].sum() == 63
 
 
 # ----------------------------------------------------------------------------- reprojected grids
@@ -200,7 +200,7 @@ def test_rgb_nodata_marks_only_pixels_where_every_band_is_nodata(tmp_path):
 
 def _blob_centroid_utm(geomap: GeoMap) -> np.ndarray:
     """UTM of the intensity-weighted centroid of the bright blob in `geomap` (blob on black)."""
-    weight = geomap.image[..., 0].astype(np.float64)
+    weight = geomap.full_raster()[0][..., 0].astype(np.float64)
     rows, cols = np.nonzero(weight > 0)
     w = weight[rows, cols]
     centre_cr = np.array([np.sum((cols + 0.5) * w), np.sum((rows + 0.5) * w)]) / w.sum()
@@ -225,7 +225,7 @@ def test_utm_grids_that_are_not_north_up_square_are_reprojected_in_place(tmp_pat
     expected = np.array(transform @ (63.0, 123.0))
     np.testing.assert_allclose(_blob_centroid_utm(geomap), expected, atol=0.1)  # within 1 px
     footprint_m2 = 200 * 200 * abs(transform.determinant)
-    assert geomap.valid.sum() * 0.1**2 == pytest.approx(footprint_m2, rel=0.02)
+    assert geomap.full_raster()[1].sum() * 0.1**2 == pytest.approx(footprint_m2, rel=0.02)
 
 
 def test_utm_map_keeps_its_resolution_unless_one_is_asked_for(tmp_path):
@@ -236,7 +236,7 @@ def test_utm_map_keeps_its_resolution_unless_one_is_asked_for(tmp_path):
     resampled = GeoMap.open(path, res_m_per_px=0.25, cache_dir=tmp_path / "cache")
     assert resampled.source.reprojected and resampled.res_m_per_px == 0.25 and resampled.shape == (200, 160)
     assert resampled.bounds_utm == pytest.approx((WEST, NORTH - 50.0, WEST + 40.0, NORTH), abs=1e-6)
-    assert resampled.valid.all()
+    assert resampled.full_raster()[1].all()
 
 
 def test_non_utm_map_defaults_to_0_3_m_per_px_in_the_zone_of_its_centre(tmp_path):
@@ -249,7 +249,7 @@ def test_non_utm_map_defaults_to_0_3_m_per_px_in_the_zone_of_its_centre(tmp_path
     west, south, east, north = geomap.bounds_utm
     assert west % 0.3 == pytest.approx(0.0, abs=1e-6) or west % 0.3 == pytest.approx(0.3, abs=1e-6)
     # 0.001° of longitude at 42.37° N is 82.3 m, 0.001° of latitude 111.1 m.
-    assert geomap.valid.sum() * 0.09 == pytest.approx(82.3 * 111.1, rel=0.02)
+    assert geomap.full_raster()[1].sum() * 0.09 == pytest.approx(82.3 * 111.1, rel=0.02)
 
 
 # ------------------------------------------------------------------------------------------- cache
@@ -270,16 +270,16 @@ def test_reprojection_is_cached_beside_the_input_and_reused(mercator_copy):
 
     second = GeoMap.open(mercator_copy, res_m_per_px=0.3)
     assert second.source.from_cache and second.source.cache_path == first.source.cache_path
-    np.testing.assert_array_equal(second.image, first.image)
-    np.testing.assert_array_equal(second.valid, first.valid)
+    np.testing.assert_array_equal(second.full_raster()[0], first.full_raster()[0])
+    np.testing.assert_array_equal(second.full_raster()[1], first.full_raster()[1])
     assert second.bounds_utm == first.bounds_utm and second.epsg == first.epsg
 
     # Prove the second open reads the cache file: rewrite it with other pixels on the same grid.
-    marked = np.full_like(first.image, 7)
+    marked = np.full_like(first.full_raster()[0], 7)
     west, _, _, north = first.bounds_utm
-    save_geotiff(first.source.cache_path, marked, first.valid, first.epsg, west, north, 0.3)
+    save_geotiff(first.source.cache_path, marked, first.full_raster()[1], first.epsg, west, north, 0.3)
     third = GeoMap.open(mercator_copy, res_m_per_px=0.3)
-    assert third.source.from_cache and (third.image[third.valid] == 7).all()
+    assert third.source.from_cache and (third.full_raster()[0][third.full_raster()[1]] == 7).all()
 
     # Another resolution is another cache entry.
     other = GeoMap.open(mercator_copy, res_m_per_px=0.6)
@@ -290,15 +290,17 @@ def test_reprojection_is_cached_beside_the_input_and_reused(mercator_copy):
     os.utime(mercator_copy, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
     fresh = GeoMap.open(mercator_copy, res_m_per_px=0.3)
     assert not fresh.source.from_cache and fresh.source.cache_path != first.source.cache_path
-    np.testing.assert_array_equal(fresh.image, first.image)
+    np.testing.assert_array_equal(fresh.full_raster()[0], first.full_raster()[0])
 
 
 def test_corrupt_cache_file_is_ignored_and_rewritten(mercator_copy):
     first = GeoMap.open(mercator_copy, res_m_per_px=0.6)
+    expected = first.full_raster()[0]
+    first.close()
     first.source.cache_path.write_bytes(b"truncated")
     again = GeoMap.open(mercator_copy, res_m_per_px=0.6)
     assert not again.source.from_cache
-    np.testing.assert_array_equal(again.image, first.image)
+    np.testing.assert_array_equal(again.full_raster()[0], expected)
     assert GeoMap.open(mercator_copy, res_m_per_px=0.6).source.from_cache
 
 
@@ -316,4 +318,4 @@ def test_explicit_unwritable_cache_dir_is_an_error(tmp_path, mercator_copy):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     with pytest.raises(ValueError, match="cannot be created or written"):
-        load_utm_raster(mercator_copy, res_m_per_px=0.6, cache_dir=blocker / "cache")
+        GeoMap.open(mercator_copy, res_m_per_px=0.6, cache_dir=blocker / "cache")

@@ -200,7 +200,6 @@ def load_photo(
     from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
     from rasterio.transform import Affine
 
-    from bevpf_core.geo.geotiff import load_utm_raster
     from bevpf_core.geo.utm import latlon_to_utm
 
     path = Path(path).expanduser()
@@ -258,8 +257,10 @@ def load_photo(
                 transform = Affine(res_m, 0.0, west, 0.0, -res_m, north)
                 source = _write_temp_geotiff(Path(tmp) / "photo.tif", bands, mask, f"EPSG:{epsg}", transform)
                 info.update(kind="anchored", crs=f"EPSG:{epsg}", anchor=anchor, res_m=float(res_m))
-        raster = load_utm_raster(source, res_m_per_px=None, cache_dir=tmp)
-    image, valid, res = raster.image, raster.valid, raster.res_m_per_px
+        with GeoMap.open(source, res_m_per_px=None, cache_dir=tmp) as raster:
+            image, valid = raster.full_raster()  # draping renders the whole photograph
+            res, epsg = raster.res_m_per_px, raster.epsg
+            west_utm, _, _, north_utm = raster.bounds_utm
     info["native_res_m_per_px"] = round(float(res), 6)
     if res < map_res_m * 0.999:
         h, w = image.shape[:2]
@@ -269,7 +270,7 @@ def load_photo(
         valid = cv2.resize(valid.astype(np.float32), (new_w, new_h), interpolation=cv2.INTER_AREA) > 0.999
         res = w * res / new_w  # ≈ map_res_m; the map keeps its extent
     geomap = GeoMap(
-        image, valid, epsg=raster.epsg, west_utm=raster.west_utm, north_utm=raster.north_utm, res_m_per_px=res
+        image, valid, epsg=epsg, west_utm=west_utm, north_utm=north_utm, res_m_per_px=res
     )
     return geomap, info
 
@@ -503,7 +504,8 @@ def write_contact_sheet(
     half_w, half_h = w * geomap.res_m_per_px / 2, h * geomap.res_m_per_px / 2
     extent = (-half_w, half_w, -half_h, half_h)
     scale = min(1.0, 1400 / max(h, w))
-    small = cv2.resize(np.asarray(geomap.image), None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else geomap.image
+    photo = geomap.full_raster()[0]
+    small = cv2.resize(photo, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else photo
     obj = cv2.resize(heights.object_m, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_AREA)
     samples = []
     fractions = (0.3, 0.65, 0.15, 0.5, 0.85, 0.4)
@@ -649,7 +651,7 @@ def drape_world(
     )
     steps.update()
     steps.set_postfix_str("routes")
-    grid = make_plan_grid(np.asarray(geomap.valid), heights.object_m, res, stream_rng(seed, "drape/regions"), margin_m=margin)
+    grid = make_plan_grid(geomap.full_raster()[1], heights.object_m, res, stream_rng(seed, "drape/regions"), margin_m=margin)
     planned = plan_routes(grid, counts, route_length_m, drive, camera_cfg.rate_hz, seed, map_name=str(map_path))
     cam = Camera.of(camera_cfg)
     base = DrapeRenderer(geomap, heights, cam, Appearance())
@@ -662,7 +664,7 @@ def drape_world(
     steps.update()
 
     _prepare_out_dir(out_dir, overwrite)
-    geomap.save(out_dir / MAP_NAME) if not geomap.valid.all() else _save_rgb(geomap, out_dir / MAP_NAME)
+    geomap.save(out_dir / MAP_NAME) if not geomap.full_raster()[1].all() else _save_rgb(geomap, out_dir / MAP_NAME)
     (out_dir / BAGS_DIR).mkdir()
     dataset_name = name or map_path.stem
     renderers, jobs = [], []
@@ -775,4 +777,4 @@ def _save_rgb(geomap: GeoMap, path: Path) -> Path:
     from bevpf_core.geo.geotiff import save_geotiff
 
     west, _, _, north = geomap.bounds_utm
-    return save_geotiff(path, np.asarray(geomap.image), None, geomap.epsg, west, north, geomap.res_m_per_px)
+    return save_geotiff(path, geomap.full_raster()[0], None, geomap.epsg, west, north, geomap.res_m_per_px)

@@ -333,13 +333,13 @@ def estimate_heights(
     if not (np.isfinite(height_scale) and height_scale > 0):
         raise ValueError(f"height_scale must be a positive number of metres per raster unit, got {height_scale}")
     photo = photo or PhotoHeightConfig()
-    valid = np.asarray(geomap.valid)
+    photo_rgb, valid = geomap.full_raster()
     shape = geomap.shape
     terrain = np.zeros(shape, np.float32)
     res = geomap.res_m_per_px
     source = "photo"
     if height_path is None or height_kind == "terrain":
-        objects, prob = heights_from_photo(np.asarray(geomap.image), valid, res, photo, rng)
+        objects, prob = heights_from_photo(photo_rgb, valid, res, photo, rng)
     if height_path is not None:
         raster, covered = height_from_raster(height_path, geomap, height_scale)
         raster = _fill_invalid(raster, covered)

@@ -139,7 +139,7 @@ class DrapeRenderer:
         surface = terrain + objects
         self._terrain_np = terrain
         self._surface = torch.from_numpy(surface)[None, None]  # (1, 1, H, W)
-        valid = np.asarray(geomap.valid)
+        photo, valid = geomap.full_raster()
         self._z_ceiling = float(surface.max()) + 0.25
         self._z_floor = float(terrain[valid].min() if valid.any() else terrain.min()) - 0.25
         # Normals of the surface: (−∂z/∂x, −∂z/∂y, 1) normalised (x east, y north; rows run south).
@@ -150,7 +150,7 @@ class DrapeRenderer:
         from scipy.ndimage import maximum_filter
 
         peak = maximum_filter(objects, size=max(3, round(2.0 / self._res) | 1))
-        colour = _to_linear(np.asarray(geomap.image, dtype=np.float32) / 255.0)
+        colour = _to_linear(photo.astype(np.float32) / 255.0)
         fill = colour[valid].mean(axis=0) if valid.any() else np.full(3, 0.3, np.float32)
         colour[~valid] = fill
         shade = np.concatenate(
