@@ -22,6 +22,7 @@ costing at most 2× one with N = 128 (measure both N to check them).
 Examples:
   bevpf bench --model lite --particles 128,512,1024,2048,8192 --threads 1
   bevpf bench --model paper --device cuda --particles 128,512,2048,8192 --out runs/bench_paper
+  bevpf bench --map-km2 1,10,100 --out docs/results/bench      # map size: open, frame, console
 """
 
 
@@ -53,10 +54,37 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR",
                         help="output folder (default: %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="print only the Markdown")
+    parser.add_argument("--map-km2", type=_areas, default=None, metavar="A1,A2,...",
+                        help="instead of the networks: how opening a map, the filter's frame time and the console "
+                             "scale with map area, on procedural maps of these areas (km², e.g. 1,10,100; made "
+                             "once, cached); writes OUT/bench_map_scale.md")
     parser.set_defaults(func=run)
 
 
+def _areas(text: str) -> list[float]:
+    try:
+        areas = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected areas in km² like 1,10,100, got {text!r}") from None
+    if not areas or any(not (0 < a < 1e5) for a in areas):
+        raise argparse.ArgumentTypeError(f"areas must be positive km² below 100 000, got {text!r}")
+    return areas
+
+
+def run_map_scale(args: argparse.Namespace) -> int:
+    from app.scale_bench import format_map_scale, run_map_scale_bench, write_map_scale
+
+    say = (lambda _: None) if args.quiet else (lambda message: print(f"  {message}", flush=True))
+    rows = run_map_scale_bench(args.map_km2, say=say)
+    md_path, json_path = write_map_scale(rows, args.out)
+    print(format_map_scale(rows))
+    print(f"written: {md_path}, {json_path}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.map_km2 is not None:
+        return run_map_scale(args)
     from app.commands.run import parse_device
     from bevpf_core.config import ConfigError, ModelConfig
     from bevpf_core.config.loader import load_section

@@ -66,6 +66,7 @@ __all__ = [
     "Received",
     "StateStreamReader",
     "ViserReader",
+    "page_load",
     "decode_viser_frame",
     "encode_viser_message",
     "keep_playing",
@@ -705,6 +706,16 @@ def _browser_page(
             yield page, counter, initial
         finally:
             browser.close()
+
+
+@contextlib.contextmanager
+def page_load(
+    url: str, *, chromium: Path = CHROMIUM, viewport: dict[str, int] | None = None, warmup_s: float = 6.0
+) -> Iterator[tuple[Any, PageTraffic]]:
+    """A headless Chromium on the console's page, with what it received while loading (`_browser_page`)."""
+    view = viewport or {"width": 1600, "height": 1000}
+    with _browser_page(url, chromium=chromium, viewport=view, warmup_s=warmup_s) as (page, _, initial):
+        yield page, initial
 
 
 def _measure_page(page: Any, counter: _PageCounter, seconds: float) -> PageTraffic:
