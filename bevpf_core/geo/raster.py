@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -105,6 +106,9 @@ class ArraySource:
 class FileSource:
     """A north-up UTM GeoTIFF read by windows with rasterio (one open dataset, reads serialised).
 
+    A forked child process (a DataLoader worker) reopens the file on its first read: a GDAL handle and
+    its file offset must not be shared between processes.
+
     Args:
         path: the GeoTIFF (already checked by `bevpf_core.geo.geotiff.inspect_geotiff`).
         bands: 1-based band indexes read as R, G, B (`(b, b, b)` for grey).
@@ -115,6 +119,7 @@ class FileSource:
         self.bands = bands
         self._lock = threading.Lock()  # a GDAL dataset handle is not thread-safe
         self._dataset = rasterio.open(self.path)
+        self._pid = os.getpid()
         self.shape = (int(self._dataset.height), int(self._dataset.width))
         self.overviews: tuple[int, ...] = tuple(self._dataset.overviews(bands[0]))
         self._warned_no_overview = False
@@ -131,6 +136,8 @@ class FileSource:
             self._warned_no_overview = True
             _log.warning("%s has no overviews: zoomed-out reads decimate full-resolution pixels (slow on a "
                          "large map); `bevpf map prepare` writes a copy with overviews", self.path)
+        if self._pid != os.getpid():  # a forked child (a DataLoader worker): the parent's handle is not its own
+            self._lock, self._dataset, self._pid = threading.Lock(), rasterio.open(self.path), os.getpid()
         with self._lock, rasterio.Env(GDAL_CACHEMAX=GDAL_CACHEMAX_MB):
             colour = self._dataset.read(indexes, window=window, out_shape=(len(indexes), height, width),
                                         resampling=Resampling.average if step > 1 else Resampling.nearest)

@@ -145,6 +145,29 @@ def test_maps_pickle_as_their_source(array_and_file):
     assert len(pickle.dumps(from_file)) < 2000  # a file map travels as its path, not its pixels
 
 
+def test_a_forked_child_reads_through_its_own_handle(array_and_file):
+    """Children inherit the map (as DataLoader workers do) and read it concurrently with the parent."""
+    import multiprocessing
+
+    in_memory, from_file = array_and_file
+    from_file.read(0, 0, 10, 10)  # the parent's handle is open and used
+    _INHERITED[0] = from_file
+    centres = [(0.0, 0.0), (100.0, -50.0), (-200.0, 120.0)] * 4
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        pending = pool.map_async(_crop_sum, centres)
+        parent = [int(from_file.crop(xy, 128).image.sum()) for xy in centres]
+        children = pending.get(timeout=120)
+    expected = [int(in_memory.crop(xy, 128).image.sum()) for xy in centres]
+    assert children == expected and parent == expected
+
+
+_INHERITED: list[GeoMap] = [None]  # type: ignore[list-item]
+
+
+def _crop_sum(xy) -> int:
+    return int(_INHERITED[0].crop(xy, 128).image.sum())
+
+
 def test_full_raster_refuses_maps_too_large_to_read_whole(array_and_file):
     _, geomap = array_and_file
     with pytest.raises(ValueError, match="Mpx"):
