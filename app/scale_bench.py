@@ -83,6 +83,11 @@ def run_map_scale_bench(
     log_path = dataset.root / recording.path
     with GeoMap.open(dataset.root / dataset.spec.maps[recording.map].path) as demo_map:
         centre, epsg = tuple(float(v) for v in demo_map.origin_utm), demo_map.epsg
+        west, south, east, north = demo_map.bounds_utm
+    demo_km2 = (east - west) * (north - south) / 1e6
+    if min(areas_km2) < demo_km2 * 0.999:
+        raise ValueError(f"--map-km2: every area must hold the demo world's map ({demo_km2:g} km²), where the "
+                         f"recording replays; got {min(areas_km2):g} km²")
     cache_dir = cache_dir or Path(os.environ.get("BEVPF_CACHE", Path.home() / ".cache" / "bevpf")) / "bench-maps"
     rows = []
     for area in areas_km2:

@@ -35,7 +35,7 @@ def _resolution(text: str) -> float | str | None:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected auto, native or metres per pixel, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
+    if not (0 < value < float("inf")):
         raise argparse.ArgumentTypeError(f"the resolution must be a positive number of metres, got {text!r}")
     return value
 

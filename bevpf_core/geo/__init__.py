@@ -9,9 +9,19 @@ lat/lon ↔ UTM, and `prepare_map` (any GeoTIFF → UTM Cloud-Optimized GeoTIFF 
 """
 
 from bevpf_core.geo.geomap import GeoMap, MapCrop
-from bevpf_core.geo.geotiff import DEFAULT_REPROJECT_RES_M_PER_PX, Resolution, save_geotiff
+from bevpf_core.geo.geotiff import (
+    DEFAULT_REPROJECT_RES_M_PER_PX,
+    Resolution,
+    save_geotiff,
+)
 from bevpf_core.geo.prepare import PreparedMap, prepare_map
-from bevpf_core.geo.utm import is_utm_epsg, latlon_to_utm, utm_epsg_for, utm_to_latlon, utm_zone_name
+from bevpf_core.geo.utm import (
+    is_utm_epsg,
+    latlon_to_utm,
+    utm_epsg_for,
+    utm_to_latlon,
+    utm_zone_name,
+)
 
 __all__ = [
     "DEFAULT_REPROJECT_RES_M_PER_PX",

@@ -17,10 +17,24 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bevpf_core.geo.geotiff import MapSource, Resolution, inspect_geotiff, open_geotiff, save_geotiff
+from bevpf_core.geo.geotiff import (
+    MapSource,
+    Resolution,
+    check_raster,
+    inspect_geotiff,
+    open_geotiff,
+    save_geotiff,
+)
 from bevpf_core.geo.prepare import open_utm_file
-from bevpf_core.geo.raster import DEFAULT_CACHE_MB, ArraySource, BlockCache, FileSource, PixelSource, level_shape
-from bevpf_core.geo.utm import is_utm_epsg, latlon_to_utm, utm_to_latlon, utm_zone_name
+from bevpf_core.geo.raster import (
+    DEFAULT_CACHE_MB,
+    ArraySource,
+    BlockCache,
+    FileSource,
+    PixelSource,
+    level_shape,
+)
+from bevpf_core.geo.utm import latlon_to_utm, utm_to_latlon, utm_zone_name
 
 if TYPE_CHECKING:
     from bevpf_core.config.schema import MapConfig
@@ -124,18 +138,9 @@ class GeoMap:
         res_m_per_px: float,
         source: MapSource | None = None,
     ) -> None:
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
-            raise ValueError(
-                f"GeoMap image must be a non-empty (H, W, 3) uint8 array, got {image.shape} {image.dtype}"
-            )
+        image, valid = check_raster(image, valid, epsg, west_utm, north_utm, res_m_per_px, where="GeoMap")
         if valid is None:
             valid = np.ones(image.shape[:2], dtype=bool)
-        valid = np.asarray(valid)
-        if valid.shape != image.shape[:2] or valid.dtype != np.bool_:
-            raise ValueError(
-                f"GeoMap valid must be a {image.shape[:2]} bool array, got {valid.shape} {valid.dtype}"
-            )
         image, valid = image.copy(), valid.copy()
         image[~valid] = 0
         image.setflags(write=False)
@@ -143,12 +148,6 @@ class GeoMap:
         self._init(ArraySource(image, valid), epsg, west_utm, north_utm, res_m_per_px, source, DEFAULT_CACHE_MB)
 
     def _init(self, pixels: PixelSource, epsg, west_utm, north_utm, res_m_per_px, source, cache_mb: float) -> None:
-        if not is_utm_epsg(int(epsg)):
-            raise ValueError(f"GeoMap epsg must be a WGS 84 UTM zone (326zz / 327zz), got EPSG:{epsg}")
-        if not (np.isfinite(res_m_per_px) and res_m_per_px > 0):
-            raise ValueError(f"GeoMap res_m_per_px must be positive, got {res_m_per_px}")
-        if not (np.isfinite(west_utm) and np.isfinite(north_utm)):
-            raise ValueError(f"GeoMap origin ({west_utm}, {north_utm}) is not finite")
         self._pixels = pixels
         self._blocks = BlockCache(pixels, cache_mb)
         self._shape = pixels.shape

@@ -34,6 +34,7 @@ __all__ = [
     "GeoTiffInfo",
     "MapSource",
     "Resolution",
+    "check_raster",
     "check_resolution",
     "choose_target",
     "inspect_geotiff",
@@ -86,6 +87,32 @@ class MapSource:
 # --------------------------------------------------------------------------------------------- writing
 
 
+def check_raster(
+    image, valid, epsg: int, west_utm: float, north_utm: float, res_m_per_px: float, *, where: str
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Check a north-up UTM raster (see the module docstring) and return `(image, valid)` as arrays.
+
+    Raises:
+        ValueError: naming `where` and what is wrong: the image is not a non-empty (H, W, 3) uint8
+            array, `valid` is not an (H, W) bool array (None is allowed), the zone is not a WGS 84 UTM
+            zone, the resolution is not positive or the origin not finite.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
+        raise ValueError(f"{where}: image must be a non-empty (H, W, 3) uint8 array, got {image.shape} {image.dtype}")
+    if valid is not None:
+        valid = np.asarray(valid)
+        if valid.shape != image.shape[:2] or valid.dtype != np.bool_:
+            raise ValueError(f"{where}: valid must be a {image.shape[:2]} bool array, got {valid.shape} {valid.dtype}")
+    if not is_utm_epsg(int(epsg)):
+        raise ValueError(f"{where}: EPSG:{epsg} is not a WGS 84 UTM zone (326zz / 327zz)")
+    if not (np.isfinite(res_m_per_px) and res_m_per_px > 0):
+        raise ValueError(f"{where}: res_m_per_px must be positive, got {res_m_per_px}")
+    if not (np.isfinite(west_utm) and np.isfinite(north_utm)):
+        raise ValueError(f"{where}: the origin ({west_utm}, {north_utm}) is not finite")
+    return image, valid
+
+
 def save_geotiff(
     path: str | os.PathLike,
     image: np.ndarray,
@@ -109,27 +136,8 @@ def save_geotiff(
         The path written.
     """
     path = Path(path)
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(
-            f"save_geotiff({path}): image must be (H, W, 3) uint8, got {image.shape} {image.dtype}"
-        )
+    image, valid = check_raster(image, valid, epsg, west_utm, north_utm, res_m_per_px, where=f"save_geotiff({path})")
     height, width = image.shape[:2]
-    if height == 0 or width == 0:
-        raise ValueError(f"save_geotiff({path}): image is empty ({image.shape})")
-    if valid is not None:
-        valid = np.asarray(valid)
-        if valid.shape != (height, width) or valid.dtype != np.bool_:
-            raise ValueError(
-                f"save_geotiff({path}): valid must be ({height}, {width}) bool, "
-                f"got {valid.shape} {valid.dtype}"
-            )
-    if not is_utm_epsg(int(epsg)):
-        raise ValueError(f"save_geotiff({path}): EPSG:{epsg} is not a WGS 84 UTM zone (326zz / 327zz)")
-    if not (np.isfinite(res_m_per_px) and res_m_per_px > 0):
-        raise ValueError(f"save_geotiff({path}): res_m_per_px must be positive, got {res_m_per_px}")
-    if not (np.isfinite(west_utm) and np.isfinite(north_utm)):
-        raise ValueError(f"save_geotiff({path}): the origin ({west_utm}, {north_utm}) is not finite")
 
     count = 3 if valid is None else 4
     res = float(res_m_per_px)
