@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import socket
 import statistics
 import subprocess
@@ -100,7 +101,7 @@ def run_map_scale_bench(
         say(f"{area:g} km²: {frames} frames of bevpf run")
         frame_ms = _frame_ms(log_path, path, demo_model_path(), frames)
         say(f"{area:g} km²: console + browser ({play_s:g} s playing)")
-        load_mb, rss_mb = _console_figures(log_path, path, chromium, warmup_s, play_s)
+        load_mb, rss_mb = _console_figures(log_path, path, demo_model_path(), chromium, warmup_s, play_s)
         rows.append(MapScaleRow(area_km2=float(area), side_px=bench_map_side_px(area, res_m_per_px),
                                 file_mb=path.stat().st_size / 2**20, open_s=open_s, frame_ms=frame_ms,
                                 load_mb=load_mb, console_peak_rss_mb=rss_mb, frames=frames))
@@ -130,12 +131,21 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def _console(log: Path, map_path: Path) -> Iterator[tuple[str, subprocess.Popen]]:
+def _console(log: Path, map_path: Path, model: Path) -> Iterator[tuple[str, subprocess.Popen]]:
+    """`bevpf console` on the recording shown on the bench map: a one-recording dataset says so (a bag
+    remembers the map it was recorded on, and a console refuses it on another unless a dataset pairs them)."""
     import httpx
+    import yaml
 
     port = _free_port()
-    cmd = [sys.executable, "-m", "app.cli", "console", "--log", str(log), "--map", str(map_path),
-           "--port", str(port), "--no-journal", "--threads", "1"]
+    folder = Path(tempfile.mkdtemp(prefix="bevpf-scale-console-"))
+    (folder / "dataset.yaml").write_text(yaml.safe_dump({
+        "format_version": 1, "name": "scale_bench", "maps": {"bench": {"path": str(map_path)}},
+        "recordings": [{"name": log.name, "path": str(log), "map": "bench", "split": "unseen_test",
+                        "source": "default"}],
+    }))
+    cmd = [sys.executable, "-m", "app.cli", "console", "--dataset", str(folder / "dataset.yaml"), "--log", log.name,
+           "--model", str(model), "--port", str(port), "--no-journal", "--threads", "1"]
     process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}"
     try:
@@ -156,6 +166,7 @@ def _console(log: Path, map_path: Path) -> Iterator[tuple[str, subprocess.Popen]
             process.wait(timeout=30)
         except subprocess.TimeoutExpired:
             process.kill()
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _peak_rss_mb(pid: int) -> float:
@@ -172,10 +183,11 @@ def _peak_rss_mb(pid: int) -> float:
     return total
 
 
-def _console_figures(log: Path, map_path: Path, chromium: Path, warmup_s: float, play_s: float) -> tuple[float, float]:
+def _console_figures(log: Path, map_path: Path, model: Path, chromium: Path, warmup_s: float, play_s: float
+                     ) -> tuple[float, float]:
     from app.console.bandwidth import keep_playing, page_load
 
-    with _console(log, map_path) as (url, process), \
+    with _console(log, map_path, model) as (url, process), \
             page_load(url, chromium=chromium, viewport={"width": 1600, "height": 1000}, warmup_s=warmup_s) as (page, initial):
         load_mb = sum(c.bytes for c in initial.channels.values()) / 1e6
         with keep_playing(url, speed=10.0):
