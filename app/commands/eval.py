@@ -32,11 +32,21 @@ ATE ≥ 5× below dead reckoning and ≥ 3× below retrieval on every split, no 
 summary.json, cdf.png (error CDF per method and split) and trajectories_<split>.png (the routes on
 their orthophoto; one figure per map when the dataset has several). Prints table_splits.md.
 
+Across processes and machines (docs/evaluation.md): --workers K runs the runs on K processes of one
+torch thread each. --shard I/N (I = 1 … N) runs only shard I's part of the runs into OUT/runs/ and
+leaves OUT/shards/shard-I-of-N.json instead of the tables; once every shard has finished,
+`bevpf eval --merge OUT` (the shards shared OUT) or `bevpf eval --merge OUT --from DIR1 DIR2 …` (each
+shard had its own folder) checks that every run is there exactly once and writes the tables and
+figures. The numbers are those of one process on one thread (--threads 1), whatever K or N.
+
 Examples:
   bevpf eval --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt --seeds 3 --threads 1 \\
       --out runs/eval_demo
   bevpf eval --manifest my_farm/dataset.yaml --model runs/my_farm/weights.pt --splits unseen_test --out runs/farm
   bevpf eval --manifest world/dataset.yaml --methods dead_reckoning,gps --splits unseen_test --out runs/dr
+  bevpf eval --manifest world/dataset.yaml --seeds 3 --workers 8 --out runs/eval
+  bevpf eval --manifest world/dataset.yaml --seeds 3 --shard ${SLURM_ARRAY_TASK_ID}/8 --out /shared/eval
+  bevpf eval --merge /shared/eval
 """
 
 DEFAULT_METHODS = ("bevpf", "retrieval", "dead_reckoning", "gps")
@@ -49,40 +59,48 @@ def _names(text: str) -> tuple[str, ...]:
 def register(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--manifest", required=True, type=Path, metavar="DATASET",
-                        help="the dataset.yaml (or its folder)")
-    parser.add_argument("--model", type=Path, default=None, metavar="CKPT",
-                        help="network checkpoint for bevpf and retrieval (default: models/lite_demo.pt on a "
-                             "synthetic world, else models/lite_real.pt)")
-    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="evaluation folder")
-    parser.add_argument("--seeds", type=int, default=1, metavar="K",
-                        help="seeds per particle-filter method (default: %(default)s)")
-    parser.add_argument("--methods", type=_names, default=DEFAULT_METHODS, metavar="M1,M2,...",
-                        help=f"methods, in report order (default: {','.join(DEFAULT_METHODS)}; "
-                             f"known: {', '.join(METHODS)})")
-    parser.add_argument("--splits", type=_names, default=None, metavar="S1,S2,...",
-                        help="splits to evaluate (default: every split of the dataset)")
-    parser.add_argument("--routes", type=_names, default=None, metavar="R1,R2,...",
-                        help="only these recordings (default: every recording of the splits)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. filter.tau_s=0.05 (repeatable)")
-    parser.add_argument("--filter", default=None, metavar="CFG",
-                        help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
-                             "defaults with the checkpoint's own settings)")
-    parser.add_argument("--threads", type=int, default=None, metavar="N",
-                        help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
-    parser.add_argument("--frames", default=None, metavar="A:B",
-                        help="frame range of every route, Python slice (default: all)")
-    parser.add_argument("--aerial-cache", choices=CACHE_POLICIES, default="reuse",
-                        help="aerial feature reuse, as `bevpf run` (default: %(default)s)")
-    parser.add_argument("--recovery", action="store_true",
-                        help="bevpf with lost-track detection and recovery, as `bevpf run --recovery`")
-    parser.add_argument("--target-ate", type=float, default=2.0, metavar="M",
-                        help="the unseen-test ATE target in metres (default: %(default)s; 3 for the canopy world)")
-    parser.add_argument("--no-plot", action="store_true", help="no figures (neither per run nor of the evaluation)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.set_defaults(func=run)
+    add = parser.add_argument
+    evaluation = [  # what an evaluation is and how it runs; a merge takes all of it from the shards
+        add("--manifest", type=Path, default=None, metavar="DATASET",
+            help="the dataset.yaml (or its folder); required unless --merge"),
+        add("--model", type=Path, default=None, metavar="CKPT",
+            help="network checkpoint for bevpf and retrieval (default: models/lite_demo.pt on a "
+                 "synthetic world, else models/lite_real.pt)"),
+        add("--out", type=Path, default=None, metavar="DIR", help="evaluation folder; required unless --merge"),
+        add("--seeds", type=int, default=1, metavar="K", help="seeds per particle-filter method (default: %(default)s)"),
+        add("--methods", type=_names, default=DEFAULT_METHODS, metavar="M1,M2,...",
+            help=f"methods, in report order (default: {','.join(DEFAULT_METHODS)}; known: {', '.join(METHODS)})"),
+        add("--splits", type=_names, default=None, metavar="S1,S2,...",
+            help="splits to evaluate (default: every split of the dataset)"),
+        add("--routes", type=_names, default=None, metavar="R1,R2,...",
+            help="only these recordings (default: every recording of the splits)"),
+        add("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+            help="override a config value, e.g. filter.tau_s=0.05 (repeatable)"),
+        add("--filter", default=None, metavar="CFG",
+            help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
+                 "defaults with the checkpoint's own settings)"),
+        add("--threads", type=int, default=None, metavar="N",
+            help="torch CPU threads of a one-process run (default: torch's choice; each of --workers K uses one)"),
+        add("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)"),
+        add("--frames", default=None, metavar="A:B", help="frame range of every route, Python slice (default: all)"),
+        add("--aerial-cache", choices=CACHE_POLICIES, default="reuse",
+            help="aerial feature reuse, as `bevpf run` (default: %(default)s)"),
+        add("--recovery", action="store_true",
+            help="bevpf with lost-track detection and recovery, as `bevpf run --recovery`"),
+        add("--target-ate", type=float, default=2.0, metavar="M",
+            help="the unseen-test ATE target in metres (default: %(default)s; 3 for the canopy world)"),
+        add("--workers", type=int, default=1, metavar="K",
+            help="run the runs on K processes of one torch thread each (default: %(default)s: in this one)"),
+        add("--shard", default=None, metavar="I/N",
+            help="run only shard I (1 … N) of N of the runs, into OUT/runs/, for a later --merge"),
+    ]
+    add("--merge", type=Path, default=None, metavar="OUT",
+        help="write the tables and figures of a sharded evaluation into OUT, from its shards' runs")
+    add("--from", dest="sources", type=Path, nargs="+", action="extend", default=[], metavar="DIR",
+        help="with --merge: the shards' evaluation folders (default: OUT, the shards shared it)")
+    add("--no-plot", action="store_true", help="no figures (neither per run nor of the evaluation)")
+    add("--quiet", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run, evaluation_options=tuple((a.option_strings[0], a.dest, a.default) for a in evaluation))
 
 
 def _command_line(args: argparse.Namespace) -> str:
@@ -110,6 +128,8 @@ def _command_line(args: argparse.Namespace) -> str:
     parts += ["--device", args.device, "--out", str(args.out)]
     if args.threads is not None:
         parts += ["--threads", str(args.threads)]
+    if args.workers != 1:
+        parts += ["--workers", str(args.workers)]
     return shlex.join(parts)
 
 
@@ -141,8 +161,21 @@ def run(args: argparse.Namespace) -> int:
     from app.paths import config_dir
     from bevpf_core.data.dataset import load_dataset
     from bevpf_core.localization.eval_report import write_report
-    from bevpf_core.localization.evaluate import EvalSpec, Targets, run_evaluation
+    from bevpf_core.localization.evaluate import EvalSpec, Shard, Targets, run_evaluation
 
+    if args.merge is not None:
+        return merge(args)
+    if args.sources:
+        raise ValueError("--from names the shards' folders of --merge OUT: give --merge too")
+    missing = [flag for flag, value in (("--manifest", args.manifest), ("--out", args.out)) if value is None]
+    if missing:
+        raise ValueError(f"{' and '.join(missing)} required (or --merge OUT to merge a sharded evaluation)")
+    shard = None if args.shard is None else Shard.parse(args.shard)
+    if args.workers < 1:
+        raise ValueError(f"--workers must be ≥ 1, got {args.workers}")
+    if args.workers > 1 and args.threads not in (None, 1):
+        raise ValueError(f"--threads {args.threads} with --workers {args.workers}: each worker runs on one "
+                         "torch thread; drop --threads")
     if not args.manifest.exists():
         raise FileNotFoundError(f"--manifest {args.manifest}: no such file")
     dataset = load_dataset(args.manifest)
@@ -178,10 +211,36 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     config = resolve_eval_config(args, dataset.map_path(dataset.recordings[0].map))
     result = run_evaluation(spec, config, args.out, targets=Targets(unseen_ate_m=args.target_ate),
-                            progress=not args.quiet, plot_runs=not args.no_plot)
+                            progress=not args.quiet, plot_runs=not args.no_plot, workers=args.workers, shard=shard)
+    c = result.run_count
+    runs = f"{c['planned']} runs ({c['ran']} run, {c['skipped']} already finished) in {result.wall_s:.0f} s"
+    if shard is not None:
+        print(f"shard {shard}: {runs} -> {args.out} (runs/, shards/{shard.marker_name})\n"
+              f"when all {shard.count} shards have finished: bevpf eval --merge {shlex.quote(str(args.out))} "
+              "(shards with --out folders of their own: bevpf eval --merge OUT --from DIR ...)")
+        return 0
     written = write_report(result, command=_command_line(args), plots=not args.no_plot)
     print(written["table_splits.md"].read_text(), end="")
+    print(f"\n{runs} -> {args.out} ({', '.join(sorted(written))})")
+    return 0
+
+
+def merge(args: argparse.Namespace) -> int:
+    """`bevpf eval --merge OUT [--from DIR ...]`: the tables and figures of a sharded evaluation."""
+    from app.paths import config_dir
+    from bevpf_core.localization.eval_report import write_report
+    from bevpf_core.localization.evaluate import merge_evaluation
+
+    given = [flag for flag, dest, default in args.evaluation_options if getattr(args, dest) != default]
+    if given:
+        raise ValueError(f"--merge {args.merge}: {', '.join(given)} do not apply: a merge takes the evaluation "
+                         "from its shards' markers (shards/shard-I-of-N.json)")
+    result = merge_evaluation(args.merge, args.sources, sources_dir=config_dir() / "sources")
+    command = shlex.join(["bevpf", "eval", "--merge", str(args.merge),
+                          *(["--from", *map(str, args.sources)] if args.sources else [])])
+    written = write_report(result, command=command, plots=not args.no_plot)
+    print(written["table_splits.md"].read_text(), end="")
     c = result.run_count
-    print(f"\n{c['planned']} runs ({c['ran']} run, {c['skipped']} already finished) in {result.wall_s:.0f} s "
-          f"-> {args.out} ({', '.join(sorted(written))})")
+    print(f"\n{c['planned']} runs merged ({c['ran']} run, {c['skipped']} already finished by the shards) "
+          f"in {result.wall_s:.0f} s -> {args.merge} ({', '.join(sorted(written))})")
     return 0

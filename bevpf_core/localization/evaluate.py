@@ -21,6 +21,17 @@ Every run's errors are computed from its ``trajectory.csv`` against the bag's gr
 
 `bevpf_core.localization.eval_report` writes the tables and figures.
 
+Across processes and machines (docs/evaluation.md):
+
+* ``run_evaluation(..., workers=K)`` runs the plan on K spawned processes of one torch thread each;
+  every run is seeded from its own `RunSpec`, so the results are those of a one-process run on one
+  thread, whatever the order the runs finish in;
+* ``run_evaluation(..., shard=Shard(i, n))`` runs only the shard's part of the plan (`shard_numbers`)
+  and leaves a marker ``shards/shard-<i>-of-<n>.json`` with what the merge needs (a shard's own
+  aggregates are partial: it writes no tables); `merge_evaluation` gathers every shard's runs (from
+  one shared folder or several), checks that each planned run is there exactly once with its
+  fingerprint and aggregates them as a one-process run would.
+
 Convention:
     Errors are in the map frame (UTM metres, headings in radians, reported in degrees where the name
     says `_deg`). "Seed k" is the seed of the particle filter's generator (`RunSpec.seed`).
@@ -31,9 +42,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
+import shutil
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -51,11 +66,14 @@ __all__ = [
     "ROUTE_METRICS",
     "SPLIT_METRICS",
     "EvalResult",
+    "EvalRunError",
     "EvalSpec",
     "MeanStd",
+    "MergeError",
     "PlannedRun",
     "RouteStats",
     "RunRecord",
+    "Shard",
     "SplitStats",
     "TargetCheck",
     "Targets",
@@ -64,9 +82,11 @@ __all__ = [
     "evaluate_targets",
     "file_sha256",
     "ground_truth_trajectory",
+    "merge_evaluation",
     "plan_runs",
     "run_evaluation",
     "select_routes",
+    "shard_numbers",
 ]
 
 DETERMINISTIC_METHODS: tuple[str, ...] = ("dead_reckoning", "gps")
@@ -78,6 +98,7 @@ ROUTE_METRICS: tuple[str, ...] = ("ate_rmse_m", "ate_median_m", "ate_max_m", "he
 SPLIT_METRICS: tuple[str, ...] = (*ROUTE_METRICS, "pooled_rmse_m", "worst_max_m")
 """Per split: the route metrics averaged over routes, the RMSE over every pose, the worst route's max."""
 EVAL_RUN_NAME = "eval_run.json"
+SHARDS_DIR_NAME = "shards"
 
 
 # ------------------------------------------------------------------------------------------------ spec
@@ -150,6 +171,28 @@ class EvalSpec:
             "stop": self.stop,
             "recovery": self.recovery,
         }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, sources_dir: Path | None = None) -> EvalSpec:
+        """The spec `to_dict` wrote; `sources_dir`, a property of the installation, is not in it."""
+
+        def names(key: str) -> tuple[str, ...] | None:
+            return None if data[key] is None else tuple(data[key])
+
+        return cls(
+            manifest_path=Path(data["manifest_path"]),
+            model_path=None if data["model_path"] is None else Path(data["model_path"]),
+            methods=tuple(data["methods"]),
+            splits=names("splits"),
+            routes=names("routes"),
+            seeds=int(data["seeds"]),
+            device=data["device"],
+            aerial_cache=data["aerial_cache"],
+            start=int(data["start"]),
+            stop=None if data["stop"] is None else int(data["stop"]),
+            recovery=bool(data["recovery"]),
+            sources_dir=sources_dir,
+        )
 
 
 def select_routes(dataset: Dataset, splits: Sequence[str] | None, routes: Sequence[str] | None) -> list[RecordingSpec]:
@@ -235,6 +278,67 @@ def plan_runs(
                 run_dir = out_dir / "runs" / route.name / method / f"seed{seed}"
                 plan.append(PlannedRun(route, method, seed, run_spec, configs[route.name], run_dir))
     return plan
+
+
+def shard_numbers(plan: Sequence[PlannedRun], count: int) -> list[int]:
+    """The shard (1 … `count`) of each run of `plan`, dealt out in turn method by method.
+
+    The runs are taken method by method (in the order the methods first appear in the plan, i.e.
+    `EvalSpec.methods`), each method's in plan order, and dealt to shards 1, 2, …, count, 1, 2, …; so
+    every shard gets its share of each method (the particle filters cost far more than dead
+    reckoning or GPS), and the assignment depends only on the plan.
+    """
+    methods = list(dict.fromkeys(run.method for run in plan))
+    order = sorted(range(len(plan)), key=lambda i: methods.index(plan[i].method))  # stable: plan order within
+    numbers = [0] * len(plan)
+    for position, i in enumerate(order):
+        numbers[i] = position % count + 1
+    return numbers
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Shard `index` of `count`: one part of an evaluation's plan (`shard_numbers`), for one process
+    or machine of a cluster job; `merge_evaluation` puts the parts together.
+
+    Attributes:
+        index: which part, 1 … count (1-based, as Slurm's ``--array=1-N``; a Kubernetes Indexed
+            Job's ``JOB_COMPLETION_INDEX`` counts from 0: give it + 1).
+        count: number of parts, ≥ 1.
+    """
+
+    index: int
+    count: int
+
+    def __post_init__(self) -> None:
+        if self.count < 1:
+            raise ValueError(f"--shard {self}: N must be ≥ 1")
+        if not 1 <= self.index <= self.count:
+            raise ValueError(f"--shard {self}: I must be in 1..N (shards are numbered from 1)")
+
+    @classmethod
+    def parse(cls, text: str) -> Shard:
+        """``"I/N"`` (e.g. ``"3/8"``) as a `Shard`.
+
+        Raises:
+            ValueError: not two whole numbers with a slash, N < 1, or I outside 1 … N.
+        """
+        match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+        if match is None:
+            raise ValueError(f"--shard {text!r}: expected I/N, e.g. 3/8 (shard I of N, I from 1)")
+        return cls(int(match[1]), int(match[2]))
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
+
+    @property
+    def marker_name(self) -> str:
+        """The file a finished shard leaves in ``<out>/shards/``, e.g. ``shard-3-of-8.json``."""
+        return f"shard-{self.index}-of-{self.count}.json"
+
+    def select(self, plan: Sequence[PlannedRun]) -> list[PlannedRun]:
+        """This shard's runs of `plan`, in plan order."""
+        return [run for run, number in zip(plan, shard_numbers(plan, self.count)) if number == self.index]
 
 
 def file_sha256(path: Path | str) -> str:
@@ -656,7 +760,7 @@ def evaluate_targets(
 
 @dataclass(frozen=True, eq=False)
 class EvalResult:
-    """The outcome of `run_evaluation`.
+    """The outcome of `run_evaluation` or `merge_evaluation`.
 
     Attributes:
         spec: the evaluation.
@@ -665,11 +769,14 @@ class EvalResult:
         dataset: the dataset.
         out_dir: the evaluation folder.
         routes: the evaluated recordings (manifest order).
-        records: one per run, in plan order.
+        records: one per run, in plan order (of a shard: its own runs only).
         ground_truth: route name → its ground truth.
         route_stats, split_stats, targets: the aggregates (see the module docstring).
-        wall_s: seconds this evaluation took (runs skipped as finished cost almost nothing).
+        wall_s: seconds this evaluation took (runs skipped as finished cost almost nothing; of a
+            merge: the merge's own).
         model_sha256: the checkpoint's SHA-256, or None without one.
+        run_count: runs "planned", "ran" and "skipped" as finished (of a shard: its own; of a merge:
+            the shards' counts summed).
     """
 
     spec: EvalSpec
@@ -687,40 +794,46 @@ class EvalResult:
     run_count: dict[str, int] = field(default_factory=dict)
 
 
-def run_evaluation(
-    spec: EvalSpec,
-    config: BevpfConfig,
-    out_dir: Path | str,
-    *,
-    targets: Targets = Targets(),
-    progress: bool = True,
-    plot_runs: bool = True,
-) -> EvalResult:
-    """Run (or resume) every planned run of an evaluation and aggregate the results.
+class EvalRunError(ValueError):
+    """Runs of an evaluation raised. The message names each run ("route_01/bevpf seed 1") with its
+    error; every other run went on and left its results, so the same evaluation run again runs only
+    the failed ones.
 
-    Args:
-        spec: the evaluation.
-        config: the resolved config of every run (`map.path` and `source` are replaced per recording
-            by the dataset's).
-        out_dir: the evaluation folder (``runs/`` is created in it).
-        targets: the targets to check.
-        progress: a tqdm bar over the runs (postfix: the current route / method / seed, the last ATE).
-        plot_runs: each run draws its ``trajectory.png``.
-
-    Returns:
-        The `EvalResult` (the tables and figures are `eval_report.write_report`'s).
-
-    Raises:
-        FileNotFoundError: no checkpoint.
-        DatasetError: a bad manifest (missing files, …), unknown recording or split names, a recording
-            without ground truth or that does not open (every such recording named at once).
-        ValueError: an error of a run.
+    Attributes:
+        failures: (run, its exception) of each failed run, in plan order.
     """
-    from tqdm import tqdm
 
-    from bevpf_core.localization.runner import localize
+    def __init__(self, failures: Sequence[tuple[PlannedRun, BaseException]]) -> None:
+        self.failures = tuple(failures)
+        lines = [f"  {_run_name(run)}: {type(exc).__name__}: {exc}" for run, exc in self.failures]
+        super().__init__(f"{len(lines)} run(s) failed (the other runs' results are kept: the same evaluation "
+                         "run again runs only these):\n" + "\n".join(lines))
 
-    t0 = time.perf_counter()
+
+class MergeError(ValueError):
+    """A sharded evaluation that cannot be merged: no shard markers, markers of different evaluations,
+    shards that did not finish, planned runs that no shard or more than one made (each named with the
+    shard that should have made it)."""
+
+
+def _run_name(run: PlannedRun) -> str:
+    return f"{run.route.name}/{run.method} seed {run.seed}"
+
+
+@dataclass(frozen=True, eq=False)
+class _Plan:
+    """An evaluation's checked inputs: the dataset, its selected routes and their ground truth, every
+    planned run, the checkpoint's SHA-256 (None without a network method)."""
+
+    dataset: Dataset
+    routes: list[RecordingSpec]
+    ground_truth: dict[str, Trajectory]
+    runs: list[PlannedRun]
+    model_sha256: str | None
+
+
+def _prepare(spec: EvalSpec, config: BevpfConfig, out_dir: Path) -> _Plan:
+    """Open the dataset, check every selected recording (all problems named at once) and plan the runs."""
     dataset = load_dataset(spec.manifest_path)
     if spec.model_path is not None and any(m in NETWORK_METHODS for m in spec.methods):
         if not Path(spec.model_path).is_file():
@@ -732,7 +845,6 @@ def run_evaluation(
     # One UTM zone; each map reprojected at the runs' resolution once (cached for the runs).
     geomaps = dataset.open_maps(list(dict.fromkeys(r.map for r in routes)), config.map)
 
-    out_dir = Path(out_dir)
     ground_truth: dict[str, Trajectory] = {}
     ranges: dict[str, tuple[int, int]] = {}
     problems = []
@@ -753,51 +865,316 @@ def run_evaluation(
                 log.close()
     if problems:
         raise DatasetError("\n".join(problems))
-    plan = plan_runs(spec, dataset, routes, config, out_dir, ranges)
+    runs = plan_runs(spec, dataset, routes, config, out_dir, ranges)
+    return _Plan(dataset, routes, ground_truth, runs, model_sha256)
 
-    records: list[RunRecord] = []
-    count = {"planned": len(plan), "ran": 0, "skipped": 0}
-    bar = tqdm(total=len(plan), desc=f"eval {dataset.name}", unit="run", disable=not progress)
+
+def _start_worker() -> None:
+    """A worker process's setup: one torch thread, so that K workers share K cores without waiting
+    on each other's OpenMP threads (and compute as a one-thread run does)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _execute(run: PlannedRun, fingerprint: Mapping[str, Any], plot: bool) -> float:
+    """Run one planned run into its folder and leave its ``eval_run.json``; returns its wall seconds.
+
+    The same here and in a worker process: the run's randomness is its `RunSpec.seed`'s alone.
+    """
+    from bevpf_core.localization.runner import localize
+
+    # No record until the run has finished: an interrupted run is never taken as finished.
+    (run.out_dir / EVAL_RUN_NAME).unlink(missing_ok=True)
+    start = time.perf_counter()
+    localize(run.run_spec, run.config, run.out_dir, progress=False, plot=plot)
+    wall_s = time.perf_counter() - start
+    (run.out_dir / EVAL_RUN_NAME).write_text(json.dumps({"fingerprint": fingerprint, "wall_s": wall_s}, indent=2))
+    return wall_s
+
+
+def _run_plan(
+    runs: Sequence[PlannedRun],
+    model_sha256: str | None,
+    ground_truth: Mapping[str, Trajectory],
+    *,
+    workers: int,
+    progress: bool,
+    plot_runs: bool,
+    desc: str,
+) -> tuple[list[RunRecord], dict[str, int]]:
+    """Skip the finished runs, run the others (here, or on `workers` spawned processes), record each.
+
+    Returns:
+        The records in `runs` order and the counts ("planned", "ran", "skipped").
+
+    Raises:
+        EvalRunError: after every other run finished, the runs that raised.
+    """
+    from tqdm import tqdm
+
+    fingerprints = [_fingerprint(run, model_sha256) for run in runs]
+    records: list[RunRecord | None] = [None] * len(runs)
+    failures: dict[int, BaseException] = {}
+    count = {"planned": len(runs), "ran": 0, "skipped": 0}
+    bar = tqdm(total=len(runs), desc=desc, unit="run", disable=not progress)
+
+    def finished(i: int, wall_s: float, skipped: bool) -> None:
+        run = runs[i]
+        records[i] = record = _record(run, ground_truth[run.route.name], wall_s, skipped=skipped)
+        count["skipped" if skipped else "ran"] += 1
+        bar.update(1)
+        bar.set_postfix_str(f"{_run_name(run)}: ATE {record.ate.rmse_m:.2f} m", refresh=False)
+
     try:
-        for run in plan:
-            bar.set_postfix_str(f"{run.route.name}/{run.method} seed {run.seed}", refresh=True)
-            fingerprint = _fingerprint(run, model_sha256)
+        pending = []
+        for i, (run, fingerprint) in enumerate(zip(runs, fingerprints)):
             done = _finished(run, fingerprint)
-            if done is not None:
-                record = _record(run, ground_truth[run.route.name], done["wall_s"], skipped=True)
-                count["skipped"] += 1
+            if done is None:
+                pending.append(i)
             else:
-                # No record until the run has finished: an interrupted run is never taken as finished.
-                (run.out_dir / EVAL_RUN_NAME).unlink(missing_ok=True)
-                start = time.perf_counter()
-                localize(run.run_spec, run.config, run.out_dir, progress=False, plot=plot_runs)
-                wall_s = time.perf_counter() - start
-                (run.out_dir / EVAL_RUN_NAME).write_text(
-                    json.dumps({"fingerprint": fingerprint, "wall_s": wall_s}, indent=2)
-                )
-                record = _record(run, ground_truth[run.route.name], wall_s, skipped=False)
-                count["ran"] += 1
-            records.append(record)
-            bar.update(1)
-            bar.set_postfix_str(
-                f"{run.route.name}/{run.method} seed {run.seed}: ATE {record.ate.rmse_m:.2f} m", refresh=False
-            )
+                finished(i, done["wall_s"], skipped=True)
+        if workers == 1:
+            for i in pending:
+                bar.set_postfix_str(_run_name(runs[i]), refresh=True)
+                try:
+                    wall_s = _execute(runs[i], fingerprints[i], plot_runs)
+                except Exception as exc:  # kept, and named in the EvalRunError at the end
+                    failures[i] = exc
+                else:
+                    finished(i, wall_s, skipped=False)
+        elif pending:
+            # Spawned, not forked: a forked child inherits torch's OpenMP and allocator state mid-use.
+            pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=get_context("spawn"),
+                                       initializer=_start_worker)
+            try:
+                futures = {pool.submit(_execute, runs[i], fingerprints[i], plot_runs): i for i in pending}
+                for future in as_completed(futures):
+                    i = futures[future]
+                    try:
+                        wall_s = future.result()
+                    except Exception as exc:  # kept, and named in the EvalRunError at the end
+                        failures[i] = exc
+                    else:
+                        finished(i, wall_s, skipped=False)
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
     finally:
         bar.close()
+    if failures:
+        first = min(failures)
+        raise EvalRunError([(runs[i], failures[i]) for i in sorted(failures)]) from failures[first]
+    return [r for r in records if r is not None], count
 
+
+def _result(spec: EvalSpec, config: BevpfConfig, plan: _Plan, out_dir: Path, records: list[RunRecord],
+            targets: Targets, t0: float, count: dict[str, int]) -> EvalResult:
     split_stats = aggregate_splits(records)
     return EvalResult(
         spec=spec,
         config=config,
-        dataset=dataset,
+        dataset=plan.dataset,
         out_dir=out_dir,
-        routes=routes,
+        routes=plan.routes,
         records=records,
-        ground_truth=ground_truth,
+        ground_truth=plan.ground_truth,
         route_stats=aggregate_routes(records),
         split_stats=split_stats,
         targets=evaluate_targets(split_stats, records, targets),
         wall_s=time.perf_counter() - t0,
-        model_sha256=model_sha256,
+        model_sha256=plan.model_sha256,
         run_count=count,
     )
+
+
+def run_evaluation(
+    spec: EvalSpec,
+    config: BevpfConfig,
+    out_dir: Path | str,
+    *,
+    targets: Targets = Targets(),
+    progress: bool = True,
+    plot_runs: bool = True,
+    workers: int = 1,
+    shard: Shard | None = None,
+) -> EvalResult:
+    """Run (or resume) every planned run of an evaluation, or of one shard of it, and aggregate the results.
+
+    Args:
+        spec: the evaluation.
+        config: the resolved config of every run (`map.path` and `source` are replaced per recording
+            by the dataset's).
+        out_dir: the evaluation folder (``runs/`` is created in it).
+        targets: the targets to check.
+        progress: a tqdm bar over the runs (postfix: the current or last finished route / method /
+            seed, the last ATE).
+        plot_runs: each run draws its ``trajectory.png``.
+        workers: 1 runs the runs in this process, on its torch threads; K > 1 on K spawned processes
+            of one torch thread each, whose numbers are those of a one-process run on one thread.
+        shard: run only this shard's runs (`Shard.select`) and leave the marker
+            ``shards/shard-<i>-of-<n>.json`` that `merge_evaluation` reads; None: every run.
+
+    Returns:
+        The `EvalResult` (the tables and figures are `eval_report.write_report`'s; a shard's holds
+        only its own runs: merge the shards for the evaluation's).
+
+    Raises:
+        FileNotFoundError: no checkpoint.
+        DatasetError: a bad manifest (missing files, …), unknown recording or split names, a recording
+            without ground truth or that does not open (every such recording named at once).
+        ValueError: `workers` < 1.
+        EvalRunError: runs that raised, each named (every other run finished and left its results).
+    """
+    if workers < 1:
+        raise ValueError(f"--workers must be ≥ 1, got {workers}")
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    plan = _prepare(spec, config, out_dir)
+    runs = plan.runs if shard is None else shard.select(plan.runs)
+    desc = f"eval {plan.dataset.name}" + ("" if shard is None else f" shard {shard}")
+    records, count = _run_plan(runs, plan.model_sha256, plan.ground_truth, workers=workers, progress=progress,
+                               plot_runs=plot_runs, desc=desc)
+    if shard is not None:
+        marker = {"shard": {"index": shard.index, "count": shard.count},
+                  **_identity(spec, config, targets, plan.model_sha256), "runs": count}
+        (out_dir / SHARDS_DIR_NAME).mkdir(parents=True, exist_ok=True)
+        (out_dir / SHARDS_DIR_NAME / shard.marker_name).write_text(json.dumps(marker, indent=2))
+    return _result(spec, config, plan, out_dir, records, targets, t0, count)
+
+
+# ----------------------------------------------------------------------------------------------- merge
+
+IDENTITY_KEYS = ("spec", "config", "targets", "model_sha256")
+"""What a shard marker records of its evaluation; the markers of one evaluation agree on all of it."""
+
+
+def _identity(spec: EvalSpec, config: BevpfConfig, targets: Targets, model_sha256: str | None) -> dict[str, Any]:
+    return json.loads(json.dumps({  # through JSON, as read back from a marker
+        "spec": spec.to_dict(),
+        "config": config.model_dump(mode="json"),
+        "targets": asdict(targets),
+        "model_sha256": model_sha256,
+    }))
+
+
+def _read_marker(path: Path) -> tuple[Shard, dict[str, Any]]:
+    what = "not a shard marker of `bevpf eval --shard`"
+    try:
+        marker = json.loads(path.read_text())
+        shard = Shard(int(marker["shard"]["index"]), int(marker["shard"]["count"]))
+        absent = [key for key in (*IDENTITY_KEYS, "runs") if key not in marker]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise MergeError(f"{path}: {what} ({type(exc).__name__}: {exc})") from None
+    if absent:
+        raise MergeError(f"{path}: {what} (no {', '.join(absent)})")
+    return shard, marker
+
+
+def merge_evaluation(
+    out_dir: Path | str,
+    sources: Sequence[Path | str] = (),
+    *,
+    sources_dir: Path | None = None,
+) -> EvalResult:
+    """Put a sharded evaluation together: every shard's runs in `out_dir`, aggregated as one run.
+
+    The evaluation (spec, config, targets, checkpoint) is the one the shards' markers record; they
+    must all record the same, and every shard 1 … N must have left its marker. Each planned run must
+    be found finished, with its fingerprint, in exactly one of `sources`; run folders found elsewhere
+    than `out_dir` are copied into ``out_dir/runs/`` (and the markers into ``out_dir/shards/``), so
+    `out_dir` ends as a one-process evaluation leaves it, with the same records, aggregates and
+    targets, number for number.
+
+    Args:
+        out_dir: the evaluation folder to write.
+        sources: the shards' evaluation folders (each with its ``runs/`` and ``shards/``); none:
+            `out_dir` alone (the shards shared it).
+        sources_dir: the folder of named source configs (`EvalSpec.sources_dir`; not in the markers).
+
+    Returns:
+        The `EvalResult` of the whole evaluation, for `eval_report.write_report` (`run_count`: the
+        shards' counts summed; `wall_s`: the merge's own seconds).
+
+    Raises:
+        MergeError: no marker in `sources`; markers of different evaluations or shard counts; shards
+            without a marker; planned runs that are missing (each named with the shard that should
+            have made it) or found in more than one source; a checkpoint that changed since.
+        DatasetError, FileNotFoundError: as `run_evaluation` (the merge reads the ground truth).
+    """
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    folders = list({Path(s).resolve(): Path(s) for s in sources}.values()) or [out_dir]
+    where = ", ".join(map(str, folders))
+    markers = {path: _read_marker(path) for folder in folders
+               for path in sorted((folder / SHARDS_DIR_NAME).glob("shard-*-of-*.json"))}
+    if not markers:
+        raise MergeError(f"no shard markers ({SHARDS_DIR_NAME}/shard-I-of-N.json) in {where}: run "
+                         "`bevpf eval --shard I/N` first, or name the shards' folders with --from")
+    (first_path, (first_shard, first)), *others = markers.items()
+    count = first_shard.count
+    seen = {first_shard.index: first_path}
+    for path, (shard, marker) in others:
+        if shard.count != count:
+            raise MergeError(f"{path} is shard {shard}, {first_path} shard {first_shard}: the shards of one "
+                             "evaluation have one N")
+        if shard.index in seen:
+            raise MergeError(f"shard {shard} left a marker in both {seen[shard.index]} and {path}: name each "
+                             "shard's folder once")
+        seen[shard.index] = path
+        differing = [key for key in IDENTITY_KEYS if marker[key] != first[key]]
+        if differing:
+            raise MergeError(f"{path} and {first_path} are shards of different evaluations "
+                             f"(they differ in {', '.join(differing)})")
+    spec = EvalSpec.from_dict(first["spec"], sources_dir=sources_dir)
+    config = BevpfConfig.model_validate(first["config"])
+    plan = _prepare(spec, config, out_dir)
+    if plan.model_sha256 != first["model_sha256"]:
+        raise MergeError(f"--model {spec.model_path}: the checkpoint changed since the shards ran "
+                         f"(SHA-256 {plan.model_sha256}, the shards': {first['model_sha256']})")
+
+    found: list[tuple[PlannedRun, Path, dict[str, Any]]] = []  # (run, the folder holding it, its eval_run.json)
+    missing, repeated = [], []
+    for run, number in zip(plan.runs, shard_numbers(plan.runs, count)):
+        fingerprint = _fingerprint(run, plan.model_sha256)
+        relative = run.out_dir.relative_to(out_dir)
+        hits = []
+        for folder in folders:
+            done = _finished(replace(run, out_dir=folder / relative), fingerprint)
+            if done is not None:
+                hits.append((folder, done))
+        name = f"{_run_name(run)} (shard {number}/{count})"
+        if len(hits) == 1:
+            found.append((run, *hits[0]))
+        elif hits:
+            repeated.append(f"  {name}: in {', '.join(str(folder) for folder, _ in hits)}")
+        else:
+            elsewhere = [str(folder) for folder in folders if (folder / relative / EVAL_RUN_NAME).is_file()]
+            missing.append(f"  {name}" + (f": in {', '.join(elsewhere)} made by another spec, config or checkpoint"
+                                          if elsewhere else ""))
+    problems = []
+    unfinished = sorted(set(range(1, count + 1)) - set(seen))
+    if unfinished:
+        problems.append(f"shard(s) {', '.join(f'{i}/{count}' for i in unfinished)} left no marker in {where} "
+                        "(not finished, or its folder not named with --from)")
+    if missing:
+        problems.append(f"{len(missing)} of the {len(plan.runs)} planned runs are missing:\n" + "\n".join(missing))
+    if repeated:
+        problems.append(f"{len(repeated)} run(s) found more than once (name each shard's folder once):\n"
+                        + "\n".join(repeated))
+    if problems:
+        raise MergeError(f"cannot merge into {out_dir}: " + "\n".join(problems))
+
+    for run, folder, _ in found:
+        source = folder / run.out_dir.relative_to(out_dir)
+        if source.resolve() != run.out_dir.resolve():
+            shutil.rmtree(run.out_dir, ignore_errors=True)
+            shutil.copytree(source, run.out_dir)
+    (out_dir / SHARDS_DIR_NAME).mkdir(parents=True, exist_ok=True)
+    for path in markers:
+        if path.parent.resolve() != (out_dir / SHARDS_DIR_NAME).resolve():
+            shutil.copyfile(path, out_dir / SHARDS_DIR_NAME / path.name)
+    records = [_record(run, plan.ground_truth[run.route.name], done["wall_s"], skipped=True) for run, _, done in found]
+    run_count = {"planned": len(plan.runs),
+                 "ran": sum(marker["runs"]["ran"] for _, marker in markers.values()),
+                 "skipped": sum(marker["runs"]["skipped"] for _, marker in markers.values())}
+    return _result(spec, config, plan, out_dir, records, Targets(**first["targets"]), t0, run_count)

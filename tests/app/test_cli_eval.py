@@ -1,8 +1,9 @@
 """`bevpf eval`: end to end on a generated world (dead reckoning and GPS; the tiny network with a
---filter file and --set), and its one-line argument errors with exit code 2."""
+--filter file and --set; shards merged), and its one-line argument errors with exit code 2."""
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 
@@ -123,3 +124,43 @@ def test_a_missing_bag_names_the_route_and_its_path(world, tmp_path, capsys):
 
 def test_the_command_spells_the_library_choices():
     assert eval_command.DEFAULT_METHODS == EvalSpec.__dataclass_fields__["methods"].default
+
+
+def test_shard_worker_and_merge_argument_errors_are_one_line(world, tmp_path, capsys):
+    base = ["eval", "--manifest", str(world / "dataset.yaml"), "--methods", "gps", "--out", str(tmp_path / "out")]
+    assert "--shard 3/2: I must be in 1..N" in _error(capsys, [*base, "--shard", "3/2"])
+    assert "--shard 0/2: I must be in 1..N" in _error(capsys, [*base, "--shard", "0/2"])
+    assert "--shard '1-2': expected I/N, e.g. 3/8" in _error(capsys, [*base, "--shard", "1-2"])
+    assert "--workers must be ≥ 1, got 0" in _error(capsys, [*base, "--workers", "0"])
+    assert "each worker runs on one torch thread" in _error(capsys, [*base, "--workers", "2", "--threads", "2"])
+    assert "--from names the shards' folders of --merge OUT" in _error(capsys, [*base, "--from", str(tmp_path)])
+    assert "--manifest required" in _error(capsys, ["eval", "--out", str(tmp_path / "out")])
+    line = _error(capsys, ["eval", "--merge", str(tmp_path / "out"), *base[1:3], "--seeds", "2"])
+    assert "--manifest, --seeds do not apply: a merge takes the evaluation from its shards' markers" in line
+    assert "no shard markers (shards/shard-I-of-N.json) in " in _error(capsys, ["eval", "--merge", str(tmp_path)])
+
+
+@pytest.mark.slow
+def test_shards_in_one_folder_merge_into_the_one_process_tables(world, tmp_path, capsys):
+    args = ["eval", "--manifest", str(world / "dataset.yaml"), "--methods", "dead_reckoning,gps", "--quiet",
+            "--no-plot"]
+    assert cli.main([*args, "--out", str(tmp_path / "one")]) == 0
+    shared = tmp_path / "shared"
+    capsys.readouterr()
+    for index in (1, 2):
+        assert cli.main([*args, "--out", str(shared), "--shard", f"{index}/2"]) == 0
+        assert capsys.readouterr().out.startswith(f"shard {index}/2: 2 runs (2 run, 0 already finished)")
+    assert not (shared / "summary.json").exists()
+    assert cli.main(["eval", "--merge", str(shared), "--quiet", "--no-plot"]) == 0
+    assert "4 runs merged (4 run, 0 already finished by the shards)" in capsys.readouterr().out
+
+    def numbers(out):
+        summary = json.loads((out / "summary.json").read_text())
+        with (out / "results.csv").open() as f:
+            rows = [{k: v for k, v in row.items() if k not in ("wall_s", "ms_per_frame", "run_dir")}
+                    for row in csv.DictReader(f)]
+        return rows, (out / "table_splits.csv").read_text(), {
+            k: v for k, v in summary.items() if k not in ("wall_s", "run_wall_s_total", "load_average", "command")}
+
+    assert numbers(shared) == numbers(tmp_path / "one")
+    assert json.loads((shared / "summary.json").read_text())["command"] == f"bevpf eval --merge {shared}"
