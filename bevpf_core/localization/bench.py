@@ -13,8 +13,10 @@ of a real frame; random image texture and orthophoto — latency does not depend
   reusing the crop (the steady state) and with a new crop per frame (the paper),
 
 as medians over `repeats` runs after `warmup` runs, synchronising CUDA around every timed call, with
-the number of CPU threads and the load average recorded. Peak memory is the memory the timed cached
-end-to-end frames add at their peak (CUDA: `max_memory_allocated`; CPU: the growth of the peak resident set).
+the number of CPU threads and the load average recorded. Peak memory (`peak_memory_mib`) is measured
+twice per N: what `repeats` calls of `BevPatchNet.score` add at their peak, which stays flat in N when
+the scoring's chunks keep the heap flat, and what the timed cached end-to-end frames add (CUDA:
+`max_memory_allocated`; CPU: the growth of the peak resident set).
 `check_targets` checks the latency targets (`TARGET_RATE`, `TARGET_SCALING`) on the end-to-end times;
 `write_bench` writes the result and those checks as JSON and Markdown.
 """
@@ -61,6 +63,7 @@ __all__ = [
     "bench_frame",
     "check_targets",
     "format_markdown",
+    "peak_memory_mib",
     "run_bench",
     "write_bench",
 ]
@@ -105,8 +108,9 @@ class BenchResult:
         valid_cell_frac: share of BEV cells with lifted points in the synthetic frame.
         modules_ms: module → median ms at `particle_counts[0]` (the Table III row).
         scaling: one dict per N: patch_sampler, scoring_head, resampling, frame_cached (end to end, aerial
-            reused), aerial_recomputed (crops encoded during those frames), peak_mib, and the sums
-            total_cached_ms / total_uncached_ms of the module medians.
+            reused), aerial_recomputed (crops encoded during those frames), score_peak_mib (the peak memory
+            `repeats` calls of `BevPatchNet.score` add), peak_mib (the peak memory the timed cached frames
+            add), and the sums total_cached_ms / total_uncached_ms of the module medians.
         frame_per_frame_ms: end-to-end median with a new aerial crop every frame, at `particle_counts[0]`.
         score_check_max_abs_diff: max |scores from the timed pieces − `BevPatchNet.score`| (sanity).
         environment: Python, torch, platform.
@@ -159,7 +163,7 @@ def _rss_kib(field_name: str) -> int:
     raise OSError(f"/proc/self/status has no {field_name}")
 
 
-def _peak_mib(fn: Callable[[], Any], device: torch.device) -> float:
+def peak_memory_mib(fn: Callable[[], Any], device: torch.device) -> float:
     """Peak memory `fn` adds while it runs, MiB.
 
     CUDA: the peak of `max_memory_allocated` above what was allocated before. CPU (Linux): the growth of
@@ -253,17 +257,18 @@ def _timed_score(
     chunk = _chunk_size(net, scored, F_aerial, device)
     _sync(device)
     sampler_s, head_s = time.perf_counter() - t0, 0.0
-    scores = []
+    scores = F_aerial.new_empty(A.shape[:2])  # one output, as `score_poses` (it keeps the heap flat)
     for start in range(0, poses.shape[0], chunk):
+        part = slice(start, start + chunk)
         t0 = time.perf_counter()
-        samples = sample_cells(F_aerial, affine_grid_points(A[:, start : start + chunk], scored.cells))
+        samples = sample_cells(F_aerial, affine_grid_points(A[:, part], scored.cells))
         _sync(device)
         t1 = time.perf_counter()
-        scores.append(cosine_head(samples, scored.G_unit, scored.weight))
+        scores[:, part] = cosine_head(samples, scored.G_unit, scored.weight)
         _sync(device)
         sampler_s += t1 - t0
         head_s += time.perf_counter() - t1
-    return torch.cat(scores, dim=1)[0], sampler_s, head_s
+    return scores[0], sampler_s, head_s
 
 
 def _median_stages_ms(
@@ -372,7 +377,14 @@ def run_bench(
             scores, sampler_ms, head_ms = _median_stages_ms(
                 lambda: _timed_score(net, bev, F_aerial, T_local_feat, poses, device), repeats, warmup
             )
-            check = max(check, float((scores - net.score(bev, F_aerial, poses, T_local_feat)).abs().max()))
+            reference: dict[str, Tensor] = {}
+
+            def score_repeatedly() -> None:
+                for _ in range(repeats):
+                    reference["scores"] = net.score(bev, F_aerial, poses, T_local_feat)
+
+            score_peak = peak_memory_mib(score_repeatedly, device)
+            check = max(check, float((scores - reference["scores"]).abs().max()))
 
             def resample() -> Tensor:
                 idx = systematic_resample(log_w, generator)
@@ -394,6 +406,7 @@ def run_bench(
             "total_uncached_ms": ground_ms + modules["aerial_encoder"] + sampler_ms + head_ms + resample_ms,
             "frame_cached": frame_ms,
             "aerial_recomputed": recomputed,
+            "score_peak_mib": score_peak,
             "peak_mib": peak,
         }
         scaling.append(row)
@@ -456,7 +469,7 @@ def _end_to_end(
         step()
     before = model.cache.stats.computed
     timed: dict[str, float] = {}
-    peak = _peak_mib(lambda: timed.setdefault("ms", _median_ms(step, device, repeats, 0)), device)
+    peak = peak_memory_mib(lambda: timed.setdefault("ms", _median_ms(step, device, repeats, 0)), device)
     recomputed = (model.cache.stats.computed - before) / repeats
     return timed["ms"], recomputed, peak
 
@@ -558,22 +571,23 @@ def format_markdown(result: BenchResult) -> str:
         "## Scaling with N",
         "",
         "| N | patch sampler ms | scoring head ms | resampling ms | frame (cached) ms | Hz | × N0 | crops/frame "
-        "| peak MiB |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| scoring peak MiB | frame peak MiB |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in result.scaling:
         lines.append(
             f"| {row['num_particles']} | {row['patch_sampler']:.1f} | {row['scoring_head']:.1f} | "
             f"{row['resampling']:.2f} | {row['frame_cached']:.1f} | {1e3 / row['frame_cached']:.2f} | "
             f"{row['frame_cached'] / first['frame_cached']:.2f} | {row['aerial_recomputed']:.2f} | "
-            f"{row['peak_mib']:.1f} |"
+            f"{row['score_peak_mib']:.1f} | {row['peak_mib']:.1f} |"
         )
     lines += [
         "",
         f"Scores from the timed sampler + head agree with `BevPatchNet.score` to "
         f"{result.score_check_max_abs_diff:.1e}. 'frame' = `LearnedObservationModel.observe` + "
-        "`ParticleFilter.step` (preprocessing, ground branch, aerial cache, scoring, filter); peak = "
-        "the memory the timed cached frames add (CUDA: allocated tensors; CPU: growth of the peak resident set).",
+        "`ParticleFilter.step` (preprocessing, ground branch, aerial cache, scoring, filter); peaks = the "
+        f"memory {result.repeats} calls of `BevPatchNet.score` and the timed cached frames add (CUDA: allocated "
+        "tensors; CPU: growth of the peak resident set).",
         "",
     ]
     return "\n".join(lines)

@@ -21,6 +21,18 @@ of 128², D = 16, 1 torch thread, 2-core Xeon with 2 MiB of L2 per core): at N =
 (~980 particles) took 82 000 minor page faults and 118 ms of system time per call, 2 MiB chunks
 (7 particles) none; 256 MiB chunks cost 200 ms at N = 1024 and 1.6–3 s at N = 8192 (superlinear),
 2 MiB chunks ≈ 50–65 µs per particle at every N (sampling ≈ 27 µs, cosine head ≈ 19 µs, grid ≈ 3 µs).
+
+Why nothing a chunk allocates outlives it: below the mmap threshold glibc serves a chunk's tensors
+from its heap, each 64-byte-aligned block cut from a free one larger by the alignment. A small
+allocation left alive after a chunk — its scores kept in a list, or its `torch.utils.checkpoint` graph
+node — settles in the hole the chunk's freed temporaries leave, the next chunk's temporaries no longer
+fit there, and the heap grows by up to a chunk's working memory per chunk and stays resident once
+freed. So the chunks write into one output allocated before the loop (`_score_chunks`), and under
+autograd one graph node checkpoints them all (`_CheckpointedScores`). Measured on the lite model at
+N = 4096 (the bench frame, 1 torch thread, 10 calls in a fresh process): forward + backward raised the
+peak resident set by 214 MiB with a checkpoint per chunk (up to 580 MiB in other runs), by 14 MiB
+now; inference by 3 MiB either way there, but on a fresh heap (N = 1024, 2 calls) by 70–80 MiB with a
+list of chunk scores and by 1 MiB now (`tests/networks/test_scoring.py`).
 """
 
 from __future__ import annotations
@@ -31,7 +43,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.utils.checkpoint import checkpoint
+from torch.autograd.function import once_differentiable
 
 from bevpf_core.networks.patch_sampler import affine_grid_points, pose_grid_affines
 
@@ -140,8 +152,64 @@ def cosine_head(samples: Tensor, G_unit: Tensor, weight: Tensor) -> Tensor:
     return ((dot / norm) @ weight[:, :, None])[..., 0]  # weighted sum over cells as one batched mat-vec
 
 
-def _score_chunk(F_aerial: Tensor, grid: Tensor, G_unit: Tensor, weight: Tensor) -> Tensor:
-    return cosine_head(sample_cells(F_aerial, grid), G_unit, weight)
+def _score_chunk(F_aerial: Tensor, A: Tensor, cells: Tensor, G_unit: Tensor, weight: Tensor) -> Tensor:
+    return cosine_head(sample_cells(F_aerial, affine_grid_points(A, cells)), G_unit, weight)
+
+
+def _score_chunks(F_aerial: Tensor, A: Tensor, cells: Tensor, G_unit: Tensor, weight: Tensor, chunk: int) -> Tensor:
+    """(B, N) scores of the N poses' affines A (B, N, 2, 3), `chunk` poses at a time, without autograd.
+
+    Each chunk writes into one output allocated before the loop, so nothing a chunk allocates outlives
+    it (see the module docstring for why that keeps the heap flat).
+    """
+    scores = weight.new_empty(A.shape[:2])
+    for start in range(0, A.shape[1], chunk):
+        part = slice(start, start + chunk)
+        scores[:, part] = _score_chunk(F_aerial, A[:, part], cells, G_unit, weight)
+    return scores
+
+
+class _CheckpointedScores(torch.autograd.Function):
+    """`_score_chunks` under autograd, with activation checkpointing: the forward pass keeps only its
+    inputs, and the backward pass recomputes one chunk at a time and accumulates its gradients into
+    buffers allocated once.
+
+    One graph node for all chunks: a `torch.utils.checkpoint` per chunk leaves that chunk's output and
+    graph node alive after its freed temporaries, which fragments the heap as a list of chunk outputs
+    does (module docstring). Not twice differentiable.
+    """
+
+    @staticmethod
+    def forward(ctx, F_aerial: Tensor, A: Tensor, cells: Tensor, G_unit: Tensor, weight: Tensor, chunk: int) -> Tensor:
+        ctx.save_for_backward(F_aerial, A, cells, G_unit, weight)
+        ctx.chunk = chunk
+        return _score_chunks(F_aerial, A, cells, G_unit, weight, chunk)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_scores: Tensor) -> tuple[Tensor | None, ...]:
+        F_aerial, A, cells, G_unit, weight = ctx.saved_tensors
+        need_F, need_A, _, need_G, need_w = ctx.needs_input_grad[:5]
+        grad_F, grad_A, grad_G, grad_w = (
+            torch.zeros_like(t) if need else None
+            for t, need in ((F_aerial, need_F), (A, need_A), (G_unit, need_G), (weight, need_w))
+        )
+        # Detached leaves, so that each chunk's recomputed graph ends at them.
+        F_leaf, G_leaf, w_leaf = (
+            t.detach().requires_grad_(need) for t, need in ((F_aerial, need_F), (G_unit, need_G), (weight, need_w))
+        )
+        for start in range(0, A.shape[1], ctx.chunk):
+            part = slice(start, start + ctx.chunk)
+            A_leaf = A[:, part].detach().requires_grad_(need_A)  # the chunk's rows only
+            with torch.enable_grad():
+                chunk_scores = _score_chunk(F_leaf, A_leaf, cells, G_leaf, w_leaf)
+            targets = (grad_F, None if grad_A is None else grad_A[:, part], grad_G, grad_w)
+            leaves = (F_leaf, A_leaf, G_leaf, w_leaf)
+            wanted = [(leaf, target) for leaf, target in zip(leaves, targets, strict=True) if target is not None]
+            chunk_grads = torch.autograd.grad(chunk_scores, [leaf for leaf, _ in wanted], grad_scores[:, part])
+            for (_, target), grad in zip(wanted, chunk_grads, strict=True):
+                target += grad
+        return grad_F, grad_A, None, grad_G, grad_w, None
 
 
 def chunk_size_for_budget(
@@ -215,7 +283,6 @@ def score_poses(
         raise ValueError(f"poses_local must be (B={batch}, N, 3), got {tuple(poses_local.shape)}")
     scored = scored_cells(G, C_logits, valid, normalization, dtype=F_aerial.dtype)
     A = pose_grid_affines(poses_local, T_local_feat, F_aerial.shape[-2:], (bev_h, bev_w), res_m_per_px)  # (B, N, 2, 3)
-    recompute = torch.is_grad_enabled() and any(t.requires_grad for t in (G, C_logits, F_aerial))
     chunk = chunk_size_for_budget(
         memory_budget_bytes,
         batch=batch,
@@ -224,13 +291,7 @@ def score_poses(
         element_size=F_aerial.element_size(),
         device=F_aerial.device,
     )
-    scores = []
-    for start in range(0, poses_local.shape[1], chunk):
-        grid = affine_grid_points(A[:, start : start + chunk], scored.cells)  # (B, n, V, 2)
-        if recompute:
-            scores.append(
-                checkpoint(_score_chunk, F_aerial, grid, scored.G_unit, scored.weight, use_reentrant=False)
-            )
-        else:
-            scores.append(_score_chunk(F_aerial, grid, scored.G_unit, scored.weight))
-    return torch.cat(scores, dim=1) if scores else G.new_zeros(batch, 0)
+    inputs = (F_aerial, A, scored.cells, scored.G_unit, scored.weight)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+        return _CheckpointedScores.apply(*inputs, chunk)
+    return _score_chunks(*inputs, chunk)

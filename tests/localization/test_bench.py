@@ -36,10 +36,14 @@ def test_bench_cli_writes_json_and_markdown(tmp_path, capsys):
         for key in ("patch_sampler", "scoring_head", "resampling", "frame_cached", "total_cached_ms"):
             assert math.isfinite(row[key]) and row[key] > 0
         assert row["total_uncached_ms"] > row["total_cached_ms"]
+        assert 0 <= row["score_peak_mib"] < 64  # a few chunks' working memory, not a heap that grew
     assert data["score_check_max_abs_diff"] < 1e-5  # the timed pieces compute BevPatchNet.score
     assert 0.0 < data["valid_cell_frac"] < 0.5
     markdown = (out / "bench.md").read_text()
-    sections = ("## Targets", "Ground encoder", "BEV mapper", "Scoring head", "Resampling", "Scaling with N", "| 16 |")
+    sections = (
+        "## Targets", "Ground encoder", "BEV mapper", "Scoring head", "Resampling", "Scaling with N", "| 16 |",
+        "scoring peak MiB",
+    )
     for text in sections:
         assert text in markdown
     # N = 8, 16 measure neither target's particle counts: both say so rather than pass.
@@ -54,7 +58,7 @@ def bench_result(model: str, frame_ms: dict[int, float]) -> BenchResult:
     modules = dict.fromkeys(MODULES, 1.0)
     scaling = [
         dict(num_particles=n, patch_sampler=1.0, scoring_head=1.0, resampling=1.0, total_cached_ms=ms,
-             total_uncached_ms=ms + 1, frame_cached=ms, aerial_recomputed=0.0, peak_mib=1.0)
+             total_uncached_ms=ms + 1, frame_cached=ms, aerial_recomputed=0.0, score_peak_mib=1.0, peak_mib=1.0)
         for n, ms in frame_ms.items()
     ]
     return BenchResult(model=model, params_m=1.0, score_budget_mib=256.0, score_chunk=7, device="cpu", threads=1,

@@ -1,12 +1,17 @@
-"""Particle scoring: the formula, the two normalisations, the valid-cell gather, chunking, gradients and
-working memory."""
+"""Particle scoring: the formula, the two normalisations, the valid-cell gather, chunking, gradients,
+working memory and the resident set."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from bevpf_core.localization.bench import peak_memory_mib
 from bevpf_core.networks.patch_sampler import feature_transform, sample_patches
 from bevpf_core.networks.scoring import CPU_CHUNK_BYTES, chunk_size_for_budget, score_poses, scored_cells
 
@@ -144,12 +149,13 @@ def test_true_pose_scores_highest():
     assert scores.topk(2).values[1] < 0.9
 
 
-def test_gradients_through_the_recomputed_chunks_equal_the_formula():
+@pytest.mark.parametrize("wrt", [("G", "C_logits", "F_aerial"), ("G", "poses_local"), ("poses_local",)])
+def test_gradients_through_the_recomputed_chunks_equal_the_formula(wrt):
     inp = small_inputs()
     inp["F_aerial"][..., :6, :] = 0  # a blank strip inside the crop: zero samples must not give NaN gradients
-    for key in ("G", "C_logits", "F_aerial"):
+    for key in wrt:
         inp[key] = inp[key].clone().requires_grad_(True)
-    leaves = [inp["G"], inp["C_logits"], inp["F_aerial"]]
+    leaves = [inp[key] for key in wrt]
     budget = 3 * per_particle_bytes(inp, "valid_cells")  # 13 chunks, each recomputed in backward
     got = torch.autograd.grad(score_poses(**inp, memory_budget_bytes=budget).square().sum(), leaves)
     want = torch.autograd.grad(reference_scores(inp, "valid_cells").square().sum(), leaves)
@@ -219,3 +225,40 @@ def test_working_memory_stays_within_the_budget_at_the_paper_size(peak_cpu_bytes
     assert all_patches > 10 * (chunk_bytes + frame_bytes)
     # The probe sees the chunk's tensors and the frame's constants, and only those.
     assert 0.25 * chunk_bytes < peak < 1.25 * (chunk_bytes + frame_bytes)
+
+
+def scoring_peak_mib(with_grad: bool, num: int) -> float:
+    """How far 2 calls of `score_poses` on N = `num` particles raise the peak resident set (MiB), at the
+    lite shape: ~1 640 scored cells of 128², D = 16, a 96² map, 7 particles (1.9 MiB) per chunk; with
+    gradients into G, C and F or without. One call on 8 particles before makes the one-off allocations
+    of a first call (thread pools, kernel tables)."""
+    torch.set_num_threads(1)
+    inputs = small_inputs(batch=1, num=num, channels=16, bev=128, feat=96)
+    inputs["valid"] = torch.rand(1, 1, 128, 128, generator=torch.Generator().manual_seed(1)) < 0.1
+    leaves = [inputs[key].requires_grad_(with_grad) for key in ("G", "C_logits", "F_aerial")]
+
+    def score(poses_local: torch.Tensor) -> None:
+        with torch.set_grad_enabled(with_grad):
+            scores = score_poses(**{**inputs, "poses_local": poses_local})
+            if with_grad:
+                torch.autograd.grad(scores.sum(), leaves)
+
+    score(inputs["poses_local"][:, :8])
+    return peak_memory_mib(lambda: [score(inputs["poses_local"]) for _ in range(2)], torch.device("cpu"))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the resident set from /proc")
+def test_scoring_many_chunks_keeps_the_resident_set_flat():
+    """1024 particles in 147 chunks raise the peak resident set by about one chunk's working memory (and,
+    under autograd, the gradients' buffers), with or without gradients. A per-chunk result kept alive
+    between the chunks' freed temporaries (a list of chunk scores, a `torch.utils.checkpoint` node per
+    chunk) fragments glibc's heap, which then grows by up to a chunk per chunk: 60–80 MiB here, each way.
+    Measured in a fresh interpreter (inference first, then autograd), since the heap an earlier test
+    left behind can hide the growth."""
+    code = (
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import test_scoring; "
+        "print(test_scoring.scoring_peak_mib(False, 1024), test_scoring.scoring_peak_mib(True, 1024))"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
+    inference_mib, autograd_mib = (float(v) for v in run.stdout.split()[-2:])
+    assert inference_mib < 16 and autograd_mib < 16
