@@ -877,6 +877,25 @@ def _start_worker() -> None:
     torch.set_num_threads(1)
 
 
+_NETWORKS: dict[tuple[str, int, str], Any] = {}
+"""This process's loaded checkpoints, by (path, mtime, device): a process (the parent or a worker) loads
+each checkpoint once for all its runs."""
+
+
+def _network(run_spec: RunSpec) -> Any:
+    """The run's network from this process's `_NETWORKS` (loaded on first use); None for methods without."""
+    if run_spec.method not in ("bevpf", "retrieval") or run_spec.model_path is None or not Path(run_spec.model_path).is_file():
+        return None  # localize says what is wrong
+    from bevpf_core.training.checkpoint import load_checkpoint
+
+    path = Path(run_spec.model_path).resolve()
+    key = (str(path), path.stat().st_mtime_ns, str(run_spec.device))
+    if key not in _NETWORKS:
+        _NETWORKS.clear()  # one checkpoint per evaluation: keep only the latest
+        _NETWORKS[key] = load_checkpoint(path, run_spec.device)[0]
+    return _NETWORKS[key]
+
+
 def _execute(run: PlannedRun, fingerprint: Mapping[str, Any], plot: bool) -> float:
     """Run one planned run into its folder and leave its ``eval_run.json``; returns its wall seconds.
 
@@ -887,7 +906,7 @@ def _execute(run: PlannedRun, fingerprint: Mapping[str, Any], plot: bool) -> flo
     # No record until the run has finished: an interrupted run is never taken as finished.
     (run.out_dir / EVAL_RUN_NAME).unlink(missing_ok=True)
     start = time.perf_counter()
-    localize(run.run_spec, run.config, run.out_dir, progress=False, plot=plot)
+    localize(run.run_spec, run.config, run.out_dir, progress=False, plot=plot, net=_network(run.run_spec))
     wall_s = time.perf_counter() - start
     (run.out_dir / EVAL_RUN_NAME).write_text(json.dumps({"fingerprint": fingerprint, "wall_s": wall_s}, indent=2))
     return wall_s

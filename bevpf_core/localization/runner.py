@@ -800,6 +800,7 @@ def localize(
     *,
     progress: bool = True,
     plot: bool = True,
+    net: Any = None,
 ) -> RunSummary:
     """Run one method on one log and write the run folder.
 
@@ -814,6 +815,8 @@ def localize(
         out_dir: the run folder (created).
         progress: show a tqdm progress bar.
         plot: write the PNG.
+        net: the network already loaded from `spec.model_path` on `spec.device` (`load_checkpoint`),
+            for a caller that runs many runs with one checkpoint; None: loaded here.
 
     Returns:
         The `RunSummary`.
@@ -836,15 +839,17 @@ def localize(
         raise FileNotFoundError(f"--log {log_path}: no such recording")
     if spec.init == "global" and spec.method != "bevpf":
         raise ValueError(f"--init global needs --method bevpf (got {spec.method})")
-    net = None
-    if spec.method in ("bevpf", "retrieval"):
+    if spec.method not in ("bevpf", "retrieval"):
+        net = None
+    else:
         if spec.model_path is None:
             raise ValueError(f"--method {spec.method} needs a trained network: give --model CKPT")
         if not Path(spec.model_path).is_file():
             raise FileNotFoundError(f"--model {spec.model_path}: no such checkpoint")
-        from bevpf_core.training.checkpoint import load_checkpoint
+        if net is None:
+            from bevpf_core.training.checkpoint import load_checkpoint
 
-        net, info = load_checkpoint(spec.model_path, spec.device)
+            net, _ = load_checkpoint(spec.model_path, spec.device)
         # Inference-only settings of the config's model section apply; the architecture is the checkpoint's.
         net.config = net.config.model_copy(
             update={
