@@ -3,8 +3,10 @@
 `MapScene(server, session)` draws, in the map-local frame (UTM − `GeoMap.origin_utm`; x east, y north,
 z up, metres):
 
-- the orthophoto north-up on the ground (z = 0), as JPEG tiles of at most 4096 px: a static layer of
-  the shared scene, sent once to each browser when it connects;
+- the orthophoto north-up on the ground (z = 0), at any map size (`app.console.map_tiles`): the whole
+  map once, small (a base layer of the shared scene, sent to each browser when it connects), and per
+  browser the tiles its view needs at the level that matches its zoom, read on demand from the map's
+  pyramid;
 - per browser (viser's client-scoped scene, so each browser gets only what it shows, at its own
   rate): the particles as ONE point cloud coloured by weight (`panels.weight_colors`) and heading
   ticks for the heaviest ones (one line-segments node); the estimate with its heading and its 2σ
@@ -27,15 +29,17 @@ iframe to the page). Layers switched off are not sent at all; tracks are sent in
 go out again; unchanged properties are never re-sent (viser compares them).
 
 One render thread draws: snapshots from `session.subscribe` replace each other (only the newest is
-drawn), each browser's view when it is due; one probe thread per browser waits for its answers.
+drawn), each browser's view when it is due; one probe thread per browser waits for its answers, and
+one loader thread per browser sends its orthophoto tiles (`OrthophotoLayer`).
 
 Operator initialisation works as RViz's "2D Pose Estimate": arm the tool, press on the map where the
 robot is (the position) and drag towards where it faces (the heading); a preview arrow with the 2σ
 spread circle follows the pointer; on release the scene submits `Initialise` to the session with the
 spread of the live filter parameters (`init_sigma_xy_m`, `init_sigma_yaw_rad`, which the page sets).
-The gesture uses viser's scene-node drag on the orthophoto tiles: its start is the ray hit on the
-tile (on the ground), its end the pointer on the camera-parallel plane through that hit, brought down
-to the ground along the camera ray (`ray_to_ground`), so a tilted view places the pose correctly too.
+The gesture uses viser's scene-node drag on the orthophoto (base layer and tiles): its start is the
+ray hit on the orthophoto, its end the pointer on the camera-parallel plane through that hit, both
+brought down to the ground along the camera ray (`ray_to_ground`; coarser levels lie a hair below the
+ground), so a tilted view places the pose correctly too.
 
 Convention:
     Cameras as viser reports them: `wxyz` rotates OpenCV camera coordinates (x right, y down, z forward)
@@ -61,6 +65,7 @@ import viser
 from viser import _messages as _viser_messages  # RunJavascriptMessage (see `_report_to_page`)
 
 from app.console.bandwidth import LINK_PROBE_KEY, LinkMonitor
+from app.console.map_tiles import OrthophotoLayer
 from app.console.panels import weight_colors, weight_ramp
 from app.console.session import Initialise
 
@@ -452,8 +457,9 @@ class MapScene:
         session: the `ConsoleSession`: `geomap`, `snapshot()`, `subscribe(callback)`, `submit(command)`.
         max_rate_hz: the most map updates a second a browser can ask for.
         default_rate_hz: what a browser gets until it asks otherwise.
-        tile_px: side of the orthophoto tiles (≤ 4096, the texture limit of common GPUs).
-        max_display_px: the orthophoto is downsampled for display when its longer side exceeds this.
+        tile_px: side of the orthophoto's tiles, in the pixels of their level.
+        base_px: the orthophoto's base layer (the whole map, sent to every browser) fits this on its
+            longer side (≤ 4096, the texture limit of common GPUs).
         top_particles: particles that get a heading tick (the heaviest).
         track_chunk_frames: frames per track chunk (see `chunk_slices`).
         probe_timeout_s: how long an update waits for its lag probe's answer before the next may go.
@@ -462,6 +468,7 @@ class MapScene:
     Attributes:
         last_click: the last click on the map (`ClickInfo`), or None.
         pose_tool_armed: the "2D Pose Estimate" tool waits for a drag.
+        orthophoto: the `OrthophotoLayer` of the session's map.
     """
 
     def __init__(
@@ -471,16 +478,14 @@ class MapScene:
         *,
         max_rate_hz: float = 10.0,
         default_rate_hz: float = 5.0,
-        tile_px: int = 2048,
-        max_display_px: int = 8192,
+        tile_px: int = 512,
+        base_px: int = 1024,
         top_particles: int = 20,
         track_chunk_frames: int = 32,
         probe_timeout_s: float = 3.0,
         degraded_rtt_s: float = 0.5,
         recovered_rtt_s: float = 0.25,
     ) -> None:
-        if not 0 < tile_px <= 4096:
-            raise ValueError(f"tile_px must be in (0, 4096], got {tile_px}")
         if not 0 < default_rate_hz <= max_rate_hz:
             raise ValueError(f"need 0 < default_rate_hz ≤ max_rate_hz, got {default_rate_hz}, {max_rate_hz}")
         if track_chunk_frames < 1 or not probe_timeout_s > 0:
@@ -492,7 +497,7 @@ class MapScene:
         self.max_rate_hz = float(max_rate_hz)
         self.default_rate_hz = float(default_rate_hz)
         self.tile_px = int(tile_px)
-        self.max_display_px = int(max_display_px)
+        self.base_px = int(base_px)
         self.top_particles = int(top_particles)
         self.track_chunk_frames = int(track_chunk_frames)
         self.probe_timeout_s = float(probe_timeout_s)
@@ -509,7 +514,7 @@ class MapScene:
         self._geometry_cache: _Geometry | None = None
         self._drag_start: np.ndarray | None = None
         self._geomap: Any = None
-        self._tiles: list[viser.ImageHandle] = []
+        self.orthophoto: OrthophotoLayer | None = None
 
         server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False, brand_color=(56, 189, 248))
         server.scene.set_up_direction("+z")
@@ -538,6 +543,7 @@ class MapScene:
         self._thread.join(timeout=5.0)
         for thread in self._probe_threads:
             thread.join(timeout=1.0)
+        self.orthophoto.close()
 
     def view(self, client_id: int) -> ClientView | None:
         """The view of a connected browser (by viser client id), or None."""
@@ -714,6 +720,7 @@ class MapScene:
             self._probe_threads = [t for t in self._probe_threads if t.is_alive()] + [thread]
             self._wake.notify_all()
         thread.start()
+        self.orthophoto.add_client(client)  # after the view is listed: see `_load_map`
 
     def _on_client_disconnect(self, client: viser.ClientHandle) -> None:
         with self._wake:
@@ -721,6 +728,7 @@ class MapScene:
             if view is not None:
                 view.closed = True
                 view.probe_wanted.set()
+        self.orthophoto.remove_client(client.client_id)
 
     def _make_view_nodes(self, view: ClientView) -> None:
         """The browser's own (client-scoped) nodes, hidden until the first update."""
@@ -787,38 +795,22 @@ class MapScene:
         self._click_mark = lines("/tool/click", COLORS["click"], 2.0)
 
     def _load_map(self, geomap: Any) -> None:
-        """(Re)send the orthophoto tiles (once per map; viser replays them to each browser that connects)."""
-        for tile in self._tiles:
-            tile.remove()
-        self._tiles = []
+        """Show a map: its orthophoto layer (replacing the previous map's) and the initial camera."""
         self._geomap = geomap
         self._geometry_cache = None
-        image = geomap.full_raster()[0]
-        height, width = image.shape[:2]
-        step = max(1, math.ceil(max(height, width) / self.max_display_px))  # display decimation
-        res = geomap.res_m_per_px
-        for r0 in range(0, height, self.tile_px * step):
-            for c0 in range(0, width, self.tile_px * step):
-                r1, c1 = min(r0 + self.tile_px * step, height), min(c0 + self.tile_px * step, width)
-                tile = np.ascontiguousarray(image[r0:r1:step, c0:c1:step])
-                center = geomap.pixel_to_local(np.array([(c0 + c1) / 2.0, (r0 + r1) / 2.0]))
-                handle = self.server.scene.add_image(
-                    f"/map/tile_{r0}_{c0}",
-                    tile,
-                    (c1 - c0) * res,
-                    (r1 - r0) * res,
-                    format="jpeg",
-                    jpeg_quality=90,
-                    cast_shadow=False,
-                    receive_shadow=False,
-                    wxyz=(0.0, 1.0, 0.0, 0.0),  # π about x: image rows run south, columns east
-                    position=(float(center[0]), float(center[1]), 0.0),
-                )
-                handle.on_click(self._on_map_click)
-                self._tiles.append(handle)
+        layer = OrthophotoLayer(self.server, geomap, on_click=self._on_map_click, tile_px=self.tile_px,
+                                base_px=self.base_px, probe_timeout_s=self.probe_timeout_s)
+        previous, self.orthophoto = self.orthophoto, layer
+        if previous is not None:
+            previous.close()
+        # A browser connecting meanwhile is added by `_on_client_connect` (it lists its view first, then
+        # reads `orthophoto`) or here; adding one twice is harmless.
+        for view in self.views.values():
+            layer.add_client(view.client)
+            if math.isfinite(view.m_per_px):  # its camera has reported: load its view now
+                layer.camera_changed(view.client.client_id)
         if self.pose_tool_armed:
-            for tile in self._tiles:
-                tile.on_drag("left")(self._on_pose_drag)
+            layer.set_drag(self._on_pose_drag)
         west, south, east, north = geomap.bounds_utm
         extent = max(east - west, north - south)
         initial = self.server.initial_camera
@@ -859,11 +851,7 @@ class MapScene:
                 return
             self.pose_tool_armed = armed
             self._drag_start = None
-        for tile in self._tiles:
-            if armed:
-                tile.on_drag("left")(self._on_pose_drag)
-            else:
-                tile.remove_drag_callback(self._on_pose_drag)
+        self.orthophoto.set_drag(self._on_pose_drag if armed else None)
         self._pose_button.label = "Drag on the map…" if armed else "2D Pose Estimate"
         self._pose_button.hint = "Click again to cancel." if armed else _POSE_TOOL_HINT
         self._pose_button.color = "yellow" if armed else None
@@ -876,7 +864,12 @@ class MapScene:
         for c in [client] if client is not None else self._ready_clients():
             camera = c.camera
             position, look_at = top_down_camera(np.zeros(2), self._fit_height(self._geomap, camera.aspect, camera.fov))
-            _set_camera(camera, position, look_at)
+            self._point_camera(c, position, look_at)
+
+    def _point_camera(self, client: viser.ClientHandle, position: np.ndarray, look_at: np.ndarray) -> None:
+        """Move a browser's camera, and its tiles with it (a browser reports the move too, a raw client not)."""
+        _set_camera(client.camera, position, look_at)
+        self.orthophoto.camera_changed(client.client_id)
 
     def _ready_clients(self) -> list[viser.ClientHandle]:
         """The browsers whose camera state has arrived (a new one reports it shortly after connecting)."""
@@ -909,7 +902,7 @@ class MapScene:
         # arrive start → update… → end, and this holds no awaits.
         camera_position = np.asarray(event.client.camera.position, dtype=np.float64)
         if event.phase == "start":
-            self._drag_start = np.asarray(event.start_position, dtype=np.float64)[:2]
+            self._drag_start = ray_to_ground(camera_position, np.asarray(event.start_position, dtype=np.float64))
         start = self._drag_start
         if start is None:
             return
@@ -972,6 +965,7 @@ class MapScene:
             view.m_per_px = 1.0
             self.fit_map(camera.client)
             return
+        self.orthophoto.camera_changed(view.client.client_id)
         distance = float(np.linalg.norm(np.asarray(camera.look_at) - np.asarray(camera.position)))
         near = _NEAR_FRACTION * distance
         if not 0.5 < camera.near / near < 2.0:
@@ -1037,7 +1031,7 @@ class MapScene:
                 camera = client.camera
                 target = np.array([g.estimate[0], g.estimate[1], 0.0])
                 offset = np.asarray(camera.position) - np.asarray(camera.look_at)
-                _set_camera(camera, target + offset, target)
+                self._point_camera(client, target + offset, target)
             view.draw_times.append(time.monotonic())
             view.gui["status"].content = _status_html(view, g.version, g.frame_index)
             self._report_to_page(view)

@@ -6,6 +6,8 @@ Each test saves a screenshot to `artifacts/screenshots/<test>.png`.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import re
@@ -19,8 +21,13 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+import viser
 
-from app.console.scene import ground_to_screen, meters_per_pixel, screen_to_ground
+from app.console.bandwidth import LINK_PROBE_KEY
+from app.console.map_tiles import CameraView, OrthophotoLayer
+from app.console.scene import ground_to_screen, meters_per_pixel, screen_to_ground, top_down_camera
+from bevpf_core.geo import GeoMap
+from bevpf_core.geo.bench_map import write_bench_map
 
 CHROMIUM = Path("/usr/bin/chromium")
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
@@ -395,3 +402,79 @@ def test_a_slow_link_shows_link_degraded(ui, console):
     assert page.locator("#link-card-badge").is_visible()
     cdp.send("Network.emulateNetworkConditions",
              {"offline": False, "latency": 0, "downloadThroughput": -1, "uploadThroughput": -1})
+
+
+@pytest.fixture(scope="module")
+def tiled_map(tmp_path_factory):
+    """A 0.5 km² procedural COG at 0.3 m (2357² px): a 590 px base layer, tiles at levels 0 and 1."""
+    path = write_bench_map(tmp_path_factory.mktemp("tiled_map") / "map.tif", 0.5, progress=False)
+    with GeoMap.open(path) as geomap:
+        yield geomap
+
+
+def test_zooming_in_brings_finer_tiles_that_show_the_orthophoto_sharply(browser, tiled_map, request):
+    """The orthophoto layer alone in a viser server: zoomed in, the browser gets level-0 tiles over the
+    base layer, and what it draws matches the full-resolution map far better than the base layer alone."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    layer = OrthophotoLayer(server, tiled_map, on_click=lambda event: None)
+
+    def connected(client) -> None:
+        layer.add_client(client)
+        client.camera.on_update(lambda camera: layer.camera_changed(camera.client.client_id))
+
+    server.on_client_connect(connected)
+    context = browser.new_context(viewport=VIEWPORT)
+    try:
+        page = context.new_page()
+        page.goto(f"http://127.0.0.1:{server.get_port()}/")
+        canvas = page.locator("canvas").first
+        canvas.wait_for(timeout=TIMEOUT_S * 1000)
+        client = _wait(lambda: next(iter(server.get_clients().values()), None), "the browser to connect")
+        _wait(lambda: _camera_ready(client), "the browser's camera")
+        notice = page.locator("#webgl-software-rendering button")
+        if notice.count():
+            notice.first.click()
+
+        target = np.array([120.0, -80.0])
+        position, look_at = top_down_camera(target, 60.0)
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+        client.camera.position, client.camera.look_at = position, look_at
+        _wait(lambda: np.allclose(client.camera.look_at, look_at, atol=1e-3) and np.allclose(
+            client.camera.position, position, atol=1e-2), "the zoomed-in view")
+        wanted = layer.wanted(CameraView.of(client.camera))
+        assert wanted and {key.level for key in wanted} == {0}
+        _wait(lambda: set(wanted) <= set(layer.tiles(client.client_id)), "the tiles of the view")
+        client.local_storage.get_item(LINK_PROBE_KEY, timeout=TIMEOUT_S)  # answered once it has them
+        camera = client.camera
+        screen = [(u, v) for v in np.linspace(0.15, 0.85, 20) for u in np.linspace(0.1, 0.6, 20)]
+        cr = [tiled_map.local_to_pixel(screen_to_ground(camera.position, camera.wxyz, camera.fov, camera.aspect,
+                                                        np.array(uv))) for uv in screen]
+        c0, r0 = np.floor(np.min(cr, axis=0)).astype(int) - 2
+        c1, r1 = np.ceil(np.max(cr, axis=0)).astype(int) + 2
+        truth, _ = tiled_map.read(c0, r0, c1 - c0, r1 - r0)
+
+        def error_to_the_map() -> float:
+            """Median colour difference between the drawn view and the full-resolution map, both blurred
+            over about one map pixel."""
+            time.sleep(1.5)  # textures uploaded, frames drawn
+            png = canvas.screenshot()
+            shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(np.float32)
+            texel_px = tiled_map.res_m_per_px / meters_per_pixel(60.0, camera.fov, shot.shape[0])
+            drawn = cv2.GaussianBlur(shot, (0, 0), texel_px)
+            expected = cv2.GaussianBlur(truth.astype(np.float32), (0, 0), 1.0)
+            errors = [np.abs(drawn[int(v * shot.shape[0]), int(u * shot.shape[1])]
+                             - expected[int(row) - r0, int(col) - c0]).mean() for (u, v), (col, row) in zip(screen, cr)]
+            return float(np.median(errors))
+
+        with_tiles = error_to_the_map()
+        SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SCREENSHOTS / f"{request.node.name}.png"))
+        for handle in layer.tiles(client.client_id).values():
+            handle.visible = False
+        base_only = error_to_the_map()
+        assert with_tiles < 0.6 * base_only, (with_tiles, base_only)
+    finally:
+        context.close()
+        layer.close()
+        server.stop()

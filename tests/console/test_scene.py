@@ -161,25 +161,19 @@ def _start(session, steps: int):
     return snapshot
 
 
-def test_tiles_cover_the_map_north_up(make_session, viser_server):
+def test_the_base_layer_covers_the_map_north_up(make_session, viser_server):
     session = make_session()
-    scene = MapScene(viser_server, session, tile_px=256)
+    scene = MapScene(viser_server, session)
     try:
         geomap = session.geomap
-        height, width = geomap.shape
-        assert len(scene._tiles) == math.ceil(height / 256) * math.ceil(width / 256)
+        base = scene.orthophoto.base
+        assert scene.orthophoto.pyramid.base_level == 0  # a map this small is its own base layer, no tiles
+        np.testing.assert_array_equal(base.image, geomap.full_raster()[0])
+        np.testing.assert_allclose([base.render_width, base.render_height],
+                                   np.array(geomap.shape[::-1]) * geomap.res_m_per_px)
         west, south, east, north = geomap.bounds_utm - np.r_[geomap.origin_utm, geomap.origin_utm]
-        lo = np.min([t.position[:2] - np.array([t.render_width, t.render_height]) / 2 for t in scene._tiles], axis=0)
-        hi = np.max([t.position[:2] + np.array([t.render_width, t.render_height]) / 2 for t in scene._tiles], axis=0)
-        np.testing.assert_allclose([*lo, *hi], [west, south, east, north], atol=1e-6)
-        area = sum(t.render_width * t.render_height for t in scene._tiles)
-        assert area == pytest.approx((east - west) * (north - south))
-        for tile in scene._tiles:
-            np.testing.assert_allclose(tile.wxyz, [0.0, 1.0, 0.0, 0.0])  # rows run south
-            assert max(tile.image.shape[:2]) <= 256
-        top_left = next(t for t in scene._tiles if t.name.endswith("tile_0_0"))
-        np.testing.assert_array_equal(top_left.image, geomap.full_raster()[0][:256, :256])
-        assert top_left.position[0] < 0 < top_left.position[1]  # north-west of the origin
+        np.testing.assert_allclose(base.position, [(west + east) / 2, (south + north) / 2, 0.0], atol=1e-9)
+        np.testing.assert_allclose(base.wxyz, [0.0, 1.0, 0.0, 0.0])  # rows run south
     finally:
         scene.close()
 
