@@ -19,10 +19,10 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/bevpf console
 
-# pytest exits 5 when it collects no test; that is reported, not hidden.
+# pytest exits 5 when it collects no test (a broken conftest, a filter that matches nothing): a failure.
 test: setup
 	@$(BIN)/pytest -q; rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; exit 0; fi; exit $$rc
+	if [ $$rc -eq 5 ]; then echo "make test: FAILED: pytest collected no tests (exit 5)" >&2; fi; exit $$rc
 
 bench: setup
 	$(BIN)/bevpf world bench

@@ -20,13 +20,22 @@ def real_data_dir() -> Path:
     return REAL_DATA_DIR
 
 
-def cuda_devices() -> list[str]:
-    return ["cuda"] if torch.cuda.is_available() else []
+NO_CUDA_REASON = "needs a CUDA device: torch.cuda.is_available() is False on this machine"
 
 
-@pytest.fixture(params=["cpu", *cuda_devices()])
+def pytest_collection_modifyitems(config, items):
+    """Tests marked `cuda` are skipped, with the reason, where CUDA is not available."""
+    if torch.cuda.is_available():
+        return
+    for item in items:
+        if item.get_closest_marker("cuda") is not None:
+            item.add_marker(pytest.mark.skip(reason=NO_CUDA_REASON))
+
+
+@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
 def device(request) -> torch.device:
-    """Each test using this fixture runs on the CPU and, where present, on CUDA."""
+    """Each test using this fixture runs on the CPU and on CUDA (the CUDA run is a `cuda` test: skipped,
+    and reported as such, without a CUDA device)."""
     return torch.device(request.param)
 
 

@@ -1,4 +1,4 @@
-"""The import layers of DESIGN.md §1: bevpf_core is a library with no web/GUI; geometry is the leaf."""
+"""The import layers of docs/design.md §1: bevpf_core is a library with no web/GUI; geometry is the leaf."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The schema of the BEV-Patch network config (`configs/model/*.yaml`).
 
-The defaults are the published architecture (paper Sec. III-C and IV-B, DESIGN.md §3). Where the paper
+The defaults are the published architecture (paper Sec. III-C and IV-B, docs/design.md §3.2). Where the paper
 and the authors' released code differ, a field selects between them; its description says which is which.
 `bevpf_core.networks.model` holds the registered configs (`paper`, `lite`) as factory functions.
 """

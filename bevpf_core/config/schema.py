@@ -20,7 +20,7 @@ from bevpf_core.config.training import TrainingConfig
 
 
 class FilterConfig(Schema):
-    """The particle filter (DESIGN.md §2–3; paper Sec. III-B and the authors' released code)."""
+    """The particle filter (docs/design.md §3.1: paper Sec. III-B, IV-B and the authors' released code)."""
 
     num_particles: int = Field(128, gt=0, description="Number of particles N.")
     init_sigma_xy_m: float = Field(3.0, ge=0, description="Std of the Gaussian initialisation in x and y.")
@@ -76,7 +76,7 @@ class TopicsConfig(Schema):
 
 
 class SourceConfig(Schema):
-    """How to read a recording (DESIGN.md §4)."""
+    """How to read a recording (docs/data_contract.md §2)."""
 
     kind: Literal["rosbag", "tartandrive_scene", "tartandrive_kitti"] = "rosbag"
     topics: TopicsConfig = Field(default_factory=TopicsConfig)

@@ -1,6 +1,6 @@
 """The schema of the training config (`configs/training/*.yaml`).
 
-The defaults are the published recipe (paper Sec. IV-B, DESIGN.md §3). Where the paper and the authors'
+The defaults are the published recipe (paper Sec. IV-B, docs/design.md §3.3). Where the paper and the authors'
 released code differ, a field selects between them and its description says which is which.
 Distances are metres, angles radians; pixel counts carry a `_px` suffix.
 """
@@ -120,7 +120,7 @@ class ValidationConfig(Schema):
 
 
 class TrainingConfig(Schema):
-    """Training of the BEV-Patch network (DESIGN.md §3, paper Sec. IV-B)."""
+    """Training of the BEV-Patch network (docs/design.md §3.3, paper Sec. IV-B)."""
 
     epochs: int = Field(20, gt=0, description="Passes over the training frames.")
     max_steps_per_epoch: int | None = Field(

@@ -1,7 +1,8 @@
 """The data contract between sources, the filter, training and the console.
 
 A `Frame` is one synchronised onboard observation; a `Log` is a random-access sequence of frames.
-Absolute coordinates and timestamps are float64 on the host (see the README's conventions).
+Absolute coordinates and timestamps are float64 on the host (docs/conventions.md); the sources and
+what each gives are in docs/data_contract.md.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Write a `Log` as a ROS bag (ROS 2 mcap by default) plus a YAML sidecar, so `BagLog` reads it back.
 
 A real robot's recording and a generated world take the same path through the code: both are bags
-with the standard messages (DESIGN.md §4) and a `<bag>.yaml` sidecar holding what a bag cannot say
+with the standard messages (docs/data_contract.md §3.1) and a `<bag>.yaml` sidecar holding what a bag cannot say
 (the orthophoto, the UTM zone, the split, …).
 
 Messages, per frame at its stamp (topic names from `TopicsConfig`; a role set to None is not written):

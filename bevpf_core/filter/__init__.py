@@ -1,4 +1,4 @@
-"""The particle filter over SE(2) poses (DESIGN.md §2–3).
+"""The particle filter over SE(2) poses (docs/design.md §2; its defaults: §3.1).
 
 Layers: `particles` (the immutable weighted set), `motion` (prediction), `observation` (what the
 filter needs from an observation model), `resampling` (plain `log_weights -> indices` functions),

@@ -1,7 +1,7 @@
 """The motion model: propagate particles by an odometry increment with noise in se(2).
 
-`x_t = x_{t-1} ⊕ (u_t ⊕ Exp(δ))`, `δ ~ N(0, diag(σ²))` (DESIGN.md §2, paper Eq. 2). Two rules for σ,
-per axis (x, y, θ), selected by `FilterConfig.motion_noise`:
+`x_t = x_{t-1} ⊕ (u_t ⊕ Exp(δ))`, `δ ~ N(0, diag(σ²))` (paper Eq. 2; docs/conventions.md, "SE(2)").
+Two rules for σ, per axis (x, y, θ), selected by `FilterConfig.motion_noise` (docs/design.md §3.1):
 
 - ``"paper"``: `σ = frac · |u_t|`.
 - ``"authors"`` (the released code): `σ = frac · |u_t| · (1 + CV)`, where CV is the coefficient of

@@ -136,7 +136,7 @@ def apply_log_likelihood(log_weights: Tensor, scores: Tensor, scale: float) -> L
 
 
 class ParticleFilter:
-    """BEV-Patch-PF's particle filter over SE(2) poses (DESIGN.md §2–3).
+    """BEV-Patch-PF's particle filter over SE(2) poses (docs/design.md §2; its defaults: §3.1).
 
     Args:
         config: the filter's parameters.

@@ -81,7 +81,7 @@ PAPER_TABLE_III_MS = {
         "patch_sampler": 9.84, "scoring_head": 27.66, "total": 92.36,
     },
 }
-"""The paper's per-module latency (ms; its total includes I/O), DESIGN.md §3."""
+"""The paper's per-module latency (ms; its total includes I/O), paper Table III; docs/design.md §4."""
 
 TARGET_RATE = (128, 5.0)
 """Target of the `lite` model on 2 CPU cores: (N, Hz), end-to-end frames (aerial cache) at ≥ 5 Hz with N = 128."""

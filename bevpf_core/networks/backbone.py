@@ -69,12 +69,11 @@ class Backbone(nn.Module):
         self.channels: tuple[int, ...] = tuple(self.model.feature_info.channels())
         self.reductions: tuple[int, ...] = tuple(self.model.feature_info.reduction())
         cfg = reference.pretrained_cfg
-        self.register_buffer(
-            "mean", torch.tensor(cfg.get("mean", (0.485, 0.456, 0.406))).view(1, 3, 1, 1), persistent=False
-        )
-        self.register_buffer(
-            "std", torch.tensor(cfg.get("std", (0.229, 0.224, 0.225))).view(1, 3, 1, 1), persistent=False
-        )
+        # Constants of the architecture, not weights: no state dict restores them, so they are made on
+        # the CPU even when the network is built on the meta device (`model.empty_model`).
+        mean, std = cfg.get("mean", (0.485, 0.456, 0.406)), cfg.get("std", (0.229, 0.224, 0.225))
+        self.register_buffer("mean", torch.tensor(mean, device="cpu").view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std, device="cpu").view(1, 3, 1, 1), persistent=False)
         if weights_path is not None:
             self.load_weights(weights_path)
         self.frozen = frozen

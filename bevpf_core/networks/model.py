@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
+from torch.overrides import TorchFunctionMode
 
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.networks.aerial_encoder import AerialEncoder
@@ -23,7 +24,17 @@ from bevpf_core.networks.bev_mapper import BevMapper
 from bevpf_core.networks.ground_encoder import GroundEncoder
 from bevpf_core.networks.scoring import score_poses
 
-__all__ = ["MODEL_CONFIGS", "BevOutput", "BevPatchNet", "build_model", "lite_config", "model_config", "paper_config", "seeded_model"]
+__all__ = [
+    "MODEL_CONFIGS",
+    "BevOutput",
+    "BevPatchNet",
+    "build_model",
+    "empty_model",
+    "lite_config",
+    "model_config",
+    "paper_config",
+    "seeded_model",
+]
 
 
 @dataclass(frozen=True)
@@ -225,6 +236,53 @@ def model_config(name: str) -> ModelConfig:
 def build_model(config: ModelConfig | str) -> BevPatchNet:
     """A `BevPatchNet` from a config or a registered name."""
     return BevPatchNet(model_config(config) if isinstance(config, str) else config)
+
+
+class _SkipFillsOnMeta(TorchFunctionMode):
+    """Makes the value fills of weight initialisation no-ops on meta tensors.
+
+    A meta tensor holds no values, so a fill changes nothing, yet it costs: torch runs fills on the
+    meta device as Python decompositions, which made a plain meta-device build of `lite` slower than
+    initialising real weights (0.44 against 0.27 CPU seconds). Fills of tensors on a real device run
+    as usual.
+    """
+
+    _FILLS = frozenset(
+        {
+            # In-place tensor methods (timm's `trunc_normal_`; zeroed biases, filled norm weights).
+            Tensor.uniform_, Tensor.normal_, Tensor.erfinv_, Tensor.clamp_,
+            Tensor.mul_, Tensor.add_, Tensor.zero_, Tensor.fill_,
+            # `torch.nn.init` functions that dispatch to modes themselves (the target as `tensor=`):
+            # a mode is suspended while it handles a call, so it never sees the fills they make inside.
+            nn.init.uniform_, nn.init.normal_, nn.init.constant_, nn.init.kaiming_uniform_,
+        }
+    )
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in self._FILLS:
+            target = args[0] if args else kwargs["tensor"]
+            if target.is_meta:
+                return target
+        return func(*args, **kwargs)
+
+
+def empty_model(config: ModelConfig | str) -> BevPatchNet:
+    """The architecture of `config` without weights, to load a state dict into with `assign=True`.
+
+    Parameters and persistent buffers are on the meta device: building it allocates and initialises
+    no weights and draws nothing from the global generator. Only what no state dict holds (the
+    backbones' input normalisation) is real. Backbone weight paths are ignored.
+
+    Usage::
+
+        net = empty_model(config)
+        net.load_state_dict(state, strict=True, assign=True)   # the state's tensors become the weights
+    """
+    config = model_config(config) if isinstance(config, str) else config
+    config = config.model_copy(update={"ground_weights_path": None, "aerial_weights_path": None})
+    with torch.device("meta"), _SkipFillsOnMeta():
+        return BevPatchNet(config)
 
 
 def seeded_model(config: ModelConfig | str, seed: int = 0) -> BevPatchNet:

@@ -1,5 +1,5 @@
 """Matching score of each pose: distinctiveness-weighted cosine similarity between the BEV features G
-and the aerial patch under the pose (paper Eq. 3; DESIGN.md §3).
+and the aerial patch under the pose (paper Eq. 3; docs/design.md §3.2).
 
     s(x) = Σ_cells w · cos(G_cell, F[x]_cell) / Z,   w = sigmoid(C_logits)
 

@@ -31,7 +31,7 @@ from torch import nn
 
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
-from bevpf_core.networks.model import BevPatchNet, build_model
+from bevpf_core.networks.model import BevPatchNet, empty_model
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -218,7 +218,10 @@ def read_checkpoint_info(path: Path | str) -> CheckpointInfo:
 def load_checkpoint(path: Path | str, device: torch.device | str = "cpu") -> tuple[BevPatchNet, CheckpointInfo]:
     """The network of a training checkpoint or a weights export, in eval mode, float32, on `device`.
 
-    Backbone weight paths in the stored config are not read again: the checkpoint holds every weight.
+    The network is built without weights (`networks.model.empty_model`) and takes the checkpoint's
+    tensors as its own, so no weights are initialised only to be overwritten, and the caller's global
+    random stream is not drawn from. Backbone weight paths in the stored config are not read again:
+    the checkpoint holds every weight.
 
     Raises:
         CheckpointError: see `read_checkpoint`; also when the weights do not fit the stored architecture.
@@ -226,14 +229,14 @@ def load_checkpoint(path: Path | str, device: torch.device | str = "cpu") -> tup
     path = Path(path)
     data = read_checkpoint(path)
     info = _info(path, data)
-    config = info.model_config.model_copy(update={"ground_weights_path": None, "aerial_weights_path": None})
-    with torch.random.fork_rng(devices=[]):  # module construction draws initial weights: keep the caller's stream
-        model = build_model(config)
+    model = empty_model(info.model_config)
     state = {k: (v.float() if v.is_floating_point() else v) for k, v in data["model"].items()}
     try:
-        model.load_state_dict(state, strict=True)
+        model.load_state_dict(state, strict=True, assign=True)
     except RuntimeError as exc:
-        raise CheckpointError(f"{path}: weights do not fit the stored '{config.name}' architecture: {exc}") from None
+        raise CheckpointError(
+            f"{path}: weights do not fit the stored '{info.model_config.name}' architecture: {exc}"
+        ) from None
     return model.to(device).eval(), info
 
 

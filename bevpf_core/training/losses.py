@@ -1,4 +1,4 @@
-"""The training objective of BEV-Patch-Net (paper Sec. III-D; DESIGN.md §3).
+"""The training objective of BEV-Patch-Net (paper Sec. III-D; docs/design.md §3.3).
 
     L = L_match + λ_d · L_distinct
 

@@ -1,4 +1,4 @@
-"""Negative poses for the contrastive matching loss (paper Sec. IV-B; DESIGN.md §3).
+"""Negative poses for the contrastive matching loss (paper Sec. IV-B; docs/design.md §3.3).
 
 Each training sample is scored at 1 positive pose (the ground truth) and `count` negatives drawn around
 it: a distance in [min, max] metres in a uniformly random direction, and a heading offset uniform in

@@ -1,4 +1,4 @@
-# Particle filter defaults: the values published with BEV-Patch-PF (see DESIGN.md §3).
+# Particle filter defaults: the values published with BEV-Patch-PF (see docs/design.md §3.1).
 # "paper" = the paper (Lee et al., Sec. III-B); "code" = the authors' released code (MIT).
 # Angles in radians, distances in metres.
 

@@ -1,4 +1,5 @@
-# The published BEV-Patch network (paper Sec. III-C, IV-B; DESIGN.md §3). Schema: bevpf_core.config.model.ModelConfig.
+# The published BEV-Patch network (paper Sec. III-C, IV-B; docs/design.md §3.2).
+# Schema: bevpf_core.config.model.ModelConfig.
 # Mirrors bevpf_core.networks.model.paper_config(); a test keeps the two equal.
 name: paper
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import yaml
@@ -13,12 +14,16 @@ from bevpf_core.config import (
     ConfigError,
     FilterConfig,
     MapConfig,
+    ModelConfig,
     ServerConfig,
+    SourceConfig,
+    TrainingConfig,
     apply_overrides,
     load_config,
     load_section,
     save_config,
 )
+from bevpf_core.config.base import Schema
 
 
 def test_filter_default_yaml_holds_the_published_defaults():
@@ -48,12 +53,40 @@ def test_shipped_yaml_agrees_with_schema_defaults(section, schema):
             assert loaded[key] == value, key
 
 
+#: Each folder of `configs/` and the schema its YAML files hold. Named explicitly: folder and section
+#: names differ (`sources/` holds `source` sections), and a new folder must be added here to be checked.
+CONFIG_FOLDERS = {
+    "filter": FilterConfig,
+    "map": MapConfig,
+    "model": ModelConfig,
+    "server": ServerConfig,
+    "sources": SourceConfig,
+    "training": TrainingConfig,
+}
+
+
+def _schemas_of(root: Path) -> dict[Path, type[Schema]]:
+    """Every YAML file under `root` → the schema of its folder; fails naming the files in no folder of
+    `CONFIG_FOLDERS` (at the top of `root`, in a new folder, or nested deeper)."""
+    files = sorted(p.relative_to(root) for p in root.rglob("*") if p.suffix in (".yaml", ".yml"))
+    unmapped = [f.as_posix() for f in files if f.parent.as_posix() not in CONFIG_FOLDERS]
+    assert not unmapped, f"YAML files under {root} in no folder of CONFIG_FOLDERS (give it a schema): {unmapped}"
+    return {root / f: CONFIG_FOLDERS[f.parent.as_posix()] for f in files}
+
+
 def test_every_shipped_yaml_validates():
-    sections = {name: BevpfConfig.model_fields[name].annotation for name in BevpfConfig.model_fields}
-    for path in sorted(config_dir().glob("*/*.yaml")):
-        schema = sections.get(path.parent.name)
-        if schema is not None:
-            load_section(path, schema)
+    schemas = _schemas_of(config_dir())
+    assert {p.parent.name for p in schemas} == CONFIG_FOLDERS.keys(), "a folder of CONFIG_FOLDERS holds no YAML file"
+    for path, schema in schemas.items():
+        load_section(path, schema)
+
+
+def test_yaml_outside_the_mapped_folders_fails_the_check(tmp_path):
+    for name in ("sources/a.yaml", "robots/jackal.yaml", "sources/old/b.yaml", "top.yml"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text("{}\n")
+    with pytest.raises(AssertionError, match=r"\['robots/jackal.yaml', 'sources/old/b.yaml', 'top.yml'\]"):
+        _schemas_of(tmp_path)
 
 
 def test_unknown_key_names_key_and_file(tmp_path):

@@ -266,7 +266,7 @@ def test_intrinsics_from_the_source_config(tmp_path):
 
 
 def test_tartandrive_ground_truth_axes_are_converted_to_utm(tmp_path):
-    """TartanDrive's /odom has x = north, y = −east: E = −y, N = x, θ = yaw + π/2 (DESIGN.md §4)."""
+    """TartanDrive's /odom has x = north, y = −east: E = −y, N = x, θ = yaw + π/2 (docs/data_contract.md §4)."""
     f = RosMessageFactory()
     items = tf_items(f, [("base_link", "cam_optical", mount())]) + camera_items(f, 4)
     items += odom_items(f, T0 - NS, T0 + NS, topic=TOPICS.odometry)

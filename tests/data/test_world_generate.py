@@ -10,10 +10,10 @@ import yaml
 from app import cli
 from bevpf_core.data.frame import Log
 from bevpf_core.data.rosbag_reader import BagLog, read_sidecar
+from bevpf_core.data.world.assets import build_assets
 from bevpf_core.data.world.generate import (
     WORLD_RECORD_NAME,
     RouteLog,
-    build_assets,
     generate_world,
     load_world_record,
     route_sensors,

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from bevpf_core.data.world.aerial import cast_shadows, render_orthophoto, splat_objects
+from bevpf_core.data.world.assets import build_assets
 from bevpf_core.data.world.bench import benchmark_render
 from bevpf_core.data.world.cover import KIND_CROWN, KIND_ROCK, Objects
-from bevpf_core.data.world.generate import build_assets
 from bevpf_core.data.world.palette import Sun
 from bevpf_core.data.world.presets import (
     AppearanceConfig,

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from bevpf_core.geometry import camera
 
 F64 = torch.float64
-# The TartanDrive 2.0 rectified left camera (DESIGN.md §4), plus a little skew to exercise it.
+# The TartanDrive 2.0 rectified left camera (docs/data_contract.md §4), plus a little skew to exercise it.
 K = torch.tensor([[477.605, 0.3, 499.5], [0.0, 477.605, 252.0], [0.0, 0.0, 1.0]], dtype=F64)
 # Camera optical frame (z forward, x right, y down) → robot (x forward, y left, z up), camera 1.2 m up.
 T_ROBOT_CAMERA = np.array(

@@ -1,12 +1,15 @@
-"""`BevPatchNet` end to end: every registered config runs forward; freezing; the shipped YAML configs."""
+"""`BevPatchNet` end to end: every registered config runs forward; freezing; the shipped YAML configs;
+building without weights for loading a checkpoint."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
 import torch
 
+from app.models import DEMO_MODEL
 from app.paths import config_file
 from bevpf_core.config import ModelConfig, load_section
 from bevpf_core.networks import (
@@ -14,10 +17,12 @@ from bevpf_core.networks import (
     BevOutput,
     BevPatchNet,
     build_model,
+    empty_model,
     feature_transform,
     lite_config,
     model_config,
 )
+from bevpf_core.training.checkpoint import load_checkpoint, read_checkpoint
 
 RES = 0.3
 
@@ -181,3 +186,44 @@ def test_ground_inputs_are_checked_where_they_enter(seeded):
             net.encode_ground(**{**args, key: value})
     with pytest.raises(ValueError, match="depth_m must be float metres, got torch.int32"):
         net.encode_ground(**{**args, "depth_m": (1000 * inp["depth_m"]).int()})
+
+
+def test_empty_model_holds_no_weights_and_draws_no_random_numbers():
+    state = torch.get_rng_state()
+    net = empty_model("lite")
+    assert torch.equal(torch.get_rng_state(), state)
+    weights = net.state_dict()
+    assert weights and all(t.is_meta for t in weights.values())
+    constants = {name: b for name, b in net.named_buffers() if name not in weights}
+    parts = ("aerial_encoder", "ground_encoder")
+    assert sorted(constants) == [f"{part}.backbone.{c}" for part in parts for c in ("mean", "std")]
+    assert not any(b.is_meta for b in constants.values())  # no state dict restores them
+
+
+def test_a_checkpoint_loads_bit_identically_to_loading_over_initialised_weights(seeded):
+    """`load_checkpoint` builds the network on the meta device; the shipped demo model comes out as
+    building it with initialised weights and loading the checkpoint over them did: every tensor and
+    every output equal bit for bit."""
+    net, info = load_checkpoint(DEMO_MODEL)
+    before = build_model(info.model_config)
+    weights = read_checkpoint(DEMO_MODEL)["model"]
+    before.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
+    before.eval()
+    tensors = dict(itertools.chain(net.named_parameters(), net.named_buffers()))
+    expected = dict(itertools.chain(before.named_parameters(), before.named_buffers()))
+    assert tensors.keys() == expected.keys()
+    for name, t in tensors.items():
+        e = expected[name]
+        assert (t.dtype, t.device, t.stride()) == (e.dtype, e.device, e.stride()), name
+        assert t.requires_grad == e.requires_grad, name
+        assert torch.equal(t, e), name
+    inp = frame_inputs(info.model_config, 1, torch.Generator().manual_seed(3))
+    poses = torch.cat([4 * torch.randn(64, 2, generator=torch.Generator().manual_seed(4)), torch.zeros(64, 1)], -1)
+    with torch.inference_mode():
+        outputs = []
+        for model in (net, before):
+            bev = model.encode_ground(inp["rgb"], inp["depth_m"], inp["K"], inp["T_robot_camera"], RES)
+            F = model.encode_aerial(inp["crop"])
+            outputs.append([*vars(bev).values(), F, model.score(bev, F, poses, inp["T_local_feat"])])
+    for a, b in zip(*outputs, strict=True):
+        assert torch.equal(a, b)

@@ -12,18 +12,17 @@ pairs are. Usage::
 
 Modules, by concern: `presets` (typed parameters), `raster` (grids, noise), `terrain`, `trails`,
 `cover` (ground cover and objects), `scene` (the `World`), `palette` / `shading` (colours, light,
-textures), `aerial` (orthophoto, shadows), `render` (ground RGB-D camera), `routes`, `sensors`
-(odometry, GPS), `generate` (the whole world on disk), `contact_sheet`, `bench`.
+textures), `aerial` (orthophoto, shadows), `render` (ground RGB-D camera), `assets` (a world prepared
+for rendering), `routes`, `sensors` (odometry, GPS), `generate` (the whole world on disk),
+`contact_sheet`, `bench`.
 """
 
+from bevpf_core.data.world.assets import WorldAssets, build_assets, prepare_world
 from bevpf_core.data.world.generate import (
     WorldRecord,
     RouteLog,
-    WorldAssets,
-    build_assets,
     generate_world,
     load_world_record,
-    prepare_world,
 )
 from bevpf_core.data.world.presets import PRESETS, WorldConfig, preset
 from bevpf_core.data.world.render import Camera, GroundRenderer

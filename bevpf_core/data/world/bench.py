@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bevpf_core.data.world.generate import build_assets
+from bevpf_core.data.world.assets import build_assets
 from bevpf_core.data.world.presets import WorldConfig, preset
 from bevpf_core.data.world.raster import stream_rng
 from bevpf_core.data.world.render import Camera, single_threaded

@@ -9,18 +9,15 @@ module level) and drawn through its Agg canvas (no pyplot state).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from bevpf_core.data.world.aerial import Orthophoto
+from bevpf_core.data.world.assets import WorldAssets
 from bevpf_core.data.world.render import single_threaded
 from bevpf_core.data.world.routes import Route
 from bevpf_core.data.world.trails import REGION_NONE, REGION_TRAIN, REGION_UNSEEN
-
-if TYPE_CHECKING:
-    from bevpf_core.data.world.generate import WorldAssets
 
 __all__ = ["SPLIT_COLOURS", "pick_samples", "write_contact_sheet"]
 
@@ -54,7 +51,7 @@ def write_contact_sheet(
 
     Args:
         path: the PNG to write.
-        assets: the `generate.WorldAssets` (to render the sample frames).
+        assets: the world prepared for rendering (to render the sample frames).
         ortho: the orthophoto.
         routes: the routes.
         count: number of sample frames.

@@ -37,15 +37,15 @@ from tqdm import tqdm
 
 from bevpf_core.data.dataset import DATASET_NAME, DatasetSpec, MapSpec, RecordingSpec
 from bevpf_core.data.frame import Frame, GpsFix
-from bevpf_core.data.world.aerial import Orthophoto, TopView, cast_shadows, render_orthophoto, splat_objects
-from bevpf_core.data.world.palette import Sun
+from bevpf_core.data.world.aerial import Orthophoto, render_orthophoto
+from bevpf_core.data.world.assets import WorldAssets, prepare_world
+from bevpf_core.data.world.contact_sheet import write_contact_sheet
 from bevpf_core.data.world.presets import WorldConfig, preset
 from bevpf_core.data.world.raster import sample_nearest, stream_rng
 from bevpf_core.data.world.render import Camera, GroundRenderer, single_threaded
 from bevpf_core.data.world.routes import Route, Split, plan_routes
-from bevpf_core.data.world.scene import World, make_world
+from bevpf_core.data.world.scene import World
 from bevpf_core.data.world.sensors import simulate_gps, simulate_odometry
-from bevpf_core.data.world.shading import Textures, make_textures
 from bevpf_core.data.world.trails import REGION_NONE, REGION_TRAIN, REGION_UNSEEN
 
 __all__ = [
@@ -53,13 +53,10 @@ __all__ = [
     "WorldRecord",
     "RouteLog",
     "RouteSensors",
-    "WorldAssets",
-    "build_assets",
     "canopy_share_on_trails",
     "frame_digest",
     "generate_world",
     "load_world_record",
-    "prepare_world",
     "route_sensors",
     "world_dataset",
 ]
@@ -196,45 +193,6 @@ def load_world_record(path: Path | str) -> WorldRecord:
         return WorldRecord.model_validate(data)
     except (yaml.YAMLError, ValueError) as exc:
         raise ValueError(f"{path}: not a valid world record: {exc}") from exc
-
-
-# --------------------------------------------------------------------------------------------- assets
-
-
-@dataclass(frozen=True)
-class WorldAssets:
-    """A world with what rendering its ground views needs (what a rendering process receives).
-
-    Attributes:
-        world: the world.
-        textures: its noise tiles.
-        ground_lit: (H, W) uint8 sunlit share (255 = full sun) of the ground for the ground recording's sun.
-    """
-
-    world: World
-    textures: Textures
-    ground_lit: np.ndarray
-
-    def renderer(self, camera: Camera | None = None) -> GroundRenderer:
-        return GroundRenderer(self.world, self.textures, self.ground_lit, camera)
-
-
-def prepare_world(config: WorldConfig, seed: int) -> tuple[WorldAssets, TopView]:
-    """Generate the world for (config, seed) and prepare it for rendering (seconds for `demo`).
-
-    Returns:
-        The assets and the objects seen from above (for `aerial.render_orthophoto`).
-    """
-    world = make_world(config, seed)
-    textures = make_textures(seed)
-    top = splat_objects(world, textures)
-    lit = cast_shadows(top.top_m, top.bottom_m, None, world.cover.grid, Sun.of(config.ground))
-    return WorldAssets(world, textures, np.round(lit * 255.0).astype(np.uint8)), top
-
-
-def build_assets(config: WorldConfig, seed: int) -> WorldAssets:
-    """`prepare_world` without the top view."""
-    return prepare_world(config, seed)[0]
 
 
 def canopy_share_on_trails(world: World, canopy: np.ndarray) -> float:
@@ -510,7 +468,6 @@ def generate_world(
         ValueError: the config cannot make a world (too small for its trails or routes), or `routes`
             names a route the world does not have (checked before any file is written).
     """
-    from bevpf_core.data.world.contact_sheet import write_contact_sheet
     from bevpf_core.geo.geotiff import save_geotiff
 
     config = preset(preset_or_config) if isinstance(preset_or_config, str) else preset_or_config
