@@ -4,8 +4,15 @@
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from bevpf_core.config.schema import BevpfConfig
+    from bevpf_core.localization.global_init import GlobalInitConfig
+    from bevpf_core.localization.robustness import RobustnessWorld
 
 NAME = "robustness"
 HELP = "Robustness experiments: global initialisation from K frames, and kidnapping with recovery on and off."
@@ -14,7 +21,12 @@ EPILOG = """\
 Experiments:
   global-init   for --starts start frames of every route and each K of --frames, search the whole map
                 with K frames (no start pose), seed the particles at the modes and run the filter; the
-                share of trials within 5 m of the truth after the K frames and after --horizon frames
+                share of trials within 5 m of the truth after the K frames and after --horizon frames.
+                --region-radius R searches a region instead: the 3-sigma disc (radius R) of a GPS-like
+                fix drawn around the truth with sigma = R/3 per start (never centred on the truth); only
+                the map tiles the regions need are encoded. --bench-map MAP times region searches on
+                MAP instead (R default 500 m): at --bench-places discs, the first search (its tiles
+                encoded) and its repeat; seconds per km2 (wall and CPU) and the peak resident set
   kidnap        track from the ground truth, then move every particle --jump-m metres in a random
                 direction (--kidnaps per route) and run --within frames more, with recovery on and off;
                 the recovery rate (within 5 m again, for 5 frames, within --within frames) and the time
@@ -22,8 +34,10 @@ Experiments:
 
 --manifest is a dataset (dataset.yaml or its folder, docs/datasets.md); each route is read with its
 own source config and runs on its own map. Each map's aerial features are encoded once (tiles of the
-network's crop). Routes: the recordings of --splits (default: seen_test and unseen_test where the dataset has them), narrowed to
---routes (which must lie in those splits, as in `bevpf eval`).
+network's crop): whole for whole-map searches and kidnap, else only the tiles the regions need, kept
+under --tile-cache-mb between searches. Routes: the recordings of --splits (default: seen_test and
+unseen_test where the dataset has them), narrowed to --routes (which must lie in those splits, as in
+`bevpf eval`).
 
 Config: the checkpoint's filter settings (its learned tau_s) over configs/filter/default.yaml, or
 --filter; configs/map/default.yaml; then --set overrides: section.key=VALUE for the filter
@@ -36,11 +50,15 @@ search_frames, spread_sigma_xy_m, spread_sigma_yaw_rad). --frames sets the K of 
 recovery.search_frames of kidnap (one value).
 
 Writes to OUT: global_init.json/.md/.png or kidnap.json/.md/.png (trials, the table per split, error
-against frame), and prints the table.
+against frame), or search_bench.json/.md, and prints the table.
 
 Examples:
   bevpf robustness global-init --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt \\
       --frames 1,3,5 --threads 1 --out runs/global_init
+  bevpf robustness global-init --manifest /tmp/demo_world/dataset.yaml --region-radius 500 \\
+      --splits unseen_test --frames 3 --out runs/global_init_region
+  bevpf robustness global-init --manifest /tmp/demo_world/dataset.yaml --bench-map big_100km2.tif \\
+      --region-radius 500 --frames 3 --threads 2 --out runs/search_time
   bevpf robustness kidnap --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt \\
       --set recovery.search_radius_m=150 --threads 1 --out runs/kidnap
 """
@@ -90,6 +108,16 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="kidnap: distance the particles are moved (default: %(default)s)")
     parser.add_argument("--within", type=int, default=60, metavar="T",
                         help="kidnap: frames after the kidnap a recovery may take (default: %(default)s)")
+    parser.add_argument("--region-radius", type=float, default=None, metavar="M",
+                        help="global-init: search the 3-sigma disc of this radius of a GPS-like prior drawn around "
+                             "the truth (default: the whole map; with --bench-map: 500)")
+    parser.add_argument("--bench-map", type=Path, default=None, metavar="MAP",
+                        help="global-init: time region searches on this orthophoto (frames of the first route) "
+                             "instead of running the trials")
+    parser.add_argument("--bench-places", type=int, default=3, metavar="N",
+                        help="--bench-map: discs searched, each twice (default: %(default)s)")
+    parser.add_argument("--tile-cache-mb", type=float, default=None, metavar="MIB",
+                        help="global-init: byte budget of the map tiles kept between searches (default: 256)")
     parser.add_argument("--filter", default=None, metavar="CFG",
                         help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
                              "defaults with the checkpoint's own settings)")
@@ -116,7 +144,14 @@ def _command_line(args: argparse.Namespace) -> str:
     if args.frames:
         parts += ["--frames", ",".join(str(k) for k in args.frames)]
     if args.experiment == "global-init":
-        parts += ["--starts", str(args.starts), "--horizon", str(args.horizon)]
+        if args.bench_map is not None:
+            parts += ["--bench-map", str(args.bench_map), "--bench-places", str(args.bench_places)]
+        else:
+            parts += ["--starts", str(args.starts), "--horizon", str(args.horizon)]
+        if args.region_radius is not None:
+            parts += ["--region-radius", f"{args.region_radius:g}"]
+        if args.tile_cache_mb is not None:
+            parts += ["--tile-cache-mb", f"{args.tile_cache_mb:g}"]
     else:
         parts += ["--kidnaps", str(args.kidnaps), "--jump-m", f"{args.jump_m:g}", "--within", str(args.within)]
     parts += ["--seed", str(args.seed), "--device", args.device, "--out", str(args.out)]
@@ -146,6 +181,16 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name} must be ≥ 1, got {getattr(args, name)}")
     if not args.jump_m > 0:
         raise ValueError(f"--jump-m must be positive, got {args.jump_m}")
+    if args.region_radius is not None and not (math.isfinite(args.region_radius) and args.region_radius > 0):
+        raise ValueError(f"--region-radius must be a finite number > 0, got {args.region_radius}")
+    if args.tile_cache_mb is not None and not (math.isfinite(args.tile_cache_mb) and args.tile_cache_mb >= 0):
+        raise ValueError(f"--tile-cache-mb must be a finite number ≥ 0, got {args.tile_cache_mb}")
+    if args.bench_places < 1:
+        raise ValueError(f"--bench-places must be ≥ 1, got {args.bench_places}")
+    if args.experiment == "kidnap" and (args.region_radius is not None or args.bench_map is not None):
+        raise ValueError("--region-radius and --bench-map are options of global-init")
+    if args.bench_map is not None and not args.bench_map.is_file():
+        raise FileNotFoundError(f"--bench-map {args.bench_map}: no such file")
     if args.experiment == "kidnap" and args.frames is not None and len(args.frames) != 1:
         raise ValueError(f"--frames for kidnap is the recovery search's frame count: one value, got {list(args.frames)}")
     device = parse_device(args.device)
@@ -161,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from bevpf_core.localization import robustness
+    from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB
     from bevpf_core.training.checkpoint import load_checkpoint
 
     if args.threads is not None:
@@ -170,15 +216,21 @@ def run(args: argparse.Namespace) -> int:
         update={"score_normalization": config.model.score_normalization,
                 "score_memory_budget_mib": config.model.score_memory_budget_mib}
     )
+    regions_only = args.experiment == "global-init" and (args.region_radius is not None or args.bench_map is not None)
     world = robustness.RobustnessWorld.open(
         args.manifest, net, splits=args.splits, routes=args.routes, device=device, search=search,
-        sources_dir=config_dir() / "sources", map_config=config.map, progress=not args.quiet,
+        sources_dir=config_dir() / "sources", map_config=config.map, whole_maps=not regions_only,
+        tile_cache_mb=DEFAULT_TILE_CACHE_MB if args.tile_cache_mb is None else args.tile_cache_mb,
+        progress=not args.quiet,
     )
     command = _command_line(args)
-    if args.experiment == "global-init":
+    if args.bench_map is not None:
+        written = _search_bench(args, world, config, search, device, command)
+        table = written["search_bench.md"]
+    elif args.experiment == "global-init":
         spec = robustness.GlobalInitSpec(
             frame_counts=args.frames or (1, 3, 5), starts_per_route=args.starts, horizon_frames=args.horizon,
-            seed=args.seed,
+            seed=args.seed, region_radius_m=args.region_radius,
         )
         report = robustness.run_global_init(world, spec, config, search, progress=not args.quiet)
         written = robustness.write_global_init_report(report, args.out, command=command, plot=not args.no_plot)
@@ -193,3 +245,31 @@ def run(args: argparse.Namespace) -> int:
     print(table.read_text(), end="")
     print(f"-> {args.out} ({', '.join(sorted(written))})")
     return 0
+
+
+def _search_bench(
+    args: argparse.Namespace, world: RobustnessWorld, config: BevpfConfig, search: GlobalInitConfig, device: str,
+    command: str,
+) -> dict[str, Path]:
+    """`--bench-map`: region searches on the map with K frames from the middle of the first route."""
+    from bevpf_core.geo.geomap import GeoMap
+    from bevpf_core.localization import robustness
+    from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB
+
+    route = world.routes[0]
+    k = args.frames[0] if args.frames else search.frames
+    log, first, stop = world.open_log(route)
+    try:
+        start = max(first, (first + stop - k) // 2)
+        frames = [log[i] for i in range(start, min(start + k, stop))]
+    finally:
+        if hasattr(log, "close"):
+            log.close()
+    geomap = GeoMap.from_config(config.map.model_copy(update={"path": args.bench_map}))
+    bench = robustness.run_search_bench(
+        world.view(route).net, geomap, frames, radius_m=args.region_radius or 500.0, places=args.bench_places,
+        search=search, device=device, map_path=str(args.bench_map),
+        tile_cache_mb=DEFAULT_TILE_CACHE_MB if args.tile_cache_mb is None else args.tile_cache_mb,
+        progress=not args.quiet,
+    )
+    return robustness.write_search_bench(bench, args.out, command=command)

@@ -22,9 +22,10 @@ forwarded with httpx. One origin means one port to open and one place for authen
 itself is never reachable from outside.
 
 Errors of a command come back as 4xx with ``{"detail": "<what was wrong>"}``: 400 bad arguments
-(a pose off the map, an unknown parameter), 404 no such log / panel, 409 not possible now (stepping
-before initialising, a seek interrupted, or not available in this session: global localisation without
-its module, a live-source reset on a log). The server never answers 5xx to a request it understood:
+(a pose off the map, an unknown parameter, a search region off the map or a whole-map search of a large
+map), 404 no such log / panel, 409 not possible now (stepping before initialising, a seek interrupted,
+a GPS region without a GPS fix, or not available in this session: global localisation without
+BEV-Patch-PF, a live-source reset on a log). The server never answers 5xx to a request it understood:
 those are bugs (logged with their traceback).
 
 Access (`app.console.auth`): the `ConsoleGuard` middleware checks every request against the
@@ -84,7 +85,9 @@ from app.console.session import (
     StepForward,
 )
 from bevpf_core.config.schema import FilterConfig
+from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.runner import CSV_COLUMNS
+from bevpf_core.localization.search_region import GPS_K_SIGMA, GPS_MIN_RADIUS_M, SearchRegion
 
 __all__ = ["INGEST_MAX_MESSAGE_BYTES", "PANEL_NAMES", "create_app", "state_dict", "viser_message_for_watcher"]
 
@@ -150,6 +153,9 @@ class MapInfoModel(BaseModel):
 
 
 class ProgressModel(BaseModel):
+    """(done, total) of a long command: a forward seek (frames), a resume (journal operations) or a global
+    search (map tiles encoded)."""
+
     done: int
     total: int
 
@@ -170,7 +176,9 @@ class StateModel(BaseModel):
     status: Literal["idle", "ready", "playing", "at_end", "error"]
     message: str | None
     events: list[str]
-    progress: ProgressModel | None = Field(description="Frames done / total of a running forward seek.")
+    progress: ProgressModel | None = Field(
+        description="Done / total of a running forward seek (frames), resume (operations) or global search (tiles)."
+    )
     achieved_rate_hz: float | None = Field(description="Frames per second during playback.")
     log_rate_hz: float | None
     init_frame: int | None
@@ -270,6 +278,65 @@ class InitRequest(BaseModel):
         if self.frame != "gps" and (self.x is None or self.y is None):
             raise ValueError(f"x and y are required with frame={self.frame}")
         return self
+
+
+class GlobalLocaliseRequest(BaseModel):
+    """Where a global localisation searches (no body: region=auto)."""
+
+    region: Literal["auto", "gps", "disc", "box", "map"] = Field(
+        "auto", description="auto: the GPS fix's k-sigma disc when the current frame (or one of the frames the "
+        "search uses) has a fix with a covariance, else the whole map when it is small (≤ 4 km²), else 400; gps: "
+        "that disc (409 without a fix); disc: x, y, radius_m; box: x, y and x2, y2 (opposite corners); map: "
+        "the whole map (small maps only).",
+    )
+    frame: Literal["utm", "latlon"] = Field(
+        "utm", description="utm: x, y (x2, y2) are UTM easting / northing in m; latlon: x longitude, y latitude (deg)."
+    )
+    x: float | None = Field(None, description="disc: centre; box: a corner (see frame).")
+    y: float | None = Field(None, description="disc: centre; box: a corner (see frame).")
+    radius_m: float | None = Field(None, description="disc: its radius, m (> 0).")
+    x2: float | None = Field(None, description="box: the opposite corner (see frame).")
+    y2: float | None = Field(None, description="box: the opposite corner (see frame).")
+    k_sigma: float = Field(GPS_K_SIGMA, description="gps / auto: k of the fix's k-sigma disc.")
+    min_radius_m: float = Field(GPS_MIN_RADIUS_M, description="gps / auto: the disc's smallest radius, m.")
+
+    @model_validator(mode="after")
+    def _fields_given(self) -> GlobalLocaliseRequest:
+        needed = {"disc": ("x", "y", "radius_m"), "box": ("x", "y", "x2", "y2")}.get(self.region, ())
+        missing = [name for name in needed if getattr(self, name) is None]
+        if missing:
+            raise ValueError(f"{', '.join(missing)} {'is' if len(missing) == 1 else 'are'} required with "
+                             f"region={self.region}")
+        return self
+
+
+def _utm_point(geomap: GeoMap, frame: str, x: float, y: float, field: str) -> tuple[float, float]:
+    """A request's point as UTM (x, y); lat/lon (x longitude, y latitude) converted in the map's zone."""
+    if frame == "utm":
+        return x, y
+    if not (-90 <= y <= 90 and -180 <= x <= 180):
+        raise ValueError(f"{field}: lat/lon out of range: latitude {y}, longitude {x}")
+    utm = geomap.local_to_utm(geomap.latlon_to_local(y, x))
+    return float(utm[0]), float(utm[1])
+
+
+def search_region(body: GlobalLocaliseRequest, geomap: GeoMap) -> SearchRegion | str:
+    """The `GlobalLocalise.region` of a request: a UTM `SearchRegion`, or "auto" / "gps".
+
+    Raises:
+        ValueError: a bad region (a radius ≤ 0 or not finite, a box of zero area, lat/lon out of range;
+            the message names the field).
+    """
+    if body.region == "disc":
+        center = _utm_point(geomap, body.frame, body.x, body.y, "x, y")
+        return SearchRegion.disc(center, body.radius_m)
+    if body.region == "box":
+        a = _utm_point(geomap, body.frame, body.x, body.y, "x, y")
+        b = _utm_point(geomap, body.frame, body.x2, body.y2, "x2, y2")
+        return SearchRegion.box(a, b)
+    if body.region == "map":
+        return SearchRegion.whole_map()
+    return body.region
 
 
 class AccessModel(BaseModel):
@@ -706,10 +773,18 @@ def create_app(
             pose = (body.x, body.y, body.theta)
         return await command(Initialise(pose, body.sigma_xy_m, body.sigma_yaw_rad))
 
-    @app.post("/api/global_localise", response_model=StateModel, tags=["commands"])
-    async def global_localise() -> Any:
-        """Initialise without a pose (global localisation); 409 while it is not available."""
-        return await command(GlobalLocalise())
+    @app.post("/api/global_localise", response_model=StateModel, tags=["commands"],
+              responses={202: {"description": "still searching; the state so far (see progress)"}})
+    async def global_localise(body: GlobalLocaliseRequest | None = None) -> Any:
+        """Initialise without a pose: search a region of the map (a disc, a box, the GPS fix's k-sigma disc,
+        or the whole map when it is small) and seed the particles at the modes found. 400 for a bad or
+        off-map region, 409 when the session cannot (not BEV-Patch-PF, region=gps without a fix)."""
+        body = GlobalLocaliseRequest() if body is None else body
+        try:
+            region = search_region(body, session.geomap)
+        except ValueError as exc:
+            raise HTTPException(400, detail=str(exc)) from None
+        return await command(GlobalLocalise(region, k_sigma=body.k_sigma, min_radius_m=body.min_radius_m))
 
     @app.post("/api/reset", response_model=StateModel, tags=["commands"])
     async def reset() -> Any:

@@ -36,6 +36,16 @@ ignores them, `StepInfo.degenerate`) are events too. An estimate that is not fin
 the filter around the last finite estimate (carried to the frame by its odometry increment, with
 the parameters' initial spread) and is an event.
 
+**Global localisation** (`GlobalLocalise`, the BEV-Patch-PF method): a search for the pose without one,
+in a region (`bevpf_core.localization.search_region.SearchRegion`: a disc around a position, a box, the
+k-sigma disc of the GPS fix) or on the whole map when it is small (`whole_map_max_km2`), from the last
+`global_init.frames` frames up to the current one joined by their odometry; the particles are seeded at
+the modes. Only the map tiles the region needs are encoded (`MapFeatureTiles`, kept under a byte budget
+for the next search in the same area). The search runs on the worker like any command (seconds: other
+commands wait); meanwhile snapshots show `progress` (tiles encoded / needed) and say what it does. The
+filter scores the spread cloud on wide windows of the same tiles until one crop holds it
+(`AerialFeatureCache(wide=...)`).
+
 **Live mode** (`live=True`, no log): the session owns a `FrameAssembler` (`session.assembler`, fed by
 the ingest websocket `/api/ingest`, see docs/live.md) and steps over a `LiveLog` on its frame slot.
 Before the first initialisation the cursor follows the newest frame (that is where an `Initialise`
@@ -99,6 +109,8 @@ from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.geometry import se2
 from bevpf_core.live.assembler import AssemblerConfig, FrameAssembler
 from bevpf_core.live.live_log import LiveLog
+from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB, AerialFeatureCache, MapFeatureTiles
+from bevpf_core.localization.global_init import GlobalInitResult, global_localize, particles_from_modes, relative_poses
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     FrameResult,
@@ -109,6 +121,13 @@ from bevpf_core.localization.runner import (
     build_localizer,
     odometry_increment,
 )
+from bevpf_core.localization.search_region import (
+    GPS_K_SIGMA,
+    GPS_MIN_RADIUS_M,
+    WHOLE_MAP_MAX_KM2,
+    SearchRegion,
+    check_whole_map,
+)
 
 __all__ = [
     "COMMANDS",
@@ -116,7 +135,6 @@ __all__ = [
     "BadFrame",
     "CommandError",
     "ConsoleSession",
-    "GlobalInit",
     "GlobalLocalise",
     "Initialise",
     "InitialiseFromGps",
@@ -159,9 +177,11 @@ LIVE_IDLE_S = 0.5
 LIVE_STEP_WAIT_S = 1.0
 """How long `StepForward` at the live edge waits for a new frame."""
 GLOBAL_INIT_UNAVAILABLE = (
-    "global localisation is not available yet: initialise with a pose (click and drag on the map, "
-    "or POST /api/init with x, y, theta)"
+    "global localisation needs the BEV-Patch-PF method (this console runs {method}): initialise with a pose "
+    "(click and drag on the map, or POST /api/init with x, y, theta)"
 )
+GIVE_A_REGION = "give a region: a radius around a position, a box, or a GPS fix with its covariance"
+_SEARCH_PUBLISH_S = 0.25  # snapshots of a running global search at most this often
 
 # ------------------------------------------------------------------------------------------ commands
 
@@ -199,7 +219,19 @@ class InitialiseFromGps:
 
 @dataclass(frozen=True)
 class GlobalLocalise:
-    """(Re)initialise the filter without a pose, from the global initialisation's particles."""
+    """(Re)initialise the filter without a pose: a global search in a region, particles at its modes.
+
+    Attributes:
+        region: where to search: a `SearchRegion` in UTM (a disc, a box, or `SearchRegion.whole_map()`);
+            "gps": the k-sigma disc (`SearchRegion.from_gps`) of the newest GPS fix among the search's
+            frames; "auto": that when there is a fix with a covariance, else the whole map when it is
+            small (≤ the session's `whole_map_max_km2`), else the command fails asking for a region.
+        k_sigma, min_radius_m: the GPS disc's k and smallest radius ("gps", "auto").
+    """
+
+    region: SearchRegion | Literal["auto", "gps"] = "auto"
+    k_sigma: float = GPS_K_SIGMA
+    min_radius_m: float = GPS_MIN_RADIUS_M
 
 
 @dataclass(frozen=True)
@@ -299,10 +331,6 @@ COMMANDS: tuple[type, ...] = (
     SetParams, ResetParams, Rerun, LoadLog, ResetLiveSource,
 )
 
-GlobalInit = Callable[[Frame, FilterConfig, torch.Generator], ParticleSet]
-"""A global initialisation: (frame, live filter parameters, the filter's generator) → map-local particles."""
-
-
 class CommandError(Exception):
     """A command could not be carried out; the message says why (the worker keeps running)."""
 
@@ -316,7 +344,7 @@ class NotReady(CommandError, RuntimeError):
 
 
 class NotAvailable(CommandError):
-    """The command needs something this session does not have (e.g. global localisation)."""
+    """The command needs something this session does not have (e.g. global localisation without BEV-Patch-PF)."""
 
 
 class Interrupted(CommandError):
@@ -413,7 +441,8 @@ class SessionSnapshot:
             command or a playback step failed (the message says what; the next change clears it).
         message: the last event or error, or None.
         events: recent operator and recovery events, oldest first.
-        progress: (done, total) frames of a running forward seek, or None.
+        progress: (done, total) of a running forward seek (frames), a resume (journal operations) or a
+            global search (map tiles encoded), or None.
         achieved_rate_hz: frames per second over the last steps of playback, or None.
         log_rate_hz: the log's own frame rate (median over its stamps), or None with one frame.
         init_frame: the frame the current initialisation started at, or None.
@@ -478,6 +507,7 @@ class _Init:
     sigma_xy_m: float | None = None
     sigma_yaw_rad: float | None = None
     anchor_odom: np.ndarray | None = None  # (3,) the odometry pose at `frame` (set once processed)
+    region: SearchRegion | None = None  # global: the region searched (UTM)
 
 
 @dataclass(frozen=True)
@@ -778,7 +808,8 @@ class ConsoleSession:
         sources_dir: the folder of named source configs the dataset refers to.
         history_limit: kept states for stepping back (the oldest are dropped first).
         observation_keep: kept frames that also keep their BEV observation (older ones recompute it).
-        global_init: the global initialisation `GlobalLocalise` uses, or None (then it is refused).
+        tile_cache_mb: byte budget of the map tiles global localisation keeps between searches.
+        whole_map_max_km2: the largest map global localisation searches whole (beyond: a region is needed).
         live: run on a live source (see the module docstring) instead of a log.
         assembler_config: live mode: the assembler's plausibility limits and buffers.
         live_memory_budget_bytes: live mode: the images the `LiveLog` keeps for stepping back.
@@ -812,7 +843,8 @@ class ConsoleSession:
         data_root: Path | str | None = None,
         history_limit: int = 2000,
         observation_keep: int = 16,
-        global_init: GlobalInit | None = None,
+        tile_cache_mb: float = DEFAULT_TILE_CACHE_MB,
+        whole_map_max_km2: float = WHOLE_MAP_MAX_KM2,
         live: bool = False,
         assembler_config: AssemblerConfig | None = None,
         live_memory_budget_bytes: int = 1 << 30,
@@ -861,7 +893,14 @@ class ConsoleSession:
         localizer, self.model = build_localizer(spec, config, self.geomap, net)
         assert isinstance(localizer, ParticleFilterLocalizer)
         self._localizer = localizer
-        self._global_init = global_init
+        self._map_tiles: MapFeatureTiles | None = None
+        self.whole_map_max_km2 = float(whole_map_max_km2)
+        if method == "bevpf":
+            # Global localisation's tiles; the filter scores a spread cloud on wide windows of them.
+            self._map_tiles = MapFeatureTiles(net, self.geomap, device=self.device, tile_px=config.global_init.tile_px,
+                                              overlap_px=config.global_init.overlap_px, cache_mb=tile_cache_mb)
+            self.model.cache = AerialFeatureCache(net, self.geomap, device=self.device, policy=aerial_cache,
+                                                  wide=self._map_tiles)
         self._params = config.filter.model_copy(deep=True)
         self._params_view = self._params.model_copy(deep=True)
         self._config_params = config.filter.model_copy(deep=True)
@@ -904,7 +943,9 @@ class ConsoleSession:
         self._last_publish = 0.0
         self._replaying = False
         self._resumed: str | None = None
-        self._resume_progress: tuple[int, int] | None = None
+        self._work_progress: tuple[int, int] | None = None  # a resume's or a global search's (done, total)
+        self._search_published = 0.0
+        self._last_search: GlobalInitResult | None = None
         self._fresh_log_state()
 
         self.journal_dir = None if journal_dir is None else Path(journal_dir)
@@ -966,8 +1007,8 @@ class ConsoleSession:
 
     @property
     def global_localise_available(self) -> bool:
-        """`GlobalLocalise` has a global initialisation to call."""
-        return self._global_init is not None
+        """`GlobalLocalise` can run: the session runs BEV-Patch-PF."""
+        return self._map_tiles is not None
 
     def snapshot(self) -> SessionSnapshot:
         """The latest snapshot (immutable; a new object after every change)."""
@@ -1333,16 +1374,119 @@ class ConsoleSession:
         return text
 
     def _on_global_localise(self, command: GlobalLocalise, future: Future) -> str:
-        if self._global_init is None:
-            raise NotAvailable(GLOBAL_INIT_UNAVAILABLE)
+        if self._map_tiles is None:
+            raise NotAvailable(GLOBAL_INIT_UNAVAILABLE.format(method=self.method))
         index = self._init_index()
-        init = _Init(index, "global", np.full(3, np.nan))
+        init = _Init(index, "global", np.full(3, np.nan), region=self._search_region(command, index))
         self._transaction(lambda: self._start(init))
-        text = f"global localisation at frame {index}: {self._params.num_particles} particles"
+        result = self._last_search
+        assert result is not None
+        best = result.modes[0]
+        xy = self.geomap.local_to_utm(best.pose_local[:2])
+        text = (f"global localisation at frame {index} in the {init.region.describe()}: {len(result.modes)} "
+                f"modes, the best ({xy[0]:.1f}, {xy[1]:.1f}, {best.pose_local[2]:.3f} rad) scores {best.score:.3f} "
+                f"(z {best.z:.1f}); {result.searched_km2:.3f} km² searched in {result.timings_s['total']:.1f} s "
+                f"({result.tiles_encoded} map tiles encoded); {self._params.num_particles} particles")
         if self.live:
             self._start_following()
         self._add_event(text)
         return text
+
+    def _search_region(self, command: GlobalLocalise, index: int) -> SearchRegion:
+        """The UTM region a `GlobalLocalise` searches (its "auto" / "gps" resolved at frame `index`).
+
+        Raises:
+            InvalidCommand: not a region; a GPS fix without a usable covariance ("gps"); a whole-map
+                search of a large map; a region off the map. NotReady: "gps" and no fix.
+        """
+        def number(value: Any) -> bool:
+            return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+
+        if not (number(command.k_sigma) and command.k_sigma > 0):
+            raise InvalidCommand(f"k_sigma must be a finite number > 0, got {command.k_sigma!r}")
+        if not (number(command.min_radius_m) and command.min_radius_m >= 0):
+            raise InvalidCommand(f"min_radius_m must be a finite number ≥ 0, got {command.min_radius_m!r}")
+        why = ""  # why "auto" fell back to the whole map
+        wanted = command.region
+        if isinstance(wanted, SearchRegion):
+            region = wanted
+        elif wanted in ("auto", "gps"):
+            fix = self._newest_gps(index)
+            if fix is None:
+                if wanted == "gps":
+                    raise NotReady(f"no GPS fix at frame {index} or the frames before it the search uses: "
+                                   f"{GIVE_A_REGION}")
+                region, why = SearchRegion.whole_map(), f"no GPS fix at frame {index}, and "
+            else:
+                try:
+                    region = SearchRegion.from_gps(fix[1].xy_utm, fix[1].cov_xy_m2, k_sigma=command.k_sigma,
+                                                   min_radius_m=command.min_radius_m)
+                except ValueError as exc:
+                    if wanted == "gps":
+                        raise InvalidCommand(f"the GPS fix of frame {fix[0]}: {exc}") from None
+                    region, why = SearchRegion.whole_map(), f"the GPS fix of frame {fix[0]} is unusable ({exc}), and "
+        else:
+            raise InvalidCommand(f"region must be a SearchRegion, 'auto' or 'gps', got {wanted!r}")
+        if region.kind == "map":
+            height, width = self.geomap.shape
+            try:
+                check_whole_map(height * width * self.geomap.res_m_per_px**2 / 1e6, self.whole_map_max_km2)
+            except ValueError as exc:
+                raise InvalidCommand(f"{why}{exc}") from None
+        west, south, east, north = self.geomap.bounds_utm
+        if not region.intersects_box((west, south), (east, north)):
+            raise InvalidCommand(f"the search region ({region.describe()}, UTM) lies outside the map (UTM x "
+                                 f"{west:.1f} … {east:.1f}, y {south:.1f} … {north:.1f})")
+        return region
+
+    def _search_frames(self, index: int) -> list[Frame]:
+        """The frames a global search at frame `index` uses: up to `global_init.frames` ending there
+        (the readable run of them: a live log may have released older frames)."""
+        frames = [self._frame(index)]
+        for k in range(index - 1, max(index - self.config.global_init.frames, -1), -1):
+            try:
+                frames.insert(0, self._frame(k))
+            except Exception:  # noqa: BLE001 - released or unreadable: search with the newer frames
+                break
+        return frames
+
+    def _newest_gps(self, index: int) -> tuple[int, Any] | None:
+        """(frame index, fix) of the newest GPS fix among the search's frames at `index`, or None."""
+        frames = self._search_frames(index)
+        for offset, frame in enumerate(reversed(frames)):
+            if frame.gps is not None:
+                return index - offset, frame.gps
+        return None
+
+    def _global_particles(self, init: _Init) -> ParticleSet:
+        """Search `init.region` from the frames up to `init.frame`; particles at the modes (map-local)."""
+        assert self._map_tiles is not None and init.region is not None
+        frames = self._search_frames(init.frame)
+        bevs = [self.model.observe(frame).bev for frame in frames]
+        odom = np.stack([np.asarray(frame.odom_pose, dtype=np.float64) for frame in frames])
+        search = self.config.global_init
+        self._search_published = 0.0
+        try:
+            result = global_localize(self.net, self._map_tiles, bevs, relative_poses(odom), search,
+                                     region=init.region.translated(-self.geomap.origin_utm),
+                                     max_whole_map_km2=self.whole_map_max_km2, progress=self._search_progress)
+        finally:
+            self._work_progress = None
+        self._last_search = result
+        pf = self._localizer.pf
+        return particles_from_modes(
+            result.modes, self._params.num_particles, search.sigma_xy_m, search.sigma_yaw_rad,
+            self._localizer.generator, temperature=search.mode_temperature,
+            timestamp_s=float(frames[-1].timestamp_s), device=pf.device, dtype=pf.dtype,
+        )
+
+    def _search_progress(self, done: int, total: int) -> None:
+        """A running global search: show its tiles in a snapshot (at most every `_SEARCH_PUBLISH_S`)."""
+        self._work_progress = (done, total)
+        now = time.monotonic()
+        if done == total or now - self._search_published >= _SEARCH_PUBLISH_S:
+            self._search_published = now
+            self._publish(message=f"global localisation: encoding the region's map features, tile {done} of {total}")
 
     def _on_reset(self, command: Reset, future: Future) -> str:
         cursor = self._cursor if self._stepper.index is None else self._stepper.index
@@ -1673,15 +1817,15 @@ class ConsoleSession:
                 init,
             )
         else:
-            assert self._global_init is not None
-            particles = self._global_init(self._frame(init.frame), self._params, self._localizer.generator)
+            particles = self._global_particles(init)
             # Dead reckoning is anchored at the first estimate: the record is completed once it exists.
             self._process(lambda: self._stepper.start_from_particles(init.frame, particles), init,
                           anchor_from_result=True)
+        region = None if init.region is None else init.region.to_dict()
         self._journal_op("start", frame=init.frame, kind=init.kind,
                          pose=None if init.kind == "global" else init.anchor_utm.tolist(),
                          sigma_xy_m=init.sigma_xy_m, sigma_yaw_rad=init.sigma_yaw_rad, recovery=recovery,
-                         **self._estimate_fields())
+                         region=region, **self._estimate_fields())
 
     def _process(self, run: Callable[[], FrameResult | None], init: _Init | None = None, *,
                  anchor_from_result: bool = False) -> FrameResult | None:
@@ -2060,7 +2204,7 @@ class ConsoleSession:
             status=status,
             message=message,
             events=tuple(self._events),
-            progress=self._resume_progress if progress is None else progress,
+            progress=self._work_progress if progress is None else progress,
             achieved_rate_hz=rate,
             log_rate_hz=log_rate,
             init_frame=None if self._init is None or k is None else self._init.frame,
@@ -2181,7 +2325,7 @@ class ConsoleSession:
         except Exception as exc:  # noqa: BLE001 - start fresh, and say so
             logger.exception("console: resuming from the journal %s failed", self.journal_dir)
             self._replaying = False
-            self._resume_progress = None
+            self._work_progress = None
             if not self.live:
                 self._fresh_log_state()
             self._journal_op("load", log=self._journal_log_name())
@@ -2194,7 +2338,7 @@ class ConsoleSession:
             return
         finally:
             self._replaying = False
-            self._resume_progress = None
+            self._work_progress = None
         self._resumed = text
         self._add_event(text)
         self._publish(message=text)
@@ -2229,7 +2373,7 @@ class ConsoleSession:
                     differ.append((self._stepper.index, diff))
             if time.monotonic() - shown > 0.5:
                 shown = time.monotonic()
-                self._resume_progress = (i + 1, len(todo))
+                self._work_progress = (i + 1, len(todo))
                 self._publish(message=f"resuming from the journal: operation {i + 1} of {len(todo)}")
         where = "not initialised" if self._stepper.index is None else f"at frame {self._stepper.index}"
         text = (f"resumed from the journal {self.journal_dir}: {len(todo)} operations replayed on "
@@ -2258,7 +2402,9 @@ class ConsoleSession:
         elif kind in ("start", "step"):
             if kind == "start":
                 pose = np.full(3, np.nan) if op["kind"] == "global" else np.asarray(op["pose"], dtype=np.float64)
-                init = _Init(int(op["frame"]), op["kind"], pose, op.get("sigma_xy_m"), op.get("sigma_yaw_rad"))
+                region = None if op.get("region") is None else SearchRegion.from_dict(op["region"])
+                init = _Init(int(op["frame"]), op["kind"], pose, op.get("sigma_xy_m"), op.get("sigma_yaw_rad"),
+                             region=region)
                 self._transaction(lambda: self._start(init))
                 if op.get("recovery"):
                     self._faults["estimate_recoveries"] += 1

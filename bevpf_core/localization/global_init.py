@@ -1,10 +1,11 @@
-"""Global initialisation: find the robot on the whole map from one or a few frames, with no prior pose.
+"""Global initialisation: find the robot in a region of the map (or on a whole small map) from one or a
+few frames, with no pose.
 
 The filter's score of a pose (paper Eq. 3, `bevpf_core.networks.scoring`) is a weighted sum over BEV
 cells of cos(G_cell, F(cell under the pose)). With the aerial features normalised per pixel, that sum
-is linear in F, so for one heading θ the score at *every* position of the map is one cross-correlation
-of F with the BEV rotated by θ — computed here with FFTs over the whole map's features, one
-correlation per heading bin:
+is linear in F, so for one heading θ the score at *every* position of a window of the map is one
+cross-correlation of F with the BEV rotated by θ — computed here with FFTs over the window's
+features, one correlation per heading bin:
 
     s_θ(p) ≈ Σ_cells w_c · ⟨Ĝ_c, F̂(p + A·R(θ)·P_c)⟩ / Z
 
@@ -15,24 +16,36 @@ score except that the exact score normalises the *interpolated* feature, not the
 the two agree exactly where the cells fall on feature-pixel centres and closely elsewhere
 (`tests/localization/test_global_init.py` measures both).
 
-Steps: `encode_map_features` (the map's aerial features, once, in overlapping tiles) → `global_localize`
-(correlation over `yaw_bins` headings × the positions of a grid `search_stride` feature pixels apart,
-max over headings, non-maximum suppression, then each mode refined on the full grid with the exact
-score) → `particles_from_modes` (a mixture of Gaussians as a `ParticleSet`). Several frames are
-combined through their odometry: each frame's BEV is placed at its pose relative to a reference frame,
-so one correlation scores the mean of their scores for every pose of the reference frame. A filter
-holding such a mixture must score its particles on the whole map's features (`MapFeatureCache`): the
-runner's crop around the cloud's mean would hold only some of the modes.
+Where: a `SearchRegion` (`bevpf_core.localization.search_region`) — a disc around a position, a box,
+the k-sigma disc of a GPS fix — or the whole map when it is small (`WHOLE_MAP_MAX_KM2`). The aerial
+features come from the map's `MapFeatureTiles` (`bevpf_core.localization.feature_cache`): only the
+tiles that reach the region (grown by a BEV footprint's reach) are encoded, and they are kept under a
+byte budget for the next search, so a console repeating searches in one area encodes them once. The
+window searched is a slice of the whole-map encoding: on a small map, a region that covers it gives
+the whole-map search's result exactly.
+
+Steps: `global_localize` (the region's features → correlation over `yaw_bins` headings × the positions
+of a grid `search_stride` feature pixels apart, max over headings, non-maximum suppression, then each
+mode refined on the full grid with the exact score) → `particles_from_modes` (a mixture of Gaussians
+as a `ParticleSet`). Several frames are combined through their odometry: each frame's BEV is placed
+at its pose relative to a reference frame, so one correlation scores the mean of their scores for
+every pose of the reference frame. A filter holding such a mixture must score each particle where it
+is: `AerialFeatureCache(wide=tiles)` serves the spread cloud windows of the same tiles (any map), and
+`MapFeatureCache` the whole map's features (small maps).
 
 Cost (the demo map, 1 km² at 0.3 m/px, `lite`, one CPU thread, load average 2.7): encoding 6.6 s and
 +85 MiB; one search with the defaults (72 headings, stride 2, 8 modes refined) 0.9 s from one frame,
-1.3 s from five; stride 1 takes 7–9 s and +200 MiB for the same modes.
+1.3 s from five; stride 1 takes 7–9 s and +200 MiB for the same modes. In a region only its tiles
+are encoded: a 500 m-radius disc of a 100 km² map (0.785 km², ~125 tiles) took 8.2–9.4 s from three
+frames on one thread of a shared two-core machine (11 s per km² of region), 1.9 s when repeated
+(`docs/results/robustness/search_time.md`).
 
 Usage::
 
-    features = encode_map_features(net, geomap, device="cpu")                    # once per map
+    tiles = MapFeatureTiles(net, geomap, device="cpu")                          # once per map
     bevs = [model.observe(frame).bev for frame in frames]                      # LearnedObservationModel
-    result = global_localize(net, features, bevs, relative_poses(odom_poses), GlobalInitConfig())
+    region = SearchRegion.disc(geomap.utm_to_local(xy_utm), 500.0)
+    result = global_localize(net, tiles, bevs, relative_poses(odom_poses), GlobalInitConfig(), region=region)
     particles = particles_from_modes(result.modes, 512, 1.5, 0.09, generator)  # poses of the last frame
 
 Convention:
@@ -46,9 +59,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -59,7 +72,8 @@ from bevpf_core.config.localization import GlobalInitConfig
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.geo.geomap import GeoMap, MapCrop
 from bevpf_core.geometry import se2
-from bevpf_core.localization.feature_cache import AerialFeatures, CacheStats, crop_tensor
+from bevpf_core.localization.feature_cache import AerialFeatures, CacheStats, MapFeatureTiles
+from bevpf_core.localization.search_region import WHOLE_MAP_MAX_KM2, SearchRegion, check_whole_map
 from bevpf_core.networks.aerial_encoder import AERIAL_FEATURE_STRIDE
 from bevpf_core.networks.bev_grid import bev_cell_centres
 from bevpf_core.networks.model import BevOutput, BevPatchNet
@@ -68,13 +82,16 @@ __all__ = [
     "GlobalInitConfig",
     "GlobalInitResult",
     "MapFeatureCache",
+    "MapFeatureTiles",
     "MapFeatures",
     "PoseMode",
+    "SearchRegion",
     "correlation_scores",
     "encode_map_features",
     "global_localize",
     "multi_frame_score",
     "particles_from_modes",
+    "region_features",
     "relative_poses",
     "start_global",
     "yaw_bin_centres",
@@ -96,9 +113,9 @@ class MapFeatures:
         T_local_feat: (3, 3) float64 feature pixel (col, row) → map-local metres (pixel centres at +0.5),
             on `F`'s device.
         search_mask: (H_f, W_f) bool, positions worth searching: at least half of the pixel's map pixels
-            are valid (and, for a `window`, inside its radius).
+            are valid (and, for a window of a region, inside the region).
         tile_px, overlap_px: the tiling it was encoded with.
-        compute_s: wall time of the encoding, seconds.
+        compute_s: wall time of the encoding (of the tiles it had to encode), seconds.
     """
 
     F: Tensor
@@ -144,41 +161,108 @@ class MapFeatures:
         scale = torch.diag(torch.tensor([float(stride), float(stride), 1.0], dtype=torch.float64, device=self.F.device))
         return replace(self, F=pooled, T_local_feat=self.T_local_feat @ scale, search_mask=mask)
 
-    def window(self, center_local_xy: np.ndarray, radius_m: float, margin_m: float) -> MapFeatures:
-        """The features around a point, for a search near it.
+    def in_region(self, region: SearchRegion, margin_m: float, *, align: int = 1) -> MapFeatures:
+        """The features a search of a region needs: its positions searchable, features `margin_m` beyond.
 
         Args:
-            center_local_xy: (2,) map-local centre.
-            radius_m: search positions within this distance of the centre are kept in `search_mask`.
+            region: where to search (map-local); the whole map keeps every position.
             margin_m: features are kept this much farther out (the reach of a BEV footprint), so that
-                scores at the kept positions are those of the whole map.
+                scores at the region's positions are those of the whole map.
+            align: the window starts on a multiple of this many feature pixels (the search stride:
+                the coarse grid is then the whole map's).
 
         Returns:
-            A `MapFeatures` over the sub-grid (a view of `F`; same tiling).
+            A `MapFeatures` over the sub-grid (a view of `F`; same tiling), `search_mask` limited to the region.
 
         Raises:
-            ValueError: the window does not overlap the map.
+            ValueError: the region does not overlap the map's features.
         """
-        if not (radius_m > 0 and margin_m >= 0):
-            raise ValueError(f"window radius_m must be positive and margin_m non-negative, got {radius_m}, {margin_m}")
-        center = torch.as_tensor(np.asarray(center_local_xy, dtype=np.float64), device=self.F.device)
-        T_feat_local = torch.linalg.inv(self.T_local_feat)
-        c, r = (T_feat_local[:2, :2] @ center + T_feat_local[:2, 2]).tolist()
-        reach = (radius_m + margin_m) / self.res_m_per_px
-        height, width = self.shape
-        r0, r1 = max(int(math.floor(r - reach)), 0), min(int(math.ceil(r + reach)), height)
-        c0, c1 = max(int(math.floor(c - reach)), 0), min(int(math.ceil(c + reach)), width)
-        if r0 >= r1 or c0 >= c1:
-            raise ValueError(
-                f"the search window around ({center[0]:.1f}, {center[1]:.1f}) m (map-local) with radius "
-                f"{radius_m} m does not overlap the map's features"
-            )
-        shift = torch.eye(3, dtype=torch.float64, device=self.F.device)
-        shift[0, 2], shift[1, 2] = float(c0), float(r0)
-        sub = replace(self, F=self.F[..., r0:r1, c0:c1], T_local_feat=self.T_local_feat @ shift,
+        c0, r0, c1, r1 = _region_window(self.T_local_feat, self.shape, region, margin_m, align)
+        sub = replace(self, F=self.F[..., r0:r1, c0:c1], T_local_feat=self.T_local_feat @ _shift(c0, r0, self.F.device),
                       search_mask=self.search_mask[r0:r1, c0:c1])
-        near = (sub.positions_local() - center).norm(dim=-1) <= radius_m
-        return replace(sub, search_mask=sub.search_mask & near)
+        return replace(sub, search_mask=sub.search_mask & region.contains(sub.positions_local()))
+
+
+def _shift(col0: int, row0: int, device: torch.device) -> Tensor:
+    shift = torch.eye(3, dtype=torch.float64, device=device)
+    shift[0, 2], shift[1, 2] = float(col0), float(row0)
+    return shift
+
+
+def _region_window(
+    T_local_feat: Tensor, shape: tuple[int, int], region: SearchRegion, margin_m: float, align: int
+) -> tuple[int, int, int, int]:
+    """The grid pixels `(col0, row0, col1, row1)` (half-open, inside `shape`) holding `region` grown by
+    `margin_m`, `col0` and `row0` rounded down to multiples of `align`.
+
+    Raises:
+        ValueError: a negative margin, or the region does not overlap the grid.
+    """
+    if not margin_m >= 0:
+        raise ValueError(f"margin_m must be non-negative, got {margin_m}")
+    height, width = shape
+    bounds = region.bounds
+    if bounds is None:
+        return 0, 0, width, height
+    x0, y0, x1, y1 = bounds
+    corners = torch.tensor([[x0 - margin_m, y0 - margin_m], [x1 + margin_m, y1 + margin_m]], dtype=torch.float64)
+    T_feat_local = torch.linalg.inv(T_local_feat.cpu())
+    cr = corners @ T_feat_local[:2, :2].T + T_feat_local[:2, 2]  # (2, 2) continuous (col, row)
+    # Clamped just beyond the grid first: a region far off the map (or huge) must not overflow an int.
+    cols = cr[:, 0].nan_to_num(nan=-1.0).clamp(-1.0, width + 1.0)
+    rows = cr[:, 1].nan_to_num(nan=-1.0).clamp(-1.0, height + 1.0)
+    c0 = max(int(math.floor(float(cols.min()))), 0) // align * align
+    r0 = max(int(math.floor(float(rows.min()))), 0) // align * align
+    c1, r1 = min(int(math.ceil(float(cols.max()))), width), min(int(math.ceil(float(rows.max()))), height)
+    if c0 >= c1 or r0 >= r1:
+        extent = torch.tensor([[0.0, 0.0], [float(width), float(height)]], dtype=torch.float64)
+        xy = extent @ T_local_feat.cpu()[:2, :2].T + T_local_feat.cpu()[:2, 2]
+        raise ValueError(
+            f"the search region ({region.describe()}, map-local) lies outside the map (map-local x "
+            f"{float(xy[:, 0].min()):.1f} … {float(xy[:, 0].max()):.1f}, y {float(xy[:, 1].min()):.1f} … "
+            f"{float(xy[:, 1].max()):.1f} m)"
+        )
+    return c0, r0, c1, r1
+
+
+def region_features(
+    tiles: MapFeatureTiles,
+    region: SearchRegion,
+    margin_m: float,
+    *,
+    align: int = 1,
+    max_whole_map_km2: float = WHOLE_MAP_MAX_KM2,
+    progress: Callable[[int, int], None] | None = None,
+) -> MapFeatures:
+    """The features a search of a region needs, encoding only the tiles that reach the region.
+
+    The same as `encode_map_features(...).in_region(region, margin_m, align=align)` — to the bit: the
+    tiles are the whole-map encoding's — without encoding the rest of the map; tiles that do not reach
+    the region grown by `margin_m` read as zeros (no searched position's score reads them).
+
+    Args:
+        tiles: the map's tiles (kept between calls: a repeated search in the same area encodes nothing).
+        region: where to search (map-local).
+        margin_m, align: see `MapFeatures.in_region`.
+        max_whole_map_km2: a whole-map region is refused on a larger map (`check_whole_map`).
+        progress: called with (tiles done, tiles needed) after each tile.
+
+    Raises:
+        ValueError: a whole-map region on a large map, or a region that does not overlap the map.
+    """
+    start = time.perf_counter()
+    if region.kind == "map":
+        height, width = tiles.geomap.shape
+        check_whole_map(height * width * tiles.geomap.res_m_per_px**2 / 1e6, max_whole_map_km2)
+    c0, r0, c1, r1 = _region_window(tiles.T_local_feat, tiles.shape, region, margin_m, align)
+
+    def reaches(i: int, j: int) -> bool:
+        return region.intersects_box(*tiles.tile_bounds_local(i, j), margin_m)
+
+    F_window, valid = tiles.read(c0, r0, c1, r1, need=reaches, progress=progress)
+    features = MapFeatures(F_window, tiles.window_transform(c0, r0), valid, tiles.tile_px, tiles.overlap_px,
+                           time.perf_counter() - start)
+    return replace(features, search_mask=valid & region.contains(features.positions_local()))
 
 
 class MapFeatureCache:
@@ -190,10 +274,13 @@ class MapFeatureCache:
     others would read zero features. With the whole map's features every particle is scored where it
     is (`grid_sample` reads the map's F in place; the cost per particle is the crop's). It has the
     cache's interface (`get`, `current`, `invalidate`, `restore`, `stats`); nothing is ever recomputed.
+    For maps too large to hold whole, `AerialFeatureCache(wide=MapFeatureTiles(...))` serves a spread
+    cloud windows of the map's tiles instead.
 
     Args:
         features: `encode_map_features` of `geomap` (the whole map, not a window).
-        geomap: the map (its pixels stand for the "crop" of the served `AerialFeatures`).
+        geomap: the map (its pixels stand for the "crop" of the served `AerialFeatures`: `full_raster`,
+            so a small map).
     """
 
     def __init__(self, features: MapFeatures, geomap: GeoMap) -> None:
@@ -204,8 +291,9 @@ class MapFeatureCache:
                 f"the {geomap.shape[0]}×{geomap.shape[1]} px map"
             )
         T_local_crop = geomap.T_local_pixel
+        image, valid = geomap.full_raster()
         crop = MapCrop(
-            image=geomap.full_raster()[0], valid=geomap.full_raster()[1], T_local_crop=T_local_crop,
+            image=image, valid=valid, T_local_crop=T_local_crop,
             T_crop_local=np.linalg.inv(T_local_crop), offset_px=(0, 0), res_m_per_px=geomap.res_m_per_px,
         )
         self.stats = CacheStats()
@@ -237,14 +325,10 @@ def encode_map_features(
     overlap_px: int = 64,
     progress: bool = False,
 ) -> MapFeatures:
-    """Encode a whole map's aerial features in overlapping tiles.
+    """Encode a whole map's aerial features in overlapping tiles (`MapFeatureTiles`, nothing kept).
 
-    Each tile is a `GeoMap.crop` of `tile_px` pixels (beyond the map: zeros, as the runner's crops);
-    only its centre (the tile minus `overlap_px / 2` per side) is kept, so features near a tile's edge
-    (zero-padded convolutions) are not used. Tiles start on multiples of the aerial backbone's largest
-    stride, like the runner's crops (`AerialFeatureCache`), so the features are in phase with the ones
-    the filter scores on. The per-tile GroupNorm statistics of the decoder differ between tiles; tiles
-    of the network's own crop size keep them as in tracking.
+    Each tile is a `GeoMap.crop` of `tile_px` pixels of which the centre is kept (see `MapFeatureTiles`);
+    for large maps search regions instead (`global_localize` on `MapFeatureTiles` with a `SearchRegion`).
 
     Args:
         net: the network (its aerial encoder and `config.aerial_crop_px`).
@@ -263,46 +347,11 @@ def encode_map_features(
     """
     from tqdm import tqdm
 
-    stride = AERIAL_FEATURE_STRIDE
-    phase = max(getattr(net.aerial_encoder.backbone, "reductions", (stride,)))
-    tile = int(net.config.aerial_crop_px if tile_px is None else tile_px)
-    step = tile - int(overlap_px)
-    half = int(overlap_px) // 2
-    if overlap_px < 0 or step <= 0 or overlap_px % 2 or step % phase or half % phase or tile % phase:
-        raise ValueError(
-            f"map tiling tile_px={tile}, overlap_px={overlap_px}: the tile, its step (tile − overlap) and half the "
-            f"overlap must be non-negative multiples of the aerial backbone's stride {phase} px, with step > 0"
-        )
-    start = time.perf_counter()
-    device = torch.device(device)
-    height, width = geomap.shape
-    feat_h, feat_w = -(-height // stride), -(-width // stride)
-    n_rows, n_cols = -(-height // step), -(-width // step)
-    F_map: Tensor | None = None
-    keep, skip = step // stride, half // stride  # feature pixels kept per tile and skipped at its edge
-    with torch.inference_mode(), tqdm(total=n_rows * n_cols, desc="map features", unit="tile",
-                                      disable=not progress) as bar:
-        for i in range(n_rows):
-            for j in range(n_cols):
-                col0, row0 = j * step - half, i * step - half
-                crop = geomap.crop(geomap.pixel_to_local(np.array([col0 + tile / 2, row0 + tile / 2])), tile)
-                F_tile = net.encode_aerial(crop_tensor(crop, device))  # (1, D, tile/4, tile/4)
-                if F_map is None:
-                    F_map = F_tile.new_zeros(1, F_tile.shape[1], feat_h, feat_w)
-                r_hi, c_hi = min((i + 1) * keep, feat_h), min((j + 1) * keep, feat_w)
-                F_map[..., i * keep : r_hi, j * keep : c_hi] = F_tile[
-                    ..., skip : skip + r_hi - i * keep, skip : skip + c_hi - j * keep
-                ]
-                bar.update()
-    assert F_map is not None
-    valid = torch.from_numpy(np.array(geomap.full_raster()[1], dtype=np.float32)).to(device)
-    valid = F.pad(valid, (0, feat_w * stride - width, 0, feat_h * stride - height))[None, None]
-    search_mask = F.avg_pool2d(valid, stride)[0, 0] >= 0.5  # (H_f, W_f)
-    scale = torch.diag(torch.tensor([float(stride), float(stride), 1.0], dtype=torch.float64))
-    T_local_feat = (torch.from_numpy(geomap.T_local_pixel) @ scale).to(device)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    return MapFeatures(F_map, T_local_feat, search_mask, tile, int(overlap_px), time.perf_counter() - start)
+    tiles = MapFeatureTiles(net, geomap, device=device, tile_px=tile_px, overlap_px=overlap_px, cache_mb=0.0)
+    with tqdm(total=tiles.tile_grid[0] * tiles.tile_grid[1], desc="map features", unit="tile",
+              disable=not progress) as bar:
+        return region_features(tiles, SearchRegion.whole_map(), 0.0, max_whole_map_km2=math.inf,
+                               progress=lambda done, total: bar.update(1))
 
 
 # ------------------------------------------------------------------------------------- frames
@@ -526,13 +575,16 @@ class GlobalInitResult:
     """The outcome of `global_localize`.
 
     Attributes:
-        modes: the modes, best first (at most `top_k`; fewer when the map has fewer separate peaks).
+        modes: the modes, best first (at most `top_k`; fewer when the region has fewer separate peaks).
         best_scores: (H_f, W_f) max over headings of the correlation score at each position (−inf where
-            not searched), on the search grid (`search_stride` × the features' pixels).
+            not searched), on the search grid (`search_stride` × the features' pixels) of the window searched.
         best_yaw_rad: (H_f, W_f) float64 heading of that maximum.
         T_local_feat: (3, 3) float64 the grid's pixel → map-local transform.
         background_mean, background_std: mean and std of `best_scores` over the searched positions.
-        timings_s: seconds per stage ("correlation", "refine", "total").
+        region: the region searched (map-local).
+        searched_km2: the area of the positions searched (valid map inside the region), km².
+        tiles_encoded: map tiles encoded for this search (0: all came from the cache, or features given whole).
+        timings_s: seconds per stage ("features": encoding the region's tiles, "correlation", "refine", "total").
     """
 
     modes: tuple[PoseMode, ...]
@@ -541,6 +593,9 @@ class GlobalInitResult:
     T_local_feat: Tensor
     background_mean: float
     background_std: float
+    region: SearchRegion
+    searched_km2: float
+    tiles_encoded: int
     timings_s: dict[str, float]
 
 
@@ -587,33 +642,42 @@ def _refine(
 
 def global_localize(
     net: BevPatchNet,
-    features: MapFeatures,
+    features: MapFeatures | MapFeatureTiles,
     bevs: Sequence[BevOutput],
     T_ref_robot: Tensor | np.ndarray,
     config: GlobalInitConfig | None = None,
     *,
+    region: SearchRegion | None = None,
     near_local_xy: np.ndarray | None = None,
     radius_m: float | None = None,
+    max_whole_map_km2: float = WHOLE_MAP_MAX_KM2,
+    progress: Callable[[int, int], None] | None = None,
 ) -> GlobalInitResult:
-    """Search the whole map (or the part near a point) for the reference frame's pose.
+    """Search a region of the map (or the whole map) for the reference frame's pose.
 
     Args:
         net: the network whose BEVs these are (its score normalisation is used).
-        features: `encode_map_features` of the map, or a `MapFeatures.window` of it.
+        features: the map's aerial features: `MapFeatureTiles` (encoded lazily, only the tiles the
+            region needs, kept for the next search), or `encode_map_features` of the whole map (or a
+            `MapFeatures` window of it).
         bevs: K ≥ 1 frames' BEVs (`LearnedObservationModel.observe(frame).bev`), B = 1 each.
         T_ref_robot: (K, 3) each frame's robot pose in the reference frame (`relative_poses(odom)`;
             a single frame: `[[0, 0, 0]]`).
         config: search parameters (`yaw_bins`, `top_k`, `nms_radius_m`, refinement); default `GlobalInitConfig()`.
-        near_local_xy, radius_m: search only positions within `radius_m` of this map-local (2,) point
-            (the correlation then runs on a window of the features: cheaper); both or neither.
+        region: where to search (map-local); None: all of `features` — the whole map, which on
+            `MapFeatureTiles` is refused beyond `max_whole_map_km2`.
+        near_local_xy, radius_m: the same as `region=SearchRegion.disc(near_local_xy, radius_m)`; both or
+            neither, and not with `region`.
+        max_whole_map_km2: the largest map searched whole from `MapFeatureTiles`.
+        progress: called with (tiles done, tiles needed) while the region's tiles are encoded.
 
     Returns:
         The `GlobalInitResult`; `modes` are poses of the reference frame, best first; its score maps
         cover the searched window.
 
     Raises:
-        ValueError: no frame, mismatched shapes, only one of `near_local_xy` / `radius_m`, or no
-            searchable position.
+        ValueError: no frame, mismatched shapes, `near_local_xy` / `radius_m` given alone or with
+            `region`, a whole-map search of a large map, a region off the map, or no searchable position.
     """
     config = GlobalInitConfig() if config is None else config
     start = time.perf_counter()
@@ -621,19 +685,38 @@ def global_localize(
     if (near_local_xy is None) != (radius_m is None):
         raise ValueError("global_localize: give both near_local_xy and radius_m, or neither")
     if radius_m is not None:
-        features = features.window(np.asarray(near_local_xy, dtype=np.float64), radius_m, _reach_m(bevs, T_ref_robot))
+        if region is not None:
+            raise ValueError("global_localize: give region or near_local_xy and radius_m, not both")
+        region = SearchRegion.disc(np.asarray(near_local_xy, dtype=np.float64), radius_m)
+    region = SearchRegion.whole_map() if region is None else region
+    # The refinement's half-width spans at least one coarse pixel; the features are kept as far beyond
+    # the searched positions as their scores and the refinement's read (a footprint, plus slack).
+    feature_res = features.res_m_per_px
+    half_xy_m = config.refine_xy_m
+    if config.search_stride > 1:
+        half_xy_m = max(config.refine_xy_m, config.search_stride * feature_res / 2)
+    margin_m = _reach_m(bevs, T_ref_robot) + half_xy_m + 2 * feature_res
+    tiles_encoded = 0
+    if isinstance(features, MapFeatureTiles):
+        tiles, encoded_before = features, features.stats.computed
+        features = region_features(tiles, region, margin_m, align=config.search_stride,
+                                   max_whole_map_km2=max_whole_map_km2, progress=progress)
+        tiles_encoded = tiles.stats.computed - encoded_before
+    elif region.kind != "map":
+        features = features.in_region(region, margin_m, align=config.search_stride)
+    features_s = time.perf_counter() - start
     if not bool(features.search_mask.any()):
-        raise ValueError("global_localize: the map features have no searchable position (search_mask is all False)")
+        raise ValueError(f"global_localize: no searchable position in the region ({region.describe()}, map-local): "
+                         "it holds no valid map pixels")
     yaws = yaw_bin_centres(config.yaw_bins)
     grid = features.coarsened(config.search_stride)
     best, best_index = correlation_scores(grid, bevs, T_ref_robot, yaws, normalization=net.config.score_normalization)
     best = torch.where(grid.search_mask, best, torch.full_like(best, -math.inf))
-    correlation_s = time.perf_counter() - start
+    correlation_s = time.perf_counter() - start - features_s
     searched = best[grid.search_mask]
     mean, std = float(searched.mean()), float(searched.std()) if searched.numel() > 1 else 0.0
     positions = grid.positions_local()
     yaw_map = yaws.to(best.device)[best_index]
-    half_xy_m = max(config.refine_xy_m, grid.res_m_per_px / 2) if config.search_stride > 1 else config.refine_xy_m
     modes = []
     for row, col in _peaks(best, config.nms_radius_m / grid.res_m_per_px, config.top_k):
         pose = torch.cat([positions[row, col].cpu(), yaw_map[row, col].cpu().reshape(1)])
@@ -650,7 +733,11 @@ def global_localize(
         T_local_feat=grid.T_local_feat,
         background_mean=mean,
         background_std=std,
-        timings_s={"correlation": correlation_s, "refine": total_s - correlation_s, "total": total_s},
+        region=region,
+        searched_km2=int(features.search_mask.sum()) * features.res_m_per_px**2 / 1e6,
+        tiles_encoded=tiles_encoded,
+        timings_s={"features": features_s, "correlation": correlation_s, "refine": total_s - features_s - correlation_s,
+                   "total": total_s},
     )
 
 

@@ -1,11 +1,17 @@
 """Robustness experiments on a dataset's routes: global initialisation, and kidnapping with recovery on / off.
 
 * **global-init** (`run_global_init`): for a few start frames s of each route and each K of
-  `frame_counts`, search the whole map with frames s … s+K−1 (`global_init.global_localize`, their
-  odometry joining them), seed the particles at the modes and run the filter on to frame
-  s + `horizon_frames` − 1. A trial is localised when the position error is below `success_m`; the
-  report gives the share localised right after the search (frame s+K−1, after that frame's update) and
-  at the horizon, per split and K, with the search's time.
+  `frame_counts`, search the whole map — or, with `GlobalInitSpec.region_radius_m`, a region — with
+  frames s … s+K−1 (`global_init.global_localize`, their odometry joining them), seed the particles at
+  the modes and run the filter on to frame s + `horizon_frames` − 1. A trial is localised when the
+  position error is below `success_m`; the report gives the share localised right after the search
+  (frame s+K−1, after that frame's update) and at the horizon, per split and K, with the search's time.
+  The region is a GPS-like prior, never centred on the truth: per (route, start) a fix is drawn
+  around the true position with σ = radius / 3 per axis, and the region is that fix's 3σ disc
+  (`SearchRegion.from_gps`, radius = `region_radius_m`), the same for every K; the truth lies outside
+  it in 1.1 % of draws (those trials count as they come out). Region trials encode only the tiles
+  they need (`MapFeatureTiles`, kept between trials) and score the filter's spread cloud on wide
+  windows of them (`AerialFeatureCache(wide=...)`), as the console does.
 * **kidnap** (`run_kidnap`): track from the ground truth for `track_frames` frames, then at frame k
   move every particle `jump_m` metres in a random direction (the images cannot be moved, so the filter
   is put where the robot is not: the same as a robot teleported away from where the filter believes it
@@ -13,11 +19,15 @@
   monitor still runs, action "none", to time its detection). A trial recovers at the first frame after k
   from which the error stays below `success_m` for `hold_frames` frames; the report gives the recovery
   rate and the time to recover (frames, seconds of the log, wall seconds), per split and arm.
+* **search time** (`run_search_bench`): region searches on a (large) map at a few places, each the
+  first there (its tiles encoded) and then repeated (its tiles cached, as when an operator searches
+  again): seconds per km² of region, wall and CPU, and the process's peak resident set.
 
-Both drive `RecoveringLocalizer` (a `ParticleFilterLocalizer` with the learned model behind a
-`ScoreTap`, scoring on the whole map's features: `MapFeatureCache`) frame by frame with the runner's
-odometry increments: the filtering is the runner's.
-`write_global_init_report` / `write_kidnap_report` write JSON, a Markdown table and a plot.
+Both experiments drive `RecoveringLocalizer` (a `ParticleFilterLocalizer` with the learned model
+behind a `ScoreTap`, scoring every particle where it is: `MapFeatureCache` on the whole map's features,
+or crops and wide windows of the tiles in region trials) frame by frame with the runner's odometry
+increments: the filtering is the runner's. `write_global_init_report` / `write_kidnap_report` write
+JSON, a Markdown table and a plot; `write_search_bench` JSON and a Markdown table.
 
 Convention: errors in metres / degrees against the bag's ground truth (UTM, no alignment); frame indices
 are the log's.
@@ -38,22 +48,25 @@ import numpy as np
 import torch
 
 from bevpf_core.config.schema import BevpfConfig, MapConfig
-from bevpf_core.data.frame import Frame
 from bevpf_core.data.dataset import Dataset, DatasetError, RecordingSpec, load_dataset
+from bevpf_core.data.frame import Frame
 from bevpf_core.filter.particle_filter import ParticleFilter
 from bevpf_core.geo.geomap import GeoMap
+from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB, AerialFeatureCache
 from bevpf_core.localization.global_init import (
     GlobalInitConfig,
     MapFeatureCache,
     MapFeatures,
-    encode_map_features,
+    MapFeatureTiles,
     global_localize,
     particles_from_modes,
+    region_features,
     relative_poses,
 )
 from bevpf_core.localization.observation import LearnedObservationModel
 from bevpf_core.localization.recovery import RecoveringLocalizer, RecoveryConfig, ScoreTap
 from bevpf_core.localization.runner import Estimate, odometry_increment
+from bevpf_core.localization.search_region import SearchRegion
 from bevpf_core.networks.model import BevPatchNet
 
 __all__ = [
@@ -65,12 +78,17 @@ __all__ = [
     "KidnapTrial",
     "MapView",
     "RobustnessWorld",
+    "SearchBench",
+    "SearchTiming",
+    "gps_like_region",
     "recovery_frame",
     "run_global_init",
-    "settle_frame",
     "run_kidnap",
+    "run_search_bench",
+    "settle_frame",
     "write_global_init_report",
     "write_kidnap_report",
+    "write_search_bench",
 ]
 
 DEFAULT_SPLITS: tuple[str, ...] = ("seen_test", "unseen_test")
@@ -86,21 +104,28 @@ class MapView:
     Attributes:
         net: the network (eval mode).
         geomap: the orthophoto.
-        features: its aerial features (`encode_map_features`, computed once).
+        tiles: its aerial features, tile by tile on demand (`MapFeatureTiles`, kept between trials).
+        features: the whole map's features (from `tiles`, computed once), or None when the experiment
+            searches regions only.
         device: where the network runs.
     """
 
     net: BevPatchNet
     geomap: GeoMap
-    features: MapFeatures
+    tiles: MapFeatureTiles
+    features: MapFeatures | None
     device: str
 
     def localizer(
         self, config: BevpfConfig, recovery: RecoveryConfig, search: GlobalInitConfig, seed: int
     ) -> RecoveringLocalizer:
-        """A fresh BEV-Patch-PF localizer with lost-track monitoring, scoring on the whole map's features
-        (`MapFeatureCache`: particles seeded at far-apart modes are all scored where they are)."""
-        cache = MapFeatureCache(self.features, self.geomap)
+        """A fresh BEV-Patch-PF localizer with lost-track monitoring that scores every particle where it
+        is: on the whole map's features (`MapFeatureCache`) when the view has them, else on crops and,
+        for a spread cloud, wide windows of the tiles (`AerialFeatureCache(wide=tiles)`)."""
+        if self.features is not None:
+            cache: Any = MapFeatureCache(self.features, self.geomap)
+        else:
+            cache = AerialFeatureCache(self.net, self.geomap, device=self.device, wide=self.tiles)
         tap = ScoreTap(LearnedObservationModel(self.net, self.geomap, device=self.device, cache=cache))
         pf = ParticleFilter(config.filter, self.device, observation_model=tap)
         generator = torch.Generator().manual_seed(int(seed))
@@ -135,6 +160,8 @@ class RobustnessWorld:
         search: GlobalInitConfig | None = None,
         sources_dir: Path | None = None,
         map_config: MapConfig | None = None,
+        whole_maps: bool = True,
+        tile_cache_mb: float = DEFAULT_TILE_CACHE_MB,
         progress: bool = False,
     ) -> RobustnessWorld:
         """Open a dataset, select routes (`Dataset.select`, as `bevpf eval`), encode their maps' features.
@@ -149,6 +176,9 @@ class RobustnessWorld:
             search: its `tile_px` / `overlap_px` are used for the map features.
             sources_dir: see `Dataset.source_config`.
             map_config: resolution and cache of the maps (`Dataset.open_maps`), as the runs use them.
+            whole_maps: encode each map's features whole now (whole-map searches, kidnap); False:
+                only the tiles searches in regions need, when they need them.
+            tile_cache_mb: byte budget of each map's kept tiles (`MapFeatureTiles`).
             progress: tqdm bar while encoding.
 
         Raises:
@@ -162,10 +192,17 @@ class RobustnessWorld:
         search = GlobalInitConfig() if search is None else search
         views = {}
         for key, geomap in geomaps.items():
-            features = encode_map_features(
-                net, geomap, device=device, tile_px=search.tile_px, overlap_px=search.overlap_px, progress=progress
-            )
-            views[key] = MapView(net.eval(), geomap, features, device)
+            tiles = MapFeatureTiles(net.eval(), geomap, device=device, tile_px=search.tile_px,
+                                    overlap_px=search.overlap_px, cache_mb=tile_cache_mb)
+            features = None
+            if whole_maps:
+                from tqdm import tqdm
+
+                with tqdm(total=tiles.tile_grid[0] * tiles.tile_grid[1], desc=f"map features {key}", unit="tile",
+                          disable=not progress) as bar:
+                    features = region_features(tiles, SearchRegion.whole_map(), 0.0, max_whole_map_km2=math.inf,
+                                               progress=lambda done, total: bar.update(1))
+            views[key] = MapView(net, geomap, tiles, features, device)
         return cls(dataset, selected, views, sources_dir)
 
     def view(self, route: RecordingSpec) -> MapView:
@@ -174,8 +211,8 @@ class RobustnessWorld:
 
     @property
     def map_encode_s(self) -> float:
-        """Seconds spent encoding the maps' features."""
-        return float(sum(v.features.compute_s for v in self.views.values()))
+        """Seconds spent encoding the maps' features (whole, or the tiles the searches needed so far)."""
+        return float(sum(v.tiles.stats.compute_s for v in self.views.values()))
 
     def open_log(self, route: RecordingSpec) -> tuple[Any, int, int]:
         """The route's log, read with its source config (close it after use), and its frame range
@@ -228,7 +265,9 @@ class GlobalInitSpec:
         starts_per_route: start frames per route, spread evenly over it.
         horizon_frames: the filter runs to frame start + horizon − 1 (the second success check).
         success_m: localised = position error below this.
-        seed: the filter's seed.
+        seed: the filter's seed (and the region's draws: `numpy.random.default_rng([seed, route, start])`).
+        region_radius_m: search the 3σ disc of a GPS-like fix of σ = radius / 3 drawn around the truth
+            (`gps_like_region`) instead of the whole map; None: the whole map.
     """
 
     frame_counts: tuple[int, ...] = (1, 3, 5)
@@ -236,6 +275,7 @@ class GlobalInitSpec:
     horizon_frames: int = 30
     success_m: float = 5.0
     seed: int = 0
+    region_radius_m: float | None = None
 
     def __post_init__(self) -> None:
         if not self.frame_counts or min(self.frame_counts) < 1:
@@ -244,6 +284,8 @@ class GlobalInitSpec:
             raise ValueError(f"K = {max(self.frame_counts)} exceeds the horizon of {self.horizon_frames} frames")
         if self.starts_per_route < 1 or self.success_m <= 0:
             raise ValueError("starts_per_route must be ≥ 1 and success_m positive")
+        if self.region_radius_m is not None and not (math.isfinite(self.region_radius_m) and self.region_radius_m > 0):
+            raise ValueError(f"region_radius_m must be a finite number > 0, got {self.region_radius_m}")
 
 
 @dataclass(frozen=True)
@@ -262,6 +304,10 @@ class GlobalInitTrial:
         error_horizon_m, heading_error_horizon_deg: at frame start + horizon − 1.
         errors_m: the filter's position error at every frame from ref_frame to the horizon.
         filter_s: wall time of the filter over those frames, seconds.
+        region: the region searched (`SearchRegion.to_dict`, map-local), None for the whole map.
+        truth_in_region: the reference frame's true position lies in the region (True for the whole map).
+        searched_km2: area of the positions searched, km².
+        tiles_encoded: map tiles the search encoded (0 when the trials before had encoded them).
     """
 
     route: str
@@ -279,6 +325,10 @@ class GlobalInitTrial:
     heading_error_horizon_deg: float
     errors_m: list[float]
     filter_s: float
+    region: dict[str, Any] | None = None
+    truth_in_region: bool = True
+    searched_km2: float = math.nan
+    tiles_encoded: int = 0
 
 
 @dataclass(frozen=True)
@@ -294,6 +344,22 @@ class GlobalInitReport:
     summary: list[dict[str, Any]] = field(default_factory=list)
 
 
+def gps_like_region(truth_local_xy: np.ndarray, error_xy: np.ndarray, radius_m: float) -> SearchRegion:
+    """The region of a GPS-like prior: the 3σ disc (σ = radius / 3 per axis) of the fix `truth + error`.
+
+    Args:
+        truth_local_xy: (2,) the true position (map-local).
+        error_xy: (2,) the fix's error (drawn from N(0, σ² I) by `run_global_init`).
+        radius_m: the disc's radius.
+
+    Returns:
+        `SearchRegion.from_gps(fix, σ² I)`: a disc of `radius_m` around the fix, not the truth.
+    """
+    sigma = radius_m / 3.0
+    fix = np.asarray(truth_local_xy, dtype=np.float64) + np.asarray(error_xy, dtype=np.float64)
+    return SearchRegion.from_gps(fix, np.eye(2) * sigma**2, k_sigma=3.0, min_radius_m=0.0)
+
+
 def _global_init_trial(
     world: MapView,
     log: Any,
@@ -303,17 +369,24 @@ def _global_init_trial(
     spec: GlobalInitSpec,
     config: BevpfConfig,
     search: GlobalInitConfig,
+    prior_error_xy: np.ndarray | None,
 ) -> GlobalInitTrial:
     localizer = world.localizer(config, RecoveryConfig(action="none"), search, spec.seed)
     frames = [log[i] for i in range(start, start + k)]
-    t0 = time.perf_counter()
-    bevs = [localizer.tap.model.observe(frame).bev for frame in frames]
-    result = global_localize(
-        world.net, world.features, bevs, relative_poses(np.stack([f.odom_pose for f in frames])), search
-    )
-    search_s = time.perf_counter() - t0
     ref = frames[-1]
     gt_local = world.geomap.utm_to_local(np.asarray(ref.gt_pose_utm)[:2])
+    region = None
+    if spec.region_radius_m is not None:
+        assert prior_error_xy is not None
+        region = gps_like_region(gt_local, prior_error_xy, spec.region_radius_m)
+    t0 = time.perf_counter()
+    bevs = [localizer.tap.model.observe(frame).bev for frame in frames]
+    T_ref_robot = relative_poses(np.stack([f.odom_pose for f in frames]))
+    if region is None:
+        result = global_localize(world.net, world.features, bevs, T_ref_robot, search)
+    else:
+        result = global_localize(world.net, world.tiles, bevs, T_ref_robot, search, region=region)
+    search_s = time.perf_counter() - t0
     mode_errors = [float(np.hypot(*(m.pose_local[:2] - gt_local))) for m in result.modes]
     rank = next((i for i, e in enumerate(mode_errors) if e < spec.success_m), None)
     num = search.num_particles or config.filter.num_particles
@@ -332,12 +405,15 @@ def _global_init_trial(
         errors.append(_errors(world.geomap, estimate, frame)[0])
         previous = frame
     horizon = _errors(world.geomap, estimate, previous)
+    inside = True if region is None else bool(region.contains(torch.as_tensor(gt_local, dtype=torch.float64)))
     return GlobalInitTrial(
         route=route.name, split=route.split, start=start, frames=k, ref_frame=start + k - 1, search_s=search_s,
         top_mode_error_m=mode_errors[0], mode_rank=rank, num_modes=len(result.modes),
         error_after_k_m=after_k[0], heading_error_after_k_deg=after_k[1],
         error_horizon_m=horizon[0], heading_error_horizon_deg=horizon[1],
         errors_m=errors, filter_s=time.perf_counter() - t0,
+        region=None if region is None else region.to_dict(), truth_in_region=inside,
+        searched_km2=result.searched_km2, tiles_encoded=result.tiles_encoded,
     )
 
 
@@ -352,28 +428,41 @@ def run_global_init(
     """Run the global-initialisation experiment on every selected route (see the module docstring).
 
     Args:
-        world: network, map features, routes.
-        spec: the starts, K values, horizon and success radius.
+        world: network, map features, routes (opened with `whole_maps=False` for region trials is
+            enough; whole-map trials need the whole maps' features).
+        spec: the starts, K values, horizon, success radius and region.
         config: the filter section is used (`filter.tau_s`, `num_particles`, …); the dataset says how to read each log.
         search: the global search (and the particles seeded at its modes).
         progress: a tqdm bar over the trials.
 
     Returns:
         The report, with `summary` per split and K.
+
+    Raises:
+        ValueError: whole-map trials on a world opened without the whole maps' features.
     """
     from tqdm import tqdm
 
+    if spec.region_radius_m is None and any(v.features is None for v in world.views.values()):
+        raise ValueError(
+            "whole-map global-init trials need the whole maps' features: open the world with whole_maps=True"
+        )
     trials: list[GlobalInitTrial] = []
     plan = []
     logs = {}
     try:
-        for route in world.routes:
+        for index, route in enumerate(world.routes):
             log, first, stop = world.open_log(route)
             logs[route.name] = log
             for start in _evenly(first, stop - spec.horizon_frames, spec.starts_per_route):
-                plan += [(route, start, k) for k in spec.frame_counts]
-        for route, start, k in tqdm(plan, desc="global init", unit="trial", disable=not progress):
-            trials.append(_global_init_trial(world.view(route), logs[route.name], route, start, k, spec, config, search))
+                error = None  # the GPS-like prior's error: one draw per start, the same for every K
+                if spec.region_radius_m is not None:
+                    error = np.random.default_rng([spec.seed, index, start]).normal(0.0, spec.region_radius_m / 3.0, 2)
+                plan += [(route, start, k, error) for k in spec.frame_counts]
+        for route, start, k, error in tqdm(plan, desc="global init", unit="trial", disable=not progress):
+            trials.append(
+                _global_init_trial(world.view(route), logs[route.name], route, start, k, spec, config, search, error)
+            )
     finally:
         for log in logs.values():
             if hasattr(log, "close"):
@@ -394,7 +483,8 @@ def settle_frame(errors_m: Sequence[float], success_m: float) -> int | None:
 def summarize_global_init(trials: Sequence[GlobalInitTrial], spec: GlobalInitSpec) -> list[dict[str, Any]]:
     """Per split (and "all") and K: trials, shares localised (the search's best mode, the filter's mean
     at frame K and at the horizon), frames for the mean to settle within `success_m`, the median error
-    at the horizon and the median search time."""
+    at the horizon, the median search time, the share of trials whose region held the truth and the
+    median area searched."""
     rows = []
     splits = sorted({t.split for t in trials})
     for split in [*splits, "all"] if len(splits) > 1 else splits:
@@ -416,6 +506,8 @@ def summarize_global_init(trials: Sequence[GlobalInitTrial], spec: GlobalInitSpe
                 ),
                 "median_error_horizon_m": _median([t.error_horizon_m for t in group]),
                 "median_search_s": _median([t.search_s for t in group]),
+                "truth_in_region": sum(t.truth_in_region for t in group) / n,
+                "median_searched_km2": _median([t.searched_km2 for t in group]),
             })
     return rows
 
@@ -677,6 +769,211 @@ def summarize_kidnap(trials: Sequence[KidnapTrial]) -> list[dict[str, Any]]:
     return rows
 
 
+# ---------------------------------------------------------------------------------------- search time
+
+
+@dataclass(frozen=True)
+class SearchTiming:
+    """One place of the search-time benchmark: the first search there, then its repeat.
+
+    Attributes:
+        center_local_xy: (x, y) map-local centre of the disc searched.
+        searched_km2: area of the positions searched, km².
+        tiles_encoded: map tiles the first search encoded.
+        cold_s, cold_cpu_s: wall and process CPU seconds of the first search (BEVs given; tiles encoded).
+        warm_s, warm_cpu_s: the same for the repeat (every tile from the cache).
+        stages_s: the first search's `GlobalInitResult.timings_s` (features, correlation, refine, total).
+    """
+
+    center_local_xy: tuple[float, float]
+    searched_km2: float
+    tiles_encoded: int
+    cold_s: float
+    cold_cpu_s: float
+    warm_s: float
+    warm_cpu_s: float
+    stages_s: dict[str, float]
+
+
+@dataclass(frozen=True)
+class SearchBench:
+    """The search-time benchmark's outcome (`run_search_bench`).
+
+    Attributes:
+        map_path: the map searched.
+        map_km2: its area.
+        radius_m: the discs' radius.
+        frames: K, frames per search.
+        threads: torch CPU threads.
+        search: the search's configuration.
+        tile_cache_mb: the tiles' byte budget.
+        places: one `SearchTiming` per place.
+        rss_before_mb, peak_rss_mb: the process's peak resident set before the first search (network,
+            map opened, BEVs) and at the end, MiB.
+        load_avg: the 1-minute load average before and after (other work on the machine slows the wall times).
+    """
+
+    map_path: str
+    map_km2: float
+    radius_m: float
+    frames: int
+    threads: int
+    search: GlobalInitConfig
+    tile_cache_mb: float
+    places: list[SearchTiming]
+    rss_before_mb: float
+    peak_rss_mb: float
+    load_avg: tuple[float, float]
+
+    @property
+    def summary(self) -> dict[str, float]:
+        """Medians over the places: cold / warm wall and CPU seconds, and those per km² searched."""
+        def per_km2(key: str) -> float:
+            return _median([getattr(t, key) / t.searched_km2 for t in self.places])
+
+        def median(key: str) -> float:
+            return _median([getattr(t, key) for t in self.places])
+
+        keys = ("cold_s", "cold_cpu_s", "warm_s", "warm_cpu_s")
+        return {
+            "searched_km2": median("searched_km2"),
+            "tiles_encoded": median("tiles_encoded"),
+            **{key: median(key) for key in keys},
+            **{f"{key}_per_km2": per_km2(key) for key in keys},
+        }
+
+
+def _bench_places(geomap: GeoMap, radius_m: float, count: int) -> list[np.ndarray]:
+    """`count` disc centres on the map: its centre, then evenly round a ring half-way to its edge
+    (discs apart when the map is large enough), each at least `radius_m` inside the map."""
+    height, width = geomap.shape
+    half = np.array([width, height], dtype=np.float64) * geomap.res_m_per_px / 2
+    inner = np.maximum(half - radius_m, 0.0)
+    ring = inner / 2
+    places = [np.zeros(2)]
+    for i in range(count - 1):
+        angle = 2 * math.pi * i / max(count - 1, 1)
+        places.append(np.clip(ring * np.array([math.cos(angle), math.sin(angle)]), -inner, inner))
+    return places
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+def run_search_bench(
+    net: BevPatchNet,
+    geomap: GeoMap,
+    frames: Sequence[Frame],
+    *,
+    radius_m: float = 500.0,
+    places: int = 3,
+    search: GlobalInitConfig | None = None,
+    device: str = "cpu",
+    tile_cache_mb: float = DEFAULT_TILE_CACHE_MB,
+    map_path: str = "",
+    progress: bool = False,
+) -> SearchBench:
+    """Time region searches on a map: at each of `places` discs of `radius_m`, the first search (its
+    tiles encoded) and its repeat (the tiles cached), from the BEVs of `frames` (K frames joined by their
+    odometry; the scores do not depend on the map matching them, so any recording times any map).
+
+    Args:
+        net: the network.
+        geomap: the map searched (e.g. `bevpf_core.geo.bench_map.write_bench_map`'s 100 km²).
+        frames: the K frames of one search (a recording's, any map).
+        radius_m: the discs' radius.
+        places: discs searched (`_bench_places`: the centre, then round a ring).
+        search: the search's configuration; default `GlobalInitConfig()`.
+        device: where the network runs.
+        tile_cache_mb: the tiles' byte budget (`MapFeatureTiles`).
+        map_path: recorded in the result.
+        progress: a tqdm bar over the places.
+
+    Returns:
+        The `SearchBench`.
+    """
+    import os
+
+    from tqdm import tqdm
+
+    search = GlobalInitConfig() if search is None else search
+    model = LearnedObservationModel(net.eval(), geomap, device=device)
+    bevs = [model.observe(frame).bev for frame in frames]
+    T_ref_robot = relative_poses(np.stack([np.asarray(f.odom_pose, dtype=np.float64) for f in frames]))
+    tiles = MapFeatureTiles(net, geomap, device=device, tile_px=search.tile_px, overlap_px=search.overlap_px,
+                            cache_mb=tile_cache_mb)
+    rss_before, load_before = _peak_rss_mb(), os.getloadavg()[0]
+    timings = []
+    for center in tqdm(_bench_places(geomap, radius_m, places), desc="search time", unit="place", disable=not progress):
+        region = SearchRegion.disc(center, radius_m)
+        runs = []
+        for _ in range(2):  # the first search here, then its repeat
+            wall, cpu = time.perf_counter(), time.process_time()
+            result = global_localize(net, tiles, bevs, T_ref_robot, search, region=region)
+            runs.append((time.perf_counter() - wall, time.process_time() - cpu, result))
+        (cold_s, cold_cpu, first), (warm_s, warm_cpu, _) = runs
+        timings.append(SearchTiming(
+            center_local_xy=(float(center[0]), float(center[1])), searched_km2=first.searched_km2,
+            tiles_encoded=first.tiles_encoded, cold_s=cold_s, cold_cpu_s=cold_cpu, warm_s=warm_s, warm_cpu_s=warm_cpu,
+            stages_s=dict(first.timings_s),
+        ))
+    height, width = geomap.shape
+    return SearchBench(
+        map_path=map_path, map_km2=height * width * geomap.res_m_per_px**2 / 1e6, radius_m=float(radius_m),
+        frames=len(frames), threads=torch.get_num_threads(), search=search, tile_cache_mb=float(tile_cache_mb),
+        places=timings, rss_before_mb=rss_before, peak_rss_mb=_peak_rss_mb(),
+        load_avg=(load_before, os.getloadavg()[0]),
+    )
+
+
+def write_search_bench(bench: SearchBench, out_dir: Path | str, *, command: str = "") -> dict[str, Path]:
+    """Write ``search_bench.json`` (everything) and ``search_bench.md`` (per place and the medians).
+    Returns the paths by file name."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = bench.summary
+    data = {"command": command, **asdict(bench), "search": bench.search.model_dump(mode="json"), "summary": summary}
+    written = {"search_bench.json": _write_json(out / "search_bench.json", data)}
+    lines = [
+        f"# Global search in a {bench.radius_m:g} m-radius region of a {bench.map_km2:.3g} km² map",
+        "",
+        f"Map `{bench.map_path}`; {bench.frames} frame(s) per search; {bench.search.yaw_bins} heading bins, "
+        f"search stride {bench.search.search_stride}, top {bench.search.top_k} modes; torch threads {bench.threads}; "
+        f"tile cache {bench.tile_cache_mb:g} MiB. 'First' is the first search at a place (its map tiles encoded), "
+        "'repeat' the same search again (the tiles from the cache, as when the operator searches again). CPU s is "
+        "the process's CPU time: what a quiet machine's wall time would be on one thread; the wall times ran "
+        f"at a load average of {bench.load_avg[0]:.1f} → {bench.load_avg[1]:.1f}.",
+        "",
+        "| place (map-local m) | km² searched | tiles encoded | first: wall s | CPU s | s / km² (wall) "
+        "| repeat: wall s | CPU s | features / correlation / refine s (first) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for t in bench.places:
+        stages = " / ".join(f"{t.stages_s[k]:.2f}" for k in ("features", "correlation", "refine"))
+        lines.append(
+            f"| ({t.center_local_xy[0]:.0f}, {t.center_local_xy[1]:.0f}) | {t.searched_km2:.3f} | {t.tiles_encoded} "
+            f"| {t.cold_s:.2f} | {t.cold_cpu_s:.2f} | {t.cold_s / t.searched_km2:.2f} | {t.warm_s:.2f} "
+            f"| {t.warm_cpu_s:.2f} | {stages} |"
+        )
+    lines += [
+        "",
+        f"Median: first search {summary['cold_s']:.2f} s wall ({summary['cold_s_per_km2']:.2f} s/km²), "
+        f"{summary['cold_cpu_s']:.2f} s CPU ({summary['cold_cpu_s_per_km2']:.2f} s/km²); "
+        f"repeat {summary['warm_s']:.2f} s wall, {summary['warm_cpu_s']:.2f} s CPU. "
+        f"Peak resident set {bench.peak_rss_mb:.0f} MiB "
+        f"({bench.rss_before_mb:.0f} MiB before the first search).",
+    ]
+    if command:
+        lines += ["", f"Command: `{command}`"]
+    md = out / "search_bench.md"
+    md.write_text("\n".join(lines) + "\n")
+    written["search_bench.md"] = md
+    return written
+
+
 # ---------------------------------------------------------------------------------------- reports
 
 
@@ -723,10 +1020,19 @@ def write_global_init_report(report: GlobalInitReport, out_dir: Path | str, *, c
         "trials": [asdict(t) for t in report.trials],
     }
     written = {"global_init.json": _write_json(out / "global_init.json", data)}
+    if spec.region_radius_m is None:
+        where = (f"the whole map; map features encoded in {report.map_encode_s:.1f} s")
+    else:
+        tiles = sum(t.tiles_encoded for t in report.trials)
+        where = (f"a {spec.region_radius_m:g} m disc: the 3σ disc of a GPS-like fix drawn around the truth with "
+                 f"σ = {spec.region_radius_m / 3:.0f} m per start (not centred on the truth: it held the truth in "
+                 f"{sum(t.truth_in_region for t in report.trials)} of {len(report.trials)} trials); {tiles} map tiles "
+                 f"encoded ({report.map_encode_s:.1f} s) as the searches needed them, kept for later trials (search s "
+                 "includes them)")
     lines = [
         f"# Global initialisation (no start pose): localised = error < {spec.success_m:g} m",
         "",
-        f"{len(report.trials)} trials; map features encoded in {report.map_encode_s:.1f} s; "
+        f"{len(report.trials)} trials; searched: {where}; "
         f"{report.search.yaw_bins} heading bins, search stride {report.search.search_stride}, "
         f"top {report.search.top_k} modes; torch threads {report.threads}.",
         "",
@@ -736,14 +1042,15 @@ def write_global_init_report(report: GlobalInitReport, out_dir: Path | str, *, c
         "",
         f"| split | K frames | trials | search: best mode < {spec.success_m:g} m | truth among the modes "
         f"| filter mean < {spec.success_m:g} m at frame K | at frame {spec.horizon_frames} | settle (frames, median) "
-        f"| median error at frame {spec.horizon_frames} (m) | search s (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| median error at frame {spec.horizon_frames} (m) | search s (median) | km² searched (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report.summary:
         lines.append(
             f"| {r['split']} | {r['frames']} | {r['trials']} | {_pct(r['top_mode_within'])} | {_pct(r['any_mode_within'])} "
             f"| {_pct(r['within_after_k'])} | {_pct(r['within_horizon'])} | {_fmt(r['median_settle_frames'], 0)} "
-            f"| {_fmt(r['median_error_horizon_m'])} | {_fmt(r['median_search_s'], 1)} |"
+            f"| {_fmt(r['median_error_horizon_m'])} | {_fmt(r['median_search_s'], 1)} "
+            f"| {_fmt(r['median_searched_km2'], 2)} |"
         )
     if command:
         lines += ["", f"Command: `{command}`"]

@@ -104,6 +104,65 @@ def test_initialise_at_the_gps_fix_and_the_reliability_fields(client):
                                atol=3 * max(np.sqrt(gps["cov"][0][0]), 3.0))
 
 
+def test_global_localise_in_a_region(client, console_server):
+    state = client.get("/api/state").json()
+    assert state["global_localise_available"]
+    gt, gps = state["gt"], state["gps"]
+    done = client.post("/api/global_localise")  # no body: the GPS fix's 3σ disc
+    assert done.status_code == 200, done.text
+    body = done.json()
+    assert body["frame_index"] == 0 and body["status"] == "ready" and body["progress"] is None
+    assert "global localisation at frame 0 in the disc of" in body["message"] and "GPS fix" in body["message"]
+    assert np.hypot(body["estimate"]["x"] - gps["x"], body["estimate"]["y"] - gps["y"]) < 40.0
+    disc = client.post("/api/global_localise", json={"region": "disc", "x": gt["x"] + 5, "y": gt["y"], "radius_m": 20})
+    assert disc.status_code == 200
+    assert f"disc of 20 m around ({gt['x'] + 5:.1f}, {gt['y']:.1f})" in disc.json()["message"]
+    lat, lon = body["estimate"]["lat"], body["estimate"]["lon"]
+    by_latlon = client.post("/api/global_localise", json={"region": "disc", "frame": "latlon", "x": lon, "y": lat,
+                                                          "radius_m": 25})
+    assert by_latlon.status_code == 200
+    assert f"around ({body['estimate']['x']:.1f}, {body['estimate']['y']:.1f})" in by_latlon.json()["message"]
+    box = client.post("/api/global_localise", json={"region": "box", "x": gt["x"] - 20, "y": gt["y"] - 20,
+                                                    "x2": gt["x"] + 20, "y2": gt["y"] + 20})
+    assert box.status_code == 200 and "in the box x" in box.json()["message"]
+    whole = client.post("/api/global_localise", json={"region": "map"})
+    assert whole.status_code == 200 and "in the whole map" in whole.json()["message"]
+    session = console_server.session
+    assert session.snapshot().result.particles.num_particles == 32
+    schema = client.get("/openapi.json").json()["components"]["schemas"]
+    assert "GlobalLocaliseRequest" in schema
+
+
+def test_global_localise_errors_name_the_field_and_the_server_keeps_serving(client):
+    gt = client.get("/api/state").json()["gt"]
+
+    def detail(body, code):
+        response = client.post("/api/global_localise", content=json.dumps(body, allow_nan=True),
+                               headers={"content-type": "application/json"})
+        assert response.status_code == code, response.text
+        return response.json()["detail"]
+
+    disc = {"region": "disc", "x": gt["x"], "y": gt["y"]}
+    assert "radius_m must be a finite number > 0, got 0.0" in detail({**disc, "radius_m": 0}, 400)
+    assert "radius_m must be a finite number > 0, got -5.0" in detail({**disc, "radius_m": -5}, 400)
+    assert "radius_m must be a finite number > 0, got nan" in detail({**disc, "radius_m": float("nan")}, 400)
+    assert "radius_m" in detail({**disc, "radius_m": float("inf")}, 400)
+    assert "center must be two finite numbers" in detail({**disc, "x": float("nan"), "radius_m": 10}, 400)
+    missing = detail(disc, 422)
+    assert any("radius_m is required with region=disc" in e["msg"] for e in missing)
+    assert "has zero area" in detail({"region": "box", "x": gt["x"], "y": gt["y"], "x2": gt["x"] + 10, "y2": gt["y"]},
+                                     400)
+    assert any("x2, y2 are required with region=box" in e["msg"]
+               for e in detail({"region": "box", "x": 1.0, "y": 2.0}, 422))
+    off = detail({"region": "disc", "x": gt["x"] + 5000, "y": gt["y"], "radius_m": 100}, 400)
+    assert "lies outside the map (UTM x" in off and "disc of 100 m around" in off
+    assert "lat/lon out of range" in detail({"region": "disc", "frame": "latlon", "x": 0, "y": 95, "radius_m": 5}, 400)
+    assert "k_sigma" in detail({"region": "gps", "k_sigma": 0}, 400)
+    assert detail({"region": "ring"}, 422)
+    assert client.get("/api/health").json()["worker_alive"]
+    assert client.post("/api/global_localise", json={"region": "map"}).status_code == 200  # and still works
+
+
 def test_command_errors_are_4xx_with_clear_messages(client):
     def detail(response, code):
         assert response.status_code == code, response.text
@@ -115,7 +174,6 @@ def test_command_errors_are_4xx_with_clear_messages(client):
     assert "lat/lon out of range" in detail(
         client.post("/api/init", json={"x": 0, "y": 95, "theta": 0, "frame": "latlon"}), 400)
     assert client.post("/api/init", json={"x": 1.0}).status_code == 422  # missing fields: FastAPI's validation
-    assert "not available yet" in detail(client.post("/api/global_localise"), 409)
     assert "no live source" in detail(client.post("/api/live/reset"), 409)
     assert "exactly one of frame and time_s" in detail(client.post("/api/seek", json={}), 400)
     assert "outside the log's frames" in detail(client.post("/api/seek", json={"frame": 10_000}), 400)

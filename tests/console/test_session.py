@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -32,8 +33,8 @@ from app.console.session import (
 )
 from bevpf_core.config import FilterConfig
 from bevpf_core.evaluation.trajectory import read_csv
-from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.localization.runner import CSV_COLUMNS
+from bevpf_core.localization.search_region import SearchRegion
 
 TIMEOUT_S = 60.0
 NUM_PARTICLES = 32  # conftest's console_config
@@ -206,8 +207,9 @@ def test_bad_commands_fail_through_the_future_and_the_worker_keeps_running(make_
         run(session, SetParams({"num_particles": 0}))
     with pytest.raises(InvalidCommand, match="speed factor"):
         run(session, SetSpeed(0.0))
-    with pytest.raises(NotAvailable, match="global localisation is not available yet"):
-        run(session, GlobalLocalise())
+    with pytest.raises(InvalidCommand, match=r"the search region \(disc of 50 m around \(0.0, 0.0\), UTM\) lies "
+                                             r"outside the map \(UTM x 603"):
+        run(session, GlobalLocalise(SearchRegion.disc((0.0, 0.0), 50.0)))
     with pytest.raises(NotReady, match="not initialised"):
         run(session, Play())
     with pytest.raises(InvalidCommand, match="outside the data root"):
@@ -328,22 +330,79 @@ def test_history_is_bounded(make_session):
         run(session, StepBack())
 
 
-def test_global_localise_starts_from_the_given_particles(make_session):
-    def uniform(frame, params, generator):  # a plain global initialisation: uniform over a 20 m square
-        n = params.num_particles
-        xy = (torch.rand(n, 2, generator=generator, dtype=torch.float64) - 0.5) * 20.0
-        theta = (torch.rand(n, 1, generator=generator, dtype=torch.float64) - 0.5) * 2 * math.pi
-        log_w = torch.full((n,), -math.log(n), dtype=torch.float32)
-        return ParticleSet(torch.cat([xy, theta], dim=1).float(), log_w, frame.timestamp_s)
-
-    session = make_session(global_init=uniform)
+def test_global_localise_searches_the_gps_prior_and_starts_from_its_modes(make_session):
+    session = make_session()
     assert session.global_localise_available
-    snap = run(session, GlobalLocalise())
-    assert snap.frame_index == 0 and snap.init_frame == 0 and "global localisation" in snap.message
+    run(session, Seek(frame=4))
+    seen: list = []
+    session.subscribe(seen.append)
+    snap = run(session, GlobalLocalise())  # auto: the GPS fix's 3σ disc (at least 30 m)
+    assert snap.frame_index == 4 and snap.init_frame == 4 and snap.status == "ready" and snap.progress is None
+    assert "global localisation at frame 4 in the disc of 30 m around" in snap.message
+    assert "GPS fix, 3σ" in snap.message
     assert snap.result.particles.num_particles == NUM_PARTICLES and not snap.result.step_info.predicted
+    searching = [s for s in seen if s.progress is not None]
+    assert searching and all("encoding the region's map features" in s.message for s in searching)
+    assert searching[-1].progress[0] == searching[-1].progress[1] > 0  # (tiles done, tiles needed)
+    # The modes lie in the disc around the fix; the particles are spread around them.
+    fix = snap.frame.gps.xy_utm
+    assert float(np.hypot(*(snap.result.pose_utm[:2] - fix))) < 30.0 + 3.0
     # Dead reckoning is anchored at the first estimate.
     np.testing.assert_allclose(snap.history.odom_utm[0], snap.history.est_utm[0], atol=1e-6)
-    assert run(session, StepForward()).frame_index == 1
+    assert run(session, StepForward()).frame_index == 5
+    # A typed region: a box around the ground truth; the whole (small) map.
+    gt = snap.frame.gt_pose_utm
+    boxed = run(session, GlobalLocalise(SearchRegion.box(gt[:2] - 15.0, gt[:2] + 15.0)))
+    assert boxed.frame_index == 5 and "in the box x" in boxed.message
+    assert np.all(np.abs(boxed.result.particles.poses[:, :2].double().mean(0).numpy()
+                         - session.geomap.utm_to_local(gt[:2])) < 15.0 + 5.0)
+    whole = run(session, GlobalLocalise(SearchRegion.whole_map()))
+    assert "global localisation at frame 5 in the whole map: " in whole.message
+    assert run(session, Rerun()).frame_index == 5  # the same search again: its tiles are cached
+
+
+def test_global_localise_refuses_regions_it_cannot_search(make_session, console_config, console_world,
+                                                          console_checkpoint):
+    from app.console.session import ConsoleSession
+    from bevpf_core.data.frame import FrameList
+    from bevpf_core.data.loginfo import open_log
+
+    session = make_session(whole_map_max_km2=0.01)  # the 0.04 km² test map counts as large
+    with pytest.raises(InvalidCommand, match=r"the map is 0.04 km²: give a region .* limited to 0.01 km²"):
+        run(session, GlobalLocalise(SearchRegion.whole_map()))
+    assert session.worker_alive and session.snapshot().status == "error"
+    bag = open_log(console_world / "bags" / "route_00", console_config.source)
+    frames = [dataclasses.replace(bag[i], gps=None) for i in range(6)]
+    bag.close()
+    with ConsoleSession.open(console_config, FrameList(frames, metadata={"name": "no_gps"}), console_checkpoint,
+                             whole_map_max_km2=0.01) as no_gps:
+        with pytest.raises(InvalidCommand, match=r"no GPS fix at frame 0, and the map is 0.04 km²: give a region"):
+            run(no_gps, GlobalLocalise())
+        with pytest.raises(NotReady, match="no GPS fix at frame 0 .* give a region: a radius around a position"):
+            run(no_gps, GlobalLocalise("gps"))
+    no_gps_log = FrameList(frames, metadata={"name": "no_gps"})
+    with ConsoleSession.open(console_config, no_gps_log, console_checkpoint) as small:
+        assert "in the whole map: " in run(small, GlobalLocalise()).message  # auto: a small map, whole
+    retrieval = make_session(method="retrieval")
+    assert not retrieval.global_localise_available
+    with pytest.raises(NotAvailable, match="global localisation needs the BEV-Patch-PF method"):
+        run(retrieval, GlobalLocalise())
+
+
+def test_a_global_localisation_resumes_from_the_journal_exactly(make_session, tmp_path):
+    journal = tmp_path / "journal"
+    first = make_session(journal_dir=journal)
+    run(first, GlobalLocalise())
+    steps(first, 2)
+    expected = first.snapshot().history.est_utm.copy()
+    first.close()
+    again = make_session(journal_dir=journal)
+    deadline = time.monotonic() + TIMEOUT_S
+    while again.snapshot().resumed is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    snap = again.snapshot()
+    assert "every estimate identical to the journal's" in snap.resumed and snap.frame_index == 2
+    np.testing.assert_array_equal(snap.history.est_utm, expected)
 
 
 def test_a_dataset_lists_and_opens_exactly_its_recordings_on_the_map(make_session, console_world, tmp_path):

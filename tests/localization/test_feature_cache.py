@@ -1,4 +1,5 @@
-"""The aerial feature cache: footprint geometry, phase-grid crops, reuse, and score parity with per-frame crops.
+"""The aerial feature cache: footprint geometry, phase-grid crops, reuse, score parity with per-frame crops,
+and wide windows of the map's tiles for a cloud no crop holds.
 
 Parity (measured on this world with the seeded `tiny` network, 64 particles, σ = 2 m / 0.1 rad, first
 20 frames): the largest |s_reuse − s_per_frame| was 1.6e-3 and, after removing each frame's mean
@@ -14,7 +15,13 @@ import numpy as np
 import pytest
 import torch
 
-from bevpf_core.localization.feature_cache import AerialFeatureCache, footprint_corners, footprint_inside_fraction
+from bevpf_core.localization.feature_cache import (
+    AerialFeatureCache,
+    MapFeatureTiles,
+    footprint_corners,
+    footprint_inside_fraction,
+)
+from bevpf_core.localization.global_init import encode_map_features
 from bevpf_core.localization.observation import LearnedObservationModel
 
 PARITY_MAX_ABS = 5e-3
@@ -122,11 +129,57 @@ def test_a_cloud_leaving_the_crop_triggers_a_new_one_and_invalidate_forgets(tiny
     assert cache.current is first and cache.get(np.zeros(3), poses) is first
 
 
+def test_a_spread_cloud_is_scored_on_a_wide_window_until_a_crop_holds_it(tiny_net, world_map, world_log):
+    tiles = MapFeatureTiles(tiny_net, world_map)
+    model = LearnedObservationModel(tiny_net, world_map, cache=AerialFeatureCache(tiny_net, world_map, wide=tiles))
+    frame = world_log[5]
+    observation = model.observe(frame)
+    gt = _gt_local(frame, world_map)
+    g = torch.Generator().manual_seed(1)
+    # Two modes 60 m apart (the tiny network's crop is 38 m): the modes of a global search.
+    modes = torch.tensor(np.stack([gt, [gt[0] - 60.0, gt[1] + 10.0, 0.3]]), dtype=torch.float32)
+    poses = modes.repeat_interleave(32, dim=0) + torch.randn(64, 3, generator=g) * torch.tensor([1.0, 1.0, 0.1])
+    scores = model.log_likelihood(poses, observation)
+    wide = model.cache.current
+    assert wide.wide and wide.crop.size_px > model.cache.crop_px and model.last.num_outside == 0
+    assert wide.crop.size_px * world_map.res_m_per_px < 60.0 + 3 * 9.6 + 8 * model.cache.margin_m  # the cloud's span
+    whole = encode_map_features(tiny_net, world_map)  # the window is a slice of the whole-map encoding
+    with torch.inference_mode():
+        expected = tiny_net.score(observation.bev, whole.F, poses, whole.T_local_feat)
+    torch.testing.assert_close(scores, expected, atol=1e-5, rtol=0)
+    assert model.cache.get(gt, poses) is wide  # the same cloud: reused
+    # Only the tiles the footprints reach were encoded, not the window's corners.
+    assert tiles.stats.computed < (wide.F.shape[-1] // tiles.keep_px + 1) ** 2
+    # The cloud collapses onto one mode: a crop takes over.
+    tight = torch.tensor(gt, dtype=torch.float32) + torch.randn(64, 3, generator=g) * torch.tensor([1.0, 1.0, 0.1])
+    model.log_likelihood(tight, observation)
+    crop = model.cache.current
+    assert not crop.wide and crop.crop.size_px == model.cache.crop_px and crop.version == wide.version + 1
+    # Without wide tiles the spread cloud gets a crop, and particles outside it read nothing.
+    plain = LearnedObservationModel(tiny_net, world_map)
+    plain.log_likelihood(poses, observation)
+    assert not plain.cache.current.wide and plain.last.num_outside > 0
+
+
+def test_a_wide_window_is_capped(tiny_net, world_map):
+    tiles = MapFeatureTiles(tiny_net, world_map)
+    cache = AerialFeatureCache(tiny_net, world_map, wide=tiles, wide_max_m=50.0)
+    poses = torch.tensor([[-80.0, 0.0, 0.0], [80.0, 0.0, 0.0]])
+    features = cache.get(np.array([80.0, 0.0, 0.0]), poses, torch.tensor([0.1, 0.9]))
+    side = features.crop.size_px * world_map.res_m_per_px
+    assert features.wide and 50.0 <= side <= 50.0 + 2 * tiles.res_m_per_px
+    # Centred on the representative pose's footprint (the heavier particle's), which it holds.
+    assert abs(features.center_local_xy[0] - cache.crop_center_for(np.array([80.0, 0.0, 0.0]))[0]) < tiles.res_m_per_px
+    with pytest.raises(RuntimeError, match="without wide tiles"):
+        AerialFeatureCache(tiny_net, world_map).compute_wide(np.zeros(3), footprint_corners(poses, (32, 32), 0.3))
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(policy="sometimes"), "policy must be one of"),
     (dict(min_inside_frac=1.5), "min_inside_frac"),
     (dict(margin_m=-1.0), "margin_m"),
     (dict(phase_px=0), "phase_px"),
+    (dict(wide_max_m=0.0), "wide_max_m"),
 ])
 def test_bad_cache_settings_are_errors(tiny_net, world_map, kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -1,5 +1,6 @@
 """Global initialisation: the FFT correlation against `BevPatchNet.score`, a planted pose found on a
-synthetic map, map features in tiles, windows, and the particles seeded at the modes."""
+synthetic map, map features in tiles (encoded whole, or lazily with a byte budget), searches in regions
+against the whole-map search, and the particles seeded at the modes."""
 
 from __future__ import annotations
 
@@ -13,12 +14,13 @@ import torch.nn.functional as F
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.geometry import se2
 from bevpf_core.localization.feature_cache import crop_tensor
-from bevpf_core.localization.observation import LearnedObservationModel
 from bevpf_core.localization.global_init import (
     GlobalInitConfig,
     MapFeatureCache,
     MapFeatures,
+    MapFeatureTiles,
     PoseMode,
+    SearchRegion,
     correlation_scores,
     encode_map_features,
     global_localize,
@@ -27,6 +29,7 @@ from bevpf_core.localization.global_init import (
     relative_poses,
     yaw_bin_centres,
 )
+from bevpf_core.localization.observation import LearnedObservationModel
 from bevpf_core.networks.model import BevOutput
 from bevpf_core.networks.patch_sampler import sample_patches
 
@@ -210,7 +213,7 @@ def test_global_localize_rejects_bad_input(tiny_net):
         global_localize(tiny_net, features, [bev], torch.zeros(2, 3))
     with pytest.raises(ValueError, match="both near_local_xy and radius_m"):
         global_localize(tiny_net, features, [bev], torch.zeros(1, 3), radius_m=10.0)
-    with pytest.raises(ValueError, match="does not overlap"):
+    with pytest.raises(ValueError, match="lies outside the map"):
         global_localize(tiny_net, features, [bev], torch.zeros(1, 3), near_local_xy=np.array([1e4, 0.0]), radius_m=5.0)
     empty = MapFeatures(features.F, features.T_local_feat, torch.zeros(32, 32, dtype=torch.bool), 0, 0, 0.0)
     with pytest.raises(ValueError, match="no searchable position"):
@@ -264,7 +267,127 @@ def test_map_feature_cache_scores_particles_anywhere_on_the_map(tiny_net, world_
     model.cache.invalidate()
     assert model.cache.current.F is features.F
     with pytest.raises(ValueError, match="whole map's features"):
-        MapFeatureCache(features.window(np.zeros(2), 20.0, 0.0), world_map)
+        MapFeatureCache(features.in_region(SearchRegion.disc(np.zeros(2), 20.0), 0.0), world_map)
+
+
+def noisy_map(seed: int = 0) -> GeoMap:
+    """A 300 × 260 px random map (90 × 78 m) with a 40 px no-data strip on the west."""
+    rng = np.random.default_rng(seed)
+    valid = np.ones((300, 260), dtype=bool)
+    valid[:, :40] = False
+    return GeoMap(rng.integers(0, 255, (300, 260, 3), dtype=np.uint8), valid, epsg=32617,
+                  west_utm=600000.0, north_utm=4480000.0, res_m_per_px=0.3)
+
+
+def test_lazy_tiles_are_the_whole_map_encoding(tiny_net):
+    geomap = noisy_map()
+    whole = encode_map_features(tiny_net, geomap, tile_px=128, overlap_px=64)
+    tiles = MapFeatureTiles(tiny_net, geomap, tile_px=128, overlap_px=64)
+    assert tiles.shape == whole.shape == (75, 65) and tiles.tile_grid == (5, 5) and tiles.feature_dim == D
+    torch.testing.assert_close(tiles.T_local_feat, whole.T_local_feat, rtol=0, atol=0)
+    F_all, valid = tiles.read(0, 0, 65, 75)
+    assert torch.equal(F_all, whole.F) and torch.equal(valid, whole.search_mask)
+    assert tiles.stats.computed == 25 and tiles.stats.requests == 25
+    # A window reaching past the map's edge: zeros beyond it, every tile from the cache.
+    F_edge, valid_edge = tiles.read(-3, 70, 10, 80)
+    assert torch.equal(F_edge[..., :5, 3:], whole.F[..., 70:75, :10]) and not F_edge[..., 5:, :].any()
+    assert not F_edge[..., :3].any() and not valid_edge[:, :3].any() and tiles.stats.computed == 25
+    # Tiles not needed read as zeros and are not encoded.
+    fresh = MapFeatureTiles(tiny_net, geomap, tile_px=128, overlap_px=64)
+    F_some, _ = fresh.read(0, 0, 65, 75, need=lambda i, j: (i, j) == (2, 3))
+    assert fresh.stats.computed == 1 and torch.equal(F_some[..., 32:48, 48:64], whole.F[..., 32:48, 48:64])
+    assert int(torch.count_nonzero(F_some.abs().sum(1))) == 16 * 16
+    (x0, y0), (x1, y1) = fresh.tile_bounds_local(2, 3)
+    np.testing.assert_allclose([x0, y1], geomap.pixel_to_local(np.array([192.0, 128.0])))  # its NW corner
+    assert (x1 - x0, y1 - y0) == pytest.approx((64 * 0.3, 64 * 0.3))
+
+
+def test_the_tile_cache_keeps_to_its_byte_budget(tiny_net):
+    geomap = noisy_map()
+    tile_bytes = D * 16 * 16 * 4 + 16 * 16  # features + mask of a full tile
+    tiles = MapFeatureTiles(tiny_net, geomap, tile_px=128, overlap_px=64, cache_mb=3.5 * tile_bytes / 2**20)
+    first, _ = tiles.read(0, 0, 65, 75)
+    assert tiles.nbytes <= tiles.budget_bytes and tiles.stats.evicted >= 19 and tiles.stats.computed == 25
+    tiles.read(48, 64, 65, 75)  # the last tile: still kept
+    assert tiles.stats.computed == 25
+    again, _ = tiles.read(0, 0, 16, 16)  # the first: evicted, encoded again, to the same features
+    assert tiles.stats.computed == 26 and torch.equal(again, first[..., :16, :16])
+    tiles.clear()
+    assert tiles.nbytes == 0
+    with pytest.raises(ValueError, match="cache_mb must be a finite number ≥ 0"):
+        MapFeatureTiles(tiny_net, geomap, cache_mb=-1.0)
+    with pytest.raises(ValueError, match="empty window"):
+        tiles.read(5, 5, 5, 9)
+
+
+def two_frames(tiny_net, world_map, world_log):
+    model = LearnedObservationModel(tiny_net, world_map)
+    bevs = [model.observe(world_log[i]).bev for i in (3, 4)]
+    return bevs, relative_poses(np.stack([world_log[i].odom_pose for i in (3, 4)]))
+
+
+def test_a_region_covering_a_small_map_gives_the_whole_map_search_exactly(tiny_net, world_map, world_log):
+    bevs, T = two_frames(tiny_net, world_map, world_log)
+    config = GlobalInitConfig(yaw_bins=12, top_k=3)
+    whole = global_localize(tiny_net, encode_map_features(tiny_net, world_map), bevs, T, config)
+    tiles = MapFeatureTiles(tiny_net, world_map)
+    west, south, east, north = world_map.bounds_utm
+    box = SearchRegion.box(world_map.utm_to_local(np.array([west, south])),
+                           world_map.utm_to_local(np.array([east, north])))
+    for region in (None, SearchRegion.whole_map(), box):
+        result = global_localize(tiny_net, tiles, bevs, T, config, region=region)
+        assert torch.equal(result.best_scores, whole.best_scores)
+        assert [(m.pose_local.tolist(), m.score) for m in result.modes] == [(m.pose_local.tolist(), m.score)
+                                                                            for m in whole.modes]
+    assert tiles.stats.computed == tiles.tile_grid[0] * tiles.tile_grid[1]  # encoded once, reused twice
+    assert result.tiles_encoded == 0 and result.searched_km2 == pytest.approx(0.04, rel=0.02)  # 200 m square
+    assert set(result.timings_s) == {"features", "correlation", "refine", "total"}
+
+
+def test_a_disc_search_on_tiles_encodes_only_its_tiles_and_scores_as_the_whole_map(tiny_net, world_map, world_log):
+    bevs, T = two_frames(tiny_net, world_map, world_log)
+    config = GlobalInitConfig(yaw_bins=12, top_k=3)
+    truth = world_map.utm_to_local(np.asarray(world_log[4].gt_pose_utm[:2]))
+    disc = SearchRegion.disc(truth + np.array([12.0, -9.0]), 30.0)
+    reference = global_localize(tiny_net, encode_map_features(tiny_net, world_map), bevs, T, config, region=disc)
+    tiles = MapFeatureTiles(tiny_net, world_map)
+    result = global_localize(tiny_net, tiles, bevs, T, config, region=disc)
+    all_tiles = tiles.tile_grid[0] * tiles.tile_grid[1]
+    assert 0 < result.tiles_encoded == tiles.stats.computed < all_tiles / 3
+    searched = torch.isfinite(result.best_scores)
+    assert torch.equal(searched, torch.isfinite(reference.best_scores))
+    # Skipped tiles lie beyond every searched position's reach: only the FFT's round-off differs.
+    torch.testing.assert_close(result.best_scores[searched], reference.best_scores[searched], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(result.modes[0].pose_local, reference.modes[0].pose_local, atol=1e-9)
+    assert result.modes[0].score == pytest.approx(reference.modes[0].score, abs=1e-6)
+    # Searched: the coarse (stride 2) pixels holding a position of the disc; their centres lie within
+    # half a coarse diagonal (1.7 m) of it.
+    cr = torch.nonzero(searched).flip(1).double() + 0.5  # (M, 2) (col, row) centres on the search grid
+    xy = cr @ result.T_local_feat[:2, :2].T + result.T_local_feat[:2, 2]
+    distance = (xy - torch.tensor(disc.center_xy, dtype=torch.float64)).norm(dim=1)
+    assert float(distance.max()) <= 30.0 + 2.4 / math.sqrt(2) and float(distance.max()) > 29.0
+    assert result.searched_km2 == pytest.approx(math.pi * 30.0**2 / 1e6, rel=0.05)
+    again = global_localize(tiny_net, tiles, bevs, T, config, region=disc)  # the console's repeated search
+    assert again.tiles_encoded == 0 and torch.equal(again.best_scores, result.best_scores)
+
+
+def test_region_searches_refuse_what_they_cannot_search(tiny_net, world_map):
+    bev = random_bev(torch.Generator().manual_seed(9), 16, 0.3)
+    T = torch.zeros(1, 3, dtype=torch.float64)
+    tiles = MapFeatureTiles(tiny_net, world_map)
+    with pytest.raises(ValueError, match=r"the map is 0.04 km²: give a region .* limited to 0.01 km²"):
+        global_localize(tiny_net, tiles, [bev], T, max_whole_map_km2=0.01)
+    with pytest.raises(ValueError, match=r"the search region \(disc of 50 m around \(5000.0, 0.0\), map-local\) lies "
+                                         r"outside the map \(map-local x -100.1 … 100.3, y -100.4 … 100.0 m\)"):
+        global_localize(tiny_net, tiles, [bev], T, region=SearchRegion.disc([5000.0, 0.0], 50.0))
+    with pytest.raises(ValueError, match="region or near_local_xy and radius_m, not both"):
+        global_localize(tiny_net, tiles, [bev], T, region=SearchRegion.whole_map(), near_local_xy=np.zeros(2),
+                        radius_m=5.0)
+    assert tiles.stats.computed == 0  # nothing encoded for a refused search
+    geomap = noisy_map()
+    strip = SearchRegion.disc(geomap.pixel_to_local(np.array([20.0, 150.0])), 4.0)  # inside the no-data strip
+    with pytest.raises(ValueError, match="no searchable position in the region"):
+        global_localize(tiny_net, MapFeatureTiles(tiny_net, geomap, tile_px=128), [bev], T, region=strip)
 
 
 def test_coarsened_features_pool_unit_features():

@@ -1,21 +1,33 @@
 """The robustness experiments' bookkeeping: when a trial counts as recovered or settled, and the summaries
-(the experiments themselves run end to end in tests/app/test_cli_robustness.py)."""
+(the experiments themselves run end to end in tests/app/test_cli_robustness.py); global initialisation
+in GPS-like regions and the search-time benchmark on the test world."""
 
 from __future__ import annotations
 
+import json
 import math
 
+import numpy as np
 import pytest
+import torch
 
+from bevpf_core.config import BevpfConfig
+from bevpf_core.localization.global_init import GlobalInitConfig
 from bevpf_core.localization.robustness import (
     GlobalInitSpec,
     GlobalInitTrial,
     KidnapSpec,
     KidnapTrial,
+    RobustnessWorld,
+    gps_like_region,
     recovery_frame,
+    run_global_init,
+    run_search_bench,
     settle_frame,
     summarize_global_init,
     summarize_kidnap,
+    write_global_init_report,
+    write_search_bench,
 )
 
 
@@ -89,3 +101,77 @@ def test_specs_reject_bad_values():
         GlobalInitSpec(frame_counts=(0,))
     with pytest.raises(ValueError, match="jump_m and success_m must be positive"):
         KidnapSpec(jump_m=0.0)
+
+
+def test_a_gps_like_region_is_the_fix_3_sigma_disc_and_holds_the_truth_as_often_as_it_should():
+    truth = np.array([10.0, -20.0])
+    region = gps_like_region(truth, np.array([30.0, -40.0]), 300.0)
+    assert region.kind == "disc" and region.radius_m == pytest.approx(300.0) and region.center_xy == (40.0, -60.0)
+    rng = np.random.default_rng(0)
+    n = 4000
+    inside = sum(bool(gps_like_region(truth, rng.normal(0.0, 100.0, 2), 300.0).contains(torch.tensor(truth)))
+                 for _ in range(n))
+    # P(‖N(0, σ²I)‖ ≤ 3σ) = 1 − e^(−4.5) = 0.9889; binomial std over n = 4000 draws: 0.0017.
+    assert abs(inside / n - (1 - math.exp(-4.5))) < 4 * math.sqrt(0.0111 * 0.9889 / n)
+    with pytest.raises(ValueError, match="region_radius_m must be a finite number > 0"):
+        GlobalInitSpec(region_radius_m=0.0)
+
+
+@pytest.fixture(scope="module")
+def region_world(world, tiny_net):
+    return RobustnessWorld.open(world, tiny_net, splits=["train"], whole_maps=False)
+
+
+def test_global_init_in_regions_encodes_only_their_tiles(region_world, tiny_net, world_log, tmp_path):
+    config = BevpfConfig.model_validate({"filter": {"num_particles": 32}})
+    search = GlobalInitConfig(yaw_bins=12, top_k=3)
+    spec = GlobalInitSpec(frame_counts=(1, 2), starts_per_route=2, horizon_frames=3, region_radius_m=40.0)
+    with pytest.raises(ValueError, match="whole-map global-init trials need the whole maps' features"):
+        run_global_init(region_world, GlobalInitSpec(frame_counts=(1,), horizon_frames=3), config, search)
+    report = run_global_init(region_world, spec, config, search)
+    trials = report.trials
+    assert [(t.start, t.frames) for t in trials] == [(0, 1), (0, 2), (31, 1), (31, 2)]
+    for t in trials:
+        assert t.region["kind"] == "disc" and t.region["radius_m"] == pytest.approx(40.0)
+        assert 0.0 < t.searched_km2 <= math.pi * 0.04**2 * 1.05 and len(t.errors_m) == 3 - t.frames + 1
+    # One prior per start, the same for every K: the fix lies at the same offset from the reference frame's truth.
+    geomap = region_world.views["aerial"].geomap
+    offsets = [np.array(t.region["center_xy"]) - geomap.utm_to_local(world_log[t.ref_frame].gt_pose_utm[:2])
+               for t in trials]
+    np.testing.assert_allclose(offsets[0], offsets[1])
+    np.testing.assert_allclose(offsets[2], offsets[3])
+    assert np.hypot(*offsets[0]) > 0 and not np.allclose(offsets[0], offsets[2])
+    tiles = region_world.views["aerial"].tiles
+    assert 0 < tiles.stats.computed < tiles.tile_grid[0] * tiles.tile_grid[1]
+    assert trials[1].tiles_encoded < trials[0].tiles_encoded  # the second K reuses the first one's tiles
+    # The searches' tiles, and a few more for the filter's wide windows (footprints of the spread cloud
+    # reach a little beyond a search's margin).
+    assert sum(t.tiles_encoded for t in trials) <= tiles.stats.computed <= sum(t.tiles_encoded for t in trials) + 8
+    assert report.map_encode_s == pytest.approx(tiles.stats.compute_s)
+    written = write_global_init_report(report, tmp_path, plot=False)
+    text = written["global_init.md"].read_text()
+    assert "a 40 m disc: the 3σ disc of a GPS-like fix drawn around the truth with σ = 13 m" in text
+    assert "| km² searched (median) |" in text
+    data = json.loads(written["global_init.json"].read_text())
+    assert data["spec"]["region_radius_m"] == 40.0 and data["trials"][0]["region"]["kind"] == "disc"
+
+
+def test_the_search_bench_times_first_and_repeated_searches(region_world, tiny_net, world_log, tmp_path):
+    geomap = region_world.views["aerial"].geomap
+    bench = run_search_bench(tiny_net, geomap, [world_log[i] for i in (3, 4)], radius_m=20.0, places=3,
+                             search=GlobalInitConfig(yaw_bins=8, top_k=2), map_path="aerial.tif")
+    assert len(bench.places) == 3 and bench.frames == 2 and bench.map_km2 == pytest.approx(0.04, rel=0.01)
+    first = bench.places[0]
+    assert first.center_local_xy == (0.0, 0.0) and first.tiles_encoded > 0
+    assert first.searched_km2 == pytest.approx(math.pi * 20.0**2 / 1e6, rel=0.1)
+    for place in bench.places:
+        assert place.cold_s > 0 and place.warm_s > 0 and place.cold_cpu_s > 0
+        assert set(place.stages_s) == {"features", "correlation", "refine", "total"}
+    assert bench.peak_rss_mb >= bench.rss_before_mb > 0
+    summary = bench.summary
+    assert summary["cold_s_per_km2"] == pytest.approx(
+        float(np.median([t.cold_s / t.searched_km2 for t in bench.places])))
+    written = write_search_bench(bench, tmp_path, command="bevpf robustness global-init --bench-map aerial.tif")
+    text = written["search_bench.md"].read_text()
+    assert "# Global search in a 20 m-radius region of a 0.04 km² map" in text and "Peak resident set" in text
+    assert json.loads(written["search_bench.json"].read_text())["summary"]["tiles_encoded"] > 0
