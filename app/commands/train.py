@@ -24,6 +24,10 @@ Writes to OUT: config.yaml (the resolved config), last.pt / best.pt (training ch
 --resume), weights.pt (weights-only export for shipping), history.jsonl (per epoch) and steps.csv
 (per step). --resume continues a run from its last.pt at the step it stopped.
 
+Launched by torchrun, the processes train one model with DistributedDataParallel (NCCL on GPUs with
+--device cuda, each process on the GPU of its local rank; gloo on CPUs): training.batch_size stays the
+global batch, split evenly over the processes; rank 0 writes the run folder and prints (docs/training.md).
+
 Examples:
   bevpf train --model lite --data /tmp/demo_world --out runs/lite
   bevpf train --model lite --data /tmp/demo_world/dataset.yaml --out runs/lite \\
@@ -31,6 +35,7 @@ Examples:
   bevpf train --model lite --data /tmp/demo_world --out runs/lite --resume runs/lite/last.pt
   bevpf train --init-from models/lite_real.pt --data my_farm/dataset.yaml --out runs/my_farm
   bevpf train --model lite --data drape/farm_a --data drape/farm_b --out runs/two_farms
+  torchrun --standalone --nproc-per-node 2 -m app.cli train --model lite --data /tmp/demo_world --out runs/lite
 """
 
 
@@ -105,20 +110,28 @@ def resolve_configs(model: str | None, config: str | None, overrides: list[str],
 
 def run(args: argparse.Namespace) -> int:
     from app.paths import config_dir
+    from bevpf_core.training.distributed import DistributedContext
     from bevpf_core.training.trainer import train
 
     model_cfg, training_cfg, path = resolve_configs(args.model, args.config, args.overrides, args.init_from)
     data = ", ".join(map(str, args.data))
+    distributed = DistributedContext.from_environment()
     if args.measure_throughput is not None:
+        if distributed.enabled:
+            raise ValueError("--measure-throughput times one process: run it without torchrun")
         return _measure(args, model_cfg, training_cfg)
     if args.out is None:
         raise ValueError("--out DIR is required (the run folder)")
     start = f", fine-tuning from {args.init_from}" if args.init_from else ""
-    print(f"model '{model_cfg.name}', training config {path}, data {data}, device {args.device}{start}")
+    processes = f" × {distributed.world_size} processes" if distributed.enabled else ""
+    if distributed.is_main:
+        print(f"model '{model_cfg.name}', training config {path}, data {data}, device {args.device}{processes}{start}")
     result = train(
         model_cfg, training_cfg, args.data, args.out, sources_dir=config_dir() / "sources", device=args.device,
-        resume=args.resume, init_from=args.init_from, progress=not args.quiet,
+        resume=args.resume, init_from=args.init_from, progress=not args.quiet, distributed=distributed,
     )
+    if not distributed.is_main:
+        return 0
     last = result.history[-1] if result.history else {}
     print(f"trained {result.steps} steps; run folder {result.out_dir}")
     for key in sorted(k for k in last if k.endswith(("/recall@1", "/recall@5", "/recall@10", "/z_sep"))):

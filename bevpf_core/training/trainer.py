@@ -17,6 +17,16 @@ Files written to the run folder:
 Randomness: the initial weights, dropout and shuffling come from `training.seed` (the global torch
 generator is seeded inside `torch.random.fork_rng`, so the caller's state is restored afterwards);
 samples draw from per-sample generators (see `samples`). Resuming restores the random state too.
+
+Several processes (`torchrun`, `distributed`): the global batch is still `training.batch_size`; each
+rank encodes its share through `DistributedDataParallel` (gradients averaged over the ranks), the
+encodings of all ranks are gathered with their gradients, and every rank computes the loss of the
+whole global batch, cross-batch negatives included — the same loss a single process computes, so the
+logged loss and metrics are the global batch's. The initial weights are rank 0's (DDP broadcasts
+them). Augmentations are per sample and do not depend on the world size; dropout draws from the
+global generator, which ranks other than 0 seed with their own stream, so runs with dropout > 0 match
+a single process in distribution only. Rank 0 alone writes the files and shows progress; it validates
+while the others wait.
 """
 
 from __future__ import annotations
@@ -30,19 +40,22 @@ import warnings
 from collections import deque
 from collections.abc import Iterator, Sequence
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
 import torch
 import yaml
-from torch.utils.data import DataLoader, Sampler
+from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
 from bevpf_core.data.dataset import load_dataset
-from bevpf_core.networks.model import BevPatchNet, build_model
+from bevpf_core.networks.model import BevOutput, BevPatchNet, build_model
 from bevpf_core.networks.patch_sampler import feature_transform
 from bevpf_core.training.checkpoint import (
     CheckpointError,
@@ -50,6 +63,14 @@ from bevpf_core.training.checkpoint import (
     git_revision,
     read_checkpoint,
     save_training_checkpoint,
+)
+from bevpf_core.training.distributed import (
+    DistributedContext,
+    GlobalBatchSampler,
+    barrier,
+    broadcast_from_main,
+    gather_rows,
+    process_group,
 )
 from bevpf_core.training.losses import BevPatchCriterion, LossTerms
 from bevpf_core.training.metrics import RetrievalMetrics
@@ -152,6 +173,27 @@ def build_scheduler(
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
+def _encode(model: BevPatchNet, batch: SampleBatch) -> tuple[BevOutput, Tensor]:
+    """The BEV and the aerial features (B, D, H_a, W_a) of a batch."""
+    bev = model.encode_ground(batch.ground_image(), batch.depth_m, batch.K, batch.T_robot_camera, batch.res_m_per_px)
+    return bev, model.encode_aerial(batch.aerial_image())
+
+
+class _Replica(nn.Module):
+    """The network and the criterion as the one module `DistributedDataParallel` wraps.
+
+    DDP averages the gradient of every parameter it holds over the ranks (the learned temperature
+    too) and prepares that in its `forward`, so the encoders run through this module's `forward`.
+    """
+
+    def __init__(self, model: BevPatchNet, criterion: BevPatchCriterion) -> None:
+        super().__init__()
+        self.model, self.criterion = model, criterion
+
+    def forward(self, batch: SampleBatch) -> tuple[BevOutput, Tensor]:
+        return _encode(self.model, batch)
+
+
 def forward_loss(
     model: BevPatchNet,
     criterion: BevPatchCriterion,
@@ -160,6 +202,7 @@ def forward_loss(
     config: TrainingConfig,
     amp: AmpSettings,
     cross_batch: bool | None = None,
+    replica: DistributedDataParallel | None = None,
 ) -> tuple[LossTerms, torch.Tensor]:
     """Forward pass and loss of a batch already on its device.
 
@@ -169,22 +212,28 @@ def forward_loss(
         config: negatives settings (cross-batch).
         amp: mixed precision.
         cross_batch: override `config.negatives.cross_batch`.
+        replica: under torchrun, the DDP wrapper of `model` and `criterion`; `batch` is then this
+            rank's share of the global batch. The encodings of every rank are gathered (with their
+            gradients), and the loss is that of the global batch, on every rank.
 
     Returns:
-        The loss terms and the frames' log σ² (B,), detached.
+        The loss terms and the frames' log σ² (B,), detached; B is the global batch.
     """
     device = batch.rgb.device
     use_cross = config.negatives.cross_batch if cross_batch is None else cross_batch
     with amp.autocast(device):
-        bev = model.encode_ground(batch.ground_image(), batch.depth_m, batch.K, batch.T_robot_camera, batch.res_m_per_px)
-        F_aerial = model.encode_aerial(batch.aerial_image())
-    T_local_feat = feature_transform(batch.T_local_crop, 4)
-    cross_mask = None
-    if use_cross and len(batch) > 1:
-        cross_mask = cross_batch_negative_mask(
-            batch.poses_local[:, 0], batch.map_index, config.negatives.cross_batch_min_dist_m
+        bev, F_aerial = _encode(model, batch) if replica is None else replica(batch)
+    poses_local, T_local_crop, map_index = batch.poses_local, batch.T_local_crop, batch.map_index
+    if replica is not None:  # the global batch, row for row as a single process holds it
+        bev = BevOutput(**{f.name: gather_rows(getattr(bev, f.name)) for f in fields(bev)})
+        F_aerial, poses_local, T_local_crop, map_index = (
+            gather_rows(t) for t in (F_aerial, poses_local, T_local_crop, map_index)
         )
-    terms = criterion(model, bev, F_aerial, batch.poses_local, T_local_feat, cross_mask)
+    T_local_feat = feature_transform(T_local_crop, 4)
+    cross_mask = None
+    if use_cross and len(poses_local) > 1:
+        cross_mask = cross_batch_negative_mask(poses_local[:, 0], map_index, config.negatives.cross_batch_min_dist_m)
+    terms = criterion(model, bev, F_aerial, poses_local, T_local_feat, cross_mask)
     return terms, bev.log_sigma2.detach().float()
 
 
@@ -197,14 +246,21 @@ def train_step(
     config: TrainingConfig,
     amp: AmpSettings,
     scaler: torch.amp.GradScaler | None = None,
+    replica: DistributedDataParallel | None = None,
 ) -> tuple[LossTerms, torch.Tensor]:
     """One optimiser step on a batch already on its device (model in train mode).
+
+    Under torchrun, `replica` is the DDP wrapper of `model` and `criterion` and `batch` this rank's
+    share of the global batch (see `forward_loss`). Each rank's backward pass gives its own rows W
+    times their gradient (all W ranks' copies of the global loss reach them through the gather), and
+    DDP's average over the ranks turns that into the global batch's gradient, which is then clipped
+    as in a single process.
 
     Returns:
         The loss terms before the step and the frames' log σ².
     """
     optimizer.zero_grad(set_to_none=True)
-    terms, log_sigma2 = forward_loss(model, criterion, batch, config=config, amp=amp)
+    terms, log_sigma2 = forward_loss(model, criterion, batch, config=config, amp=amp, replica=replica)
     if not torch.isfinite(terms.loss):
         raise FloatingPointError(f"non-finite training loss {float(terms.loss)}; lower training.lr or check the data")
     params = [p for group in optimizer.param_groups for p in group["params"]]
@@ -260,20 +316,6 @@ def evaluate(
     out["nce"] = nce_sum / max(count, 1)
     out["distinct_kl"] = kl_sum / max(count, 1)
     return out
-
-
-class _EpochSampler(Sampler[int]):
-    """A seeded permutation of `range(n)` per epoch, starting at position `start` (to resume mid-epoch)."""
-
-    def __init__(self, n: int, seed: int, epoch: int, start: int = 0) -> None:
-        self.n, self.seed, self.epoch, self.start = n, seed, epoch, start
-
-    def __iter__(self) -> Iterator[int]:
-        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-        return iter(torch.randperm(self.n, generator=gen)[self.start :].tolist())
-
-    def __len__(self) -> int:
-        return self.n - self.start
 
 
 def _loader(
@@ -337,14 +379,16 @@ def _write_resolved_config(
     device: torch.device,
     resume: Path | None,
     init_from: Path | str | None,
+    world_size: int,
 ) -> Path:
-    """Write `config.yaml`: everything that defines the run."""
+    """Write `config.yaml`: everything that defines the run (`device` is rank 0's of `world_size` processes)."""
     path = out_dir / "config.yaml"
     resolved = {
         "model": model_config.model_dump(mode="json"),
         "training": config.model_dump(mode="json"),
         "data": [str(d) for d in data],
         "device": str(device),
+        "world_size": world_size,
         "resume": str(resume) if resume else None,
         "init_from": str(init_from) if init_from else None,
         "git_revision": git_revision(),
@@ -354,7 +398,11 @@ def _write_resolved_config(
 
 
 class _Run:
-    """The mutable state of one training run (network, optimiser, counters, files); `train` drives it."""
+    """The mutable state of one training run (network, optimiser, counters, files); `train` drives it.
+
+    Under torchrun every rank holds one, with the same weights and optimiser state; only rank 0's writes
+    files (`save`, `finish_epoch`) and validates.
+    """
 
     def __init__(
         self,
@@ -367,11 +415,14 @@ class _Run:
         state: dict[str, Any] | None,
         progress: bool,
         init_state: dict[str, Any] | None = None,
+        distributed: DistributedContext | None = None,
     ) -> None:
         self.config = config
         self.dev = dev
         self.amp = amp
         self.progress = progress
+        self.distributed = distributed or DistributedContext()
+        self.main = self.distributed.is_main
         self.model = build_model(model_config).to(dev)
         self.criterion = BevPatchCriterion(config.loss).to(dev)
         self.optimizer = build_optimizer(self.model, self.criterion, config)
@@ -397,15 +448,28 @@ class _Run:
             if dev.type == "cuda" and state.get("cuda_rng"):
                 torch.cuda.set_rng_state_all(state["cuda_rng"])
             self.step, self.history = int(state["step"]), list(state["history"])
+        self.replica = None
+        if self.distributed.enabled:
+            # Rank 0's stream (resumed from the checkpoint) stays as in a single process; the others draw
+            # their dropout masks from streams of their own.
+            if not self.main:
+                seed = np.random.SeedSequence([config.seed, self.distributed.rank, self.step]).generate_state(1)[0]
+                torch.manual_seed(int(seed))
+            self.replica = DistributedDataParallel(
+                _Replica(self.model, self.criterion), device_ids=[dev.index] if dev.type == "cuda" else None
+            )
         self.revision = git_revision()
         self.last_path, self.best_path = out_dir / "last.pt", out_dir / "best.pt"
         self.history_file = out_dir / "history.jsonl"
-        if state is None:
+        if state is None and self.main:
             self.history_file.unlink(missing_ok=True)  # a fresh run in an old folder starts a fresh history
         key = config.validation.best_metric
         self.best_value = max((h[key] for h in self.history if key and _finite(h.get(key))), default=-math.inf)
 
     def save(self, epochs_done: int) -> None:
+        """Write `last.pt` (rank 0; the other ranks hold the same state)."""
+        if not self.main:
+            return
         save_training_checkpoint(
             self.last_path, model=self.model, criterion=self.criterion, optimizer=self.optimizer,
             scheduler=self.scheduler, scaler=self.scaler, training_config=self.config, epoch=epochs_done,
@@ -413,11 +477,12 @@ class _Run:
         )
 
     def train_epoch(
-        self, epoch: int, loader: DataLoader, steps: range, writer: csv.DictWriter, fh: IO[str], stop_at: int | None
+        self, epoch: int, loader: DataLoader, steps: range, steps_log: IO[str] | None, stop_at: int | None
     ) -> dict[str, Any]:
-        """Run the steps `steps` of epoch `epoch`, logging each to `writer`; returns the epoch's train
-        summary and `stopped` (True when `stop_at` steps were reached)."""
+        """Run the steps `steps` of epoch `epoch`, logging each as a row of `steps_log` (steps.csv, None:
+        not logged); returns the epoch's train summary and `stopped` (True when `stop_at` steps were reached)."""
         config, model = self.config, self.model
+        writer = csv.DictWriter(steps_log, fieldnames=_STEP_FIELDS) if steps_log is not None else None
         model.train()
         metrics = RetrievalMetrics()
         recent: deque[float] = deque(maxlen=25 * config.batch_size)
@@ -434,7 +499,7 @@ class _Run:
                 fetched = time.perf_counter()
                 lr = self.optimizer.param_groups[0]["lr"]
                 terms, log_sigma2 = train_step(model, self.criterion, self.optimizer, batch, config=config,
-                                               amp=self.amp, scaler=self.scaler)
+                                               amp=self.amp, scaler=self.scaler, replica=self.replica)
                 self.scheduler.step()
                 self.step += 1
                 done = time.perf_counter()
@@ -447,12 +512,14 @@ class _Run:
                     "distinct_kl": float(terms.distinct - terms.distinct_floor), "temperature": terms.temperature,
                     "lr": lr, "recall@1": sum(first) / len(first), "data_s": fetched - tick, "compute_s": done - fetched,
                 }
-                writer.writerow(row)
+                if writer is not None:
+                    writer.writerow(row)
                 for k in sums:
                     sums[k] += row[k]
                 n_steps += 1
                 if n_steps % config.log_every_steps == 0 or n_steps == 1:
-                    fh.flush()
+                    if steps_log is not None:
+                        steps_log.flush()
                     bar.set_postfix(
                         loss=f"{row['loss']:.3f}", nce=f"{row['nce']:.2f}", bce=f"{row['distinct']:.3f}",
                         tau=f"{terms.temperature:.3f}", R1=f"{sum(recent) / len(recent):.2f}", lr=f"{lr:.1e}",
@@ -468,7 +535,8 @@ class _Run:
         except KeyboardInterrupt:
             bar.close()
             self.save(epoch)  # resume continues at the next step
-            tqdm.write(f"interrupted at step {self.step}; saved {self.last_path} (continue with --resume)")
+            if self.main:
+                tqdm.write(f"interrupted at step {self.step}; saved {self.last_path} (continue with --resume)")
             raise
         finally:
             bar.close()
@@ -482,8 +550,12 @@ class _Run:
         return out
 
     def validate(self, val_sets: dict[str, PoseSampleDataset], pin: bool) -> dict[str, float]:
+        """Validation metrics per split, computed by rank 0 while the other ranks wait (they get none)."""
         config = self.config
         out: dict[str, float] = {}
+        if not self.main:
+            barrier(self.distributed)
+            return out
         start = time.perf_counter()
         for split, dataset in val_sets.items():
             loader = _loader(dataset, config.validation.batch_size, drop_last=False,
@@ -492,11 +564,14 @@ class _Run:
                               desc=f"validate {split}", progress=self.progress)
             out.update({f"{split}/{k}": v for k, v in result.items()})
         out["val_s"] = time.perf_counter() - start
+        barrier(self.distributed)
         return out
 
     def finish_epoch(self, entry: dict[str, Any], splits: list[str]) -> None:
-        """Record an epoch: history, `last.pt`, and `best.pt` when the best metric improved."""
+        """Record an epoch: history, `last.pt`, and `best.pt` when the best metric improved (files: rank 0)."""
         self.history.append(entry)
+        if not self.main:
+            return
         with self.history_file.open("a") as fh:
             fh.write(json.dumps(entry) + "\n")
         if self.progress:
@@ -521,6 +596,7 @@ def train(
     init_from: Path | str | None = None,
     progress: bool = True,
     stop_after_steps: int | None = None,
+    distributed: DistributedContext | None = None,
 ) -> TrainResult:
     """Train BEV-Patch-Net on datasets' `train` recordings, validating on their held-out splits.
 
@@ -532,7 +608,8 @@ def train(
             dataset has is skipped with a warning).
         out_dir: the run folder (created; see the module docstring for its files).
         sources_dir: the folder of named source configs the manifests refer to (`configs/sources/`).
-        device: "cpu", "cuda[:N]" or "auto".
+        device: "cpu", "cuda[:N]" or "auto"; under torchrun "cpu", "cuda" (each rank takes
+            `cuda:LOCAL_RANK`) or "auto".
         resume: a `last.pt` / `best.pt` training checkpoint to continue from: weights, optimizer,
             scheduler, step counter, random state and history are restored, and training goes on at
             the next step under `config` (which may, e.g., add epochs).
@@ -541,15 +618,47 @@ def train(
         progress: show progress bars.
         stop_after_steps: stop once this many optimiser steps are done in total (a time box: the
             schedule still follows `config.epochs`, and `last.pt` lets `resume` carry on).
+        distributed: this process's place among torchrun's processes
+            (`DistributedContext.from_environment()`): the process joins their group for the run and
+            takes its share of every global batch (module docstring). None: a single process.
 
     Returns:
-        A `TrainResult`. On Ctrl-C, `last.pt` is written before the KeyboardInterrupt propagates.
+        A `TrainResult` (on every rank: rank 0's). On Ctrl-C, `last.pt` is written before the
+        KeyboardInterrupt propagates.
 
     Raises:
-        FileNotFoundError, ValueError: bad data; `CheckpointError`: a bad resume checkpoint.
+        FileNotFoundError, ValueError: bad data, or a batch size the world size does not divide;
+        `CheckpointError`: a bad resume checkpoint.
     """
-    out_dir = Path(out_dir)
-    dev = resolve_device(device)
+    distributed = distributed or DistributedContext()
+    distributed.local_batch_size(config.batch_size)  # fail before joining the group
+    args = (model_config, config, data, Path(out_dir), sources_dir, resume, init_from, progress, stop_after_steps)
+    if not distributed.enabled:
+        return _train(*args, resolve_device(device), distributed)
+    with process_group(distributed, device) as dev, warnings.catch_warnings():
+        # DDP's reducer notes that depth-wise convolution weights (C, 1, k, k) get gradients whose size-1
+        # dimension has another stride than its bucket's: the same memory layout, nothing to act on.
+        warnings.filterwarnings("ignore", message="Grad strides do not match bucket view strides")
+        return broadcast_from_main(_train(*args, dev, distributed), distributed)
+
+
+def _train(
+    model_config: ModelConfig,
+    config: TrainingConfig,
+    data: Sequence[Path | str] | Path | str,
+    out_dir: Path,
+    sources_dir: Path | None,
+    resume: Path | str | None,
+    init_from: Path | str | None,
+    progress: bool,
+    stop_after_steps: int | None,
+    dev: torch.device,
+    distributed: DistributedContext,
+) -> TrainResult | None:
+    """`train` in one process, on its device, as rank `distributed.rank`: the result on rank 0, None on
+    the others (`train` hands them rank 0's)."""
+    main = distributed.is_main
+    progress = progress and main
     amp = amp_settings(config.amp, dev)
     resume = Path(resume) if resume is not None else None
     state = None
@@ -601,26 +710,25 @@ def train(
         steps_per_epoch = min(steps_per_epoch, config.max_steps_per_epoch)
     pin = dev.type == "cuda"
     out_dir.mkdir(parents=True, exist_ok=True)
-    _write_resolved_config(out_dir, model_config, config, datasets, dev, resume, init_from)
+    if main:
+        _write_resolved_config(out_dir, model_config, config, datasets, dev, resume, init_from, distributed.world_size)
 
     rng_devices = [dev.index or 0] if dev.type == "cuda" else []
     with torch.random.fork_rng(devices=rng_devices):
         torch.manual_seed(config.seed)
-        run = _Run(model_config, config, out_dir, dev, amp, steps_per_epoch * config.epochs, state, progress, init_state)
-        steps_file = out_dir / "steps.csv"
-        append = state is not None and steps_file.exists()
-        with steps_file.open("a" if append else "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=_STEP_FIELDS)
-            if not append:
-                writer.writeheader()
+        run = _Run(model_config, config, out_dir, dev, amp, steps_per_epoch * config.epochs, state, progress,
+                   init_state, distributed)
+        steps_log = _open_steps_log(out_dir / "steps.csv", append=state is not None) if main else nullcontext()
+        with steps_log as fh:
             for epoch in range(run.step // steps_per_epoch, config.epochs):
                 skip = run.step - epoch * steps_per_epoch
                 train_set.set_epoch(epoch)
-                sampler = _EpochSampler(len(train_set), config.seed, epoch, start=skip * config.batch_size)
-                loader = _loader(train_set, config.batch_size, sampler=sampler, drop_last=True,
+                sampler = GlobalBatchSampler(len(train_set), config.seed, epoch, batch_size=config.batch_size,
+                                             start_step=skip, context=distributed)
+                loader = _loader(train_set, sampler.local, sampler=sampler, drop_last=True,
                                  num_workers=config.num_workers, pin=pin, seed=config.seed * 7919 + epoch)
                 epoch_start = time.perf_counter()
-                summary = run.train_epoch(epoch, loader, range(skip, steps_per_epoch), writer, fh, stop_after_steps)
+                summary = run.train_epoch(epoch, loader, range(skip, steps_per_epoch), fh, stop_after_steps)
                 del loader
                 if summary.pop("stopped") and run.step < (epoch + 1) * steps_per_epoch:
                     run.save(epoch)  # stopped mid-epoch: no epoch entry, resume finishes the epoch
@@ -633,12 +741,23 @@ def train(
                 run.finish_epoch(entry, list(val_sets))
                 if stop_after_steps is not None and run.step >= stop_after_steps:
                     break
-        if not run.last_path.exists():  # resumed from a finished run into a new folder: still leave a checkpoint
+        if main and not run.last_path.exists():  # resumed from a finished run into a new folder: still leave one
             run.save(config.epochs)
+    world.close()
+    if not main:
+        return None
     best = run.best_path if run.best_path.exists() else None
     weights = export_weights(best or run.last_path, out_dir / "weights.pt", half=config.export_half)
-    world.close()
     return TrainResult(out_dir, run.last_path, best, weights, run.history, run.step)
+
+
+def _open_steps_log(path: Path, *, append: bool) -> IO[str]:
+    """`steps.csv` opened for writing rows: appended to when resuming into it, else new with its header."""
+    if append and path.exists():
+        return path.open("a", newline="")
+    fh = path.open("w", newline="")
+    csv.DictWriter(fh, fieldnames=_STEP_FIELDS).writeheader()
+    return fh
 
 
 def _finite(value: Any) -> bool:
@@ -711,7 +830,7 @@ def measure_throughput(
         need = (batches + 1) * config.batch_size
         if len(items) < need:
             raise ValueError(f"{data}: {len(items)} training frames, fewer than {batches + 1} batches of {config.batch_size}")
-        sampler = _EpochSampler(len(dataset), config.seed, 0)
+        sampler = GlobalBatchSampler(len(dataset), config.seed, 0, batch_size=config.batch_size)
 
         def loader() -> Iterator[SampleBatch]:
             return iter(_loader(dataset, config.batch_size, sampler=sampler, drop_last=True,
