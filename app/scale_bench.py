@@ -8,7 +8,7 @@ measured in a fresh process, as a user meets it:
 
 - **open**: `GeoMap.open` of the COG (median of 3 processes);
 - **frame**: median milliseconds per frame of `bevpf run` over the first frames of the recording
-  (reading included), one torch thread;
+  (reading included), one torch thread; the lower of two runs (other work on the machine only adds);
 - **console**: `bevpf console --map M --log route_06` on loopback; a headless Chromium loads the page
   (the bytes it receives until `warmup_s` after the map view appears are the "load" figure), plays
   the recording for `play_s` seconds, zooms into the map; then the console process's peak resident
@@ -99,7 +99,7 @@ def run_map_scale_bench(
         say(f"{area:g} km²: opening")
         open_s = statistics.median(_open_seconds(path) for _ in range(3))
         say(f"{area:g} km²: {frames} frames of bevpf run")
-        frame_ms = _frame_ms(log_path, path, demo_model_path(), frames)
+        frame_ms = min(_frame_ms(log_path, path, demo_model_path(), frames) for _ in range(2))  # the quieter of two
         say(f"{area:g} km²: console + browser ({play_s:g} s playing)")
         load_mb, rss_mb = _console_figures(log_path, path, demo_model_path(), chromium, warmup_s, play_s)
         rows.append(MapScaleRow(area_km2=float(area), side_px=bench_map_side_px(area, res_m_per_px),
@@ -204,9 +204,10 @@ def _console_figures(log: Path, map_path: Path, model: Path, chromium: Path, war
     return load_mb, rss_mb
 
 
-def format_map_scale(rows: Sequence[MapScaleRow]) -> str:
-    """The rows as a Markdown table with the targets checked."""
-    lines = ["| map | side (px) | file (MiB) | open (s) | frame (ms) | load (MB) | console peak RSS (MB) |",
+def format_map_scale(rows: Sequence[MapScaleRow], *, header: str = "") -> str:
+    """The rows as a Markdown table with the targets checked (after `header`, when given)."""
+    lines = [header, ""] if header else []
+    lines += ["| map | side (px) | file (MiB) | open (s) | frame (ms) | load (MB) | console peak RSS (MB) |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r.area_km2:g} km² | {r.side_px} | {r.file_mb:.0f} | {r.open_s:.2f} | {r.frame_ms:.1f} | "
@@ -228,10 +229,10 @@ def format_map_scale(rows: Sequence[MapScaleRow]) -> str:
     return "\n".join(lines)
 
 
-def write_map_scale(rows: Sequence[MapScaleRow], out_dir: Path) -> tuple[Path, Path]:
-    """`bench_map_scale.md` and `.json` in `out_dir`."""
+def write_map_scale(rows: Sequence[MapScaleRow], out_dir: Path, *, header: str = "") -> tuple[Path, Path]:
+    """`bench_map_scale.md` (`header`, the table, the targets) and `.json` in `out_dir`."""
     out_dir.mkdir(parents=True, exist_ok=True)
     md, js = out_dir / "bench_map_scale.md", out_dir / "bench_map_scale.json"
-    md.write_text(format_map_scale(rows) + "\n")
+    md.write_text(format_map_scale(rows, header=header) + "\n")
     js.write_text(json.dumps([asdict(r) for r in rows], indent=2) + "\n")
     return md, js

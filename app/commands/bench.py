@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 NAME = "bench"
@@ -75,8 +76,18 @@ def run_map_scale(args: argparse.Namespace) -> int:
     from app.scale_bench import format_map_scale, run_map_scale_bench, write_map_scale
 
     say = (lambda _: None) if args.quiet else (lambda message: print(f"  {message}", flush=True))
+    before = os.getloadavg()[0]
     rows = run_map_scale_bench(args.map_km2, say=say)
-    md_path, json_path = write_map_scale(rows, args.out)
+    header = (
+        f"# bevpf bench --map-km2 {','.join(f'{a:g}' for a in args.map_km2)}\n\n"
+        f"{os.cpu_count()} CPUs, no GPU used; load average {before:.2f} before / {os.getloadavg()[0]:.2f} after. "
+        f"Procedural 0.3 m/px JPEG COGs centred on the demo world; open: median of 3 fresh processes; frame: "
+        f"median ms per frame of `bevpf run` over the demo recording's first {rows[0].frames} frames on the map, "
+        "one torch thread, `lite_demo.pt`, the lower of two runs; load: bytes a headless Chromium (1600 × 1000) received until 6 s "
+        "after the map view appeared; console peak RSS: VmHWM of the `bevpf console` process after 20 s of "
+        "playing at 10× and a zoom into the map (docs/maps.md, `app/scale_bench.py`)."
+    )
+    md_path, json_path = write_map_scale(rows, args.out, header=header)
     print(format_map_scale(rows))
     print(f"written: {md_path}, {json_path}")
     return 0

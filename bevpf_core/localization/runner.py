@@ -874,6 +874,15 @@ def localize(
     map_features = None
     if spec.init == "global" or (spec.recovery and config.recovery.action == "global"):
         from bevpf_core.localization.global_init import encode_map_features
+        from bevpf_core.localization.search_region import check_whole_map
+
+        west, south, east, north = geomap.bounds_utm
+        try:  # a run searches the whole map; a region search is the console's (docs/console.md)
+            check_whole_map((east - west) * (north - south) / 1e6)
+        except ValueError as exc:
+            what = "--init global" if spec.init == "global" else "recovery by global search"
+            raise ValueError(f"{what} on {config.map.path}: {exc}; `bevpf run` searches whole maps only — start "
+                             "from a pose (--init X,Y,THETA) or search a region in the console") from None
 
         map_features = encode_map_features(
             net, geomap, device=spec.device, tile_px=config.global_init.tile_px,
