@@ -229,7 +229,8 @@
     }
     const progress = $('progress');
     progress.hidden = !s.progress;
-    if (s.progress) progress.textContent = `seeking ${s.progress.done} / ${s.progress.total}`;
+    // A seek counts frames, a resume journal operations, a global search map tiles: the message says which.
+    if (s.progress) progress.textContent = `${s.message || 'seeking'}: ${s.progress.done} / ${s.progress.total}`;
   }
 
   function setUnlessFocused(input, value) {
