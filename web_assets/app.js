@@ -305,11 +305,65 @@
         sigma_yaw_rad: Number($('init-sigma-yaw').value) / DEG,
       });
     };
-    $('btn-global').onclick = () => command('/api/global_localise');
+    bindGlobalRegion();
     $('btn-reset').onclick = () => command('/api/reset');
     // The spread is the filter's init_sigma_* parameters: the map's 2D Pose Estimate uses them too.
     $('init-sigma-xy').addEventListener('change', (event) => putParams({ init_sigma_xy_m: Number(event.target.value) }));
     $('init-sigma-yaw').addEventListener('change', (event) => putParams({ init_sigma_yaw_rad: Number(event.target.value) / DEG }));
+  }
+
+  // Global localise in a region (POST /api/global_localise; see docs/console.md): auto (no body), a
+  // radius around a typed position, or a box the operator drags on the map (the map view's Search box
+  // tool, armed through POST /api/region_tool; the map view submits the search on release).
+  function bindGlobalRegion() {
+    const choice = $('global-region');
+    const show = () => {
+      $('global-disc').hidden = choice.value !== 'disc';
+      $('global-box-hint').hidden = choice.value !== 'box';
+    };
+    choice.addEventListener('change', () => {
+      show();
+      if (choice.value === 'disc' && $('global-centre').value.trim() === '') fillCentreFromClick(true);
+    });
+    show();
+    $('global-from-click').onclick = () => fillCentreFromClick(false);
+    $('btn-global').onclick = () => {
+      if (choice.value === 'disc') {
+        const body = discBody();
+        if (body) command('/api/global_localise', body).catch(() => {}); // the toast shows the error
+      } else if (choice.value === 'box') {
+        api('POST', '/api/region_tool', { armed: true })
+          .then(() => toast('Drag a box on the map: the search runs on release', 'info'))
+          .catch(() => {});
+      } else {
+        command('/api/global_localise').catch(() => {});
+      }
+    };
+  }
+
+  // "E, N" (UTM m) or "lat, lon" (degrees: both within ±90 / ±180, which no UTM coordinate is).
+  function discBody() {
+    const parts = $('global-centre').value.split(/[\s,;]+/).filter((p) => p !== '').map(Number);
+    const radius = Number($('global-radius').value);
+    if (parts.length !== 2 || !parts.every(Number.isFinite) || $('global-radius').value === '' || !Number.isFinite(radius)) {
+      toast('Global localise: enter the centre as "E, N" or "lat, lon", and the radius');
+      return null;
+    }
+    const [a, b] = parts;
+    const latlon = Math.abs(a) <= 90 && Math.abs(b) <= 180;
+    // The API takes x = easting or longitude, y = northing or latitude.
+    return latlon ? { region: 'disc', frame: 'latlon', x: b, y: a, radius_m: radius }
+      : { region: 'disc', frame: 'utm', x: a, y: b, radius_m: radius };
+  }
+
+  async function fillCentreFromClick(quiet) {
+    let tool;
+    try {
+      tool = await api('GET', '/api/region_tool');
+    } catch (_) { return; }
+    const click = tool && tool.last_click;
+    if (click) $('global-centre').value = `${click.x.toFixed(2)}, ${click.y.toFixed(2)}`;
+    else if (!quiet) toast('No click on the map yet', 'info');
   }
 
   function fillFromEstimate() {

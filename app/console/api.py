@@ -348,6 +348,17 @@ class AccessModel(BaseModel):
     live: bool
 
 
+class RegionToolRequest(BaseModel):
+    armed: bool = Field(True, description="Arm (true) or disarm the map view's \"Search box\" tool.")
+
+
+class RegionToolModel(BaseModel):
+    """The map view's "Search box" tool, and the operator's last click on the map (UTM m, lat/lon deg)."""
+
+    armed: bool
+    last_click: dict[str, float] | None = Field(description="x, y (UTM), lat, lon; null before a click.")
+
+
 class SeekRequest(BaseModel):
     """Exactly one of `frame` and `time_s`."""
 
@@ -785,6 +796,33 @@ def create_app(
         except ValueError as exc:
             raise HTTPException(400, detail=str(exc)) from None
         return await command(GlobalLocalise(region, k_sigma=body.k_sigma, min_radius_m=body.min_radius_m))
+
+    def region_tool_state() -> dict[str, Any]:
+        from app.console.scene import scene_of
+
+        scene = scene_of(session)
+        if scene is None:
+            raise HTTPException(503, detail="this console has no map view")
+        click = scene.last_click
+        return {"armed": scene.box_tool_armed, "last_click": None if click is None else {
+            "x": float(click.xy_utm[0]), "y": float(click.xy_utm[1]), "lat": click.lat_deg, "lon": click.lon_deg}}
+
+    @app.get("/api/region_tool", response_model=RegionToolModel, tags=["commands"])
+    async def get_region_tool() -> Any:
+        """The map view's "Search box" tool (armed or not) and the last click on the map."""
+        return region_tool_state()
+
+    @app.post("/api/region_tool", response_model=RegionToolModel, tags=["commands"])
+    async def set_region_tool(body: RegionToolRequest | None = None) -> Any:
+        """Arm the map view's "Search box" tool: the operator's next drag on the map is a box, and global
+        localisation searches it (503 without a map view)."""
+        from app.console.scene import scene_of
+
+        scene = scene_of(session)
+        if scene is None:
+            raise HTTPException(503, detail="this console has no map view")
+        await asyncio.to_thread(scene.arm_box_tool, True if body is None else body.armed)
+        return region_tool_state()
 
     @app.post("/api/reset", response_model=StateModel, tags=["commands"])
     async def reset() -> Any:

@@ -369,6 +369,8 @@ def aerial_features_panel(
     valid = cv2.resize(aerial.crop.valid.astype(np.uint8), (image.shape[1], h_feat), interpolation=cv2.INTER_NEAREST)
     image[valid == 0] = (image[valid == 0] * 0.25).astype(np.uint8)
     image = _upscale(image)
+    if image.shape[1] != PANEL_SIDE_PX:  # a wide window (after a global search) is fitted to the panel
+        image = _fit_width(image, cv2.INTER_AREA if image.shape[1] > PANEL_SIDE_PX else cv2.INTER_NEAREST)
     to_px = _local_to_panel(aerial, image.shape[0] / h_feat)
     if particles_local is not None and len(particles_local):
         colors = weight_colors(log_weights) if log_weights is not None else np.full((len(particles_local), 3), 255, np.uint8)

@@ -41,6 +41,11 @@ ray hit on the orthophoto, its end the pointer on the camera-parallel plane thro
 brought down to the ground along the camera ray (`ray_to_ground`; coarser levels lie a hair below the
 ground), so a tilted view places the pose correctly too.
 
+The "Search box" tool (its button in the Map folder, or `arm_box_tool` from the page through
+``POST /api/region_tool``) works the same way: press at one corner, drag to the opposite one (a preview
+rectangle follows the pointer); on release the scene submits `GlobalLocalise` with
+`SearchRegion.box` of the two corners (UTM). One tool is armed at a time.
+
 Convention:
     Cameras as viser reports them: `wxyz` rotates OpenCV camera coordinates (x right, y down, z forward)
     into the world, `fov` is vertical (radians), screen positions are (u, v) in [0, 1] from the
@@ -56,6 +61,7 @@ import logging
 import math
 import threading
 import time
+import weakref
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -67,7 +73,8 @@ from viser import _messages as _viser_messages  # RunJavascriptMessage (see `_re
 from app.console.bandwidth import LINK_PROBE_KEY, LinkMonitor
 from app.console.map_tiles import OrthophotoLayer
 from app.console.panels import weight_colors, weight_ramp
-from app.console.session import Initialise
+from app.console.session import GlobalLocalise, Initialise
+from bevpf_core.localization.search_region import SearchRegion
 
 __all__ = [
     "COLORS",
@@ -124,6 +131,16 @@ _IDLE_PROBE_S = 5.0  # an idle browser's link is probed this often (the badge re
 _PAGE_REPORT_S = 2.0  # the operator page hears about the link at most this often (and on a change)
 _RATE_WINDOW_S = 5.0  # updates per second are counted over this window
 _POSE_TOOL_HINT = "Then press on the map at the robot's position and drag towards its heading."
+_BOX_TOOL_HINT = "Then drag a box on the map: global localisation searches it."
+_BOX_LABEL, _BOX_ARMED_LABEL = "Search box", "Drag a box on the map…"
+
+# The scene of each session, for the API (`scene_of`): the page arms the box tool through it.
+_SCENES: weakref.WeakKeyDictionary[Any, MapScene] = weakref.WeakKeyDictionary()
+
+
+def scene_of(session: Any) -> MapScene | None:
+    """The open `MapScene` of a session, or None."""
+    return _SCENES.get(session)
 
 
 # ------------------------------------------------------------------------------------------ camera math
@@ -468,6 +485,7 @@ class MapScene:
     Attributes:
         last_click: the last click on the map (`ClickInfo`), or None.
         pose_tool_armed: the "2D Pose Estimate" tool waits for a drag.
+        box_tool_armed: the "Search box" tool waits for a drag.
         orthophoto: the `OrthophotoLayer` of the session's map.
     """
 
@@ -504,6 +522,7 @@ class MapScene:
         self._link_thresholds = (float(degraded_rtt_s), float(recovered_rtt_s))
         self.last_click: ClickInfo | None = None
         self.pose_tool_armed = False
+        self.box_tool_armed = False
 
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -529,12 +548,17 @@ class MapScene:
         self._thread.start()
         server.on_client_connect(self._on_client_connect)  # also runs for browsers connected already
         server.on_client_disconnect(self._on_client_disconnect)
+        with contextlib.suppress(TypeError):  # a session that cannot be weakly referenced: no page arming
+            _SCENES[session] = self
 
     # ------------------------------------------------------------------------------------ lifecycle
 
     def close(self) -> None:
         """Stop following the session (unsubscribe, stop the render and probe threads)."""
         self._unsubscribe()
+        with contextlib.suppress(TypeError):
+            if _SCENES.get(self.session) is self:
+                del _SCENES[self.session]
         with self._wake:
             self._stopped = True
             for view in self._views.values():
@@ -811,6 +835,8 @@ class MapScene:
                 layer.camera_changed(view.client.client_id)
         if self.pose_tool_armed:
             layer.set_drag(self._on_pose_drag)
+        elif self.box_tool_armed:
+            layer.set_drag(self._on_box_drag)
         west, south, east, north = geomap.bounds_utm
         extent = max(east - west, north - south)
         initial = self.server.initial_camera
@@ -837,6 +863,8 @@ class MapScene:
         with gui.add_folder("Map", expand_by_default=True):
             self._pose_button = gui.add_button("2D Pose Estimate", icon=viser.Icon.NAVIGATION, hint=_POSE_TOOL_HINT)
             self._pose_button.on_click(lambda _: self.arm_pose_tool(not self.pose_tool_armed))
+            self._box_button = gui.add_button(_BOX_LABEL, icon=viser.Icon.SQUARE, hint=_BOX_TOOL_HINT)
+            self._box_button.on_click(lambda _: self.arm_box_tool(not self.box_tool_armed))
             fit = gui.add_button("Fit map", icon=viser.Icon.ARROWS_MAXIMIZE, hint="Top-down view of the whole map.")
             fit.on_click(lambda event: self.fit_map(event.client))
             self._click_text = gui.add_markdown("**Last click** — click on the map")
@@ -846,6 +874,8 @@ class MapScene:
 
     def arm_pose_tool(self, armed: bool = True) -> None:
         """Arm (or disarm) the "2D Pose Estimate" tool: the next drag on the map sets the pose."""
+        if armed:
+            self.arm_box_tool(False)
         with self._lock:
             if armed == self.pose_tool_armed:
                 return
@@ -858,6 +888,23 @@ class MapScene:
         if not armed:
             self._preview.visible = False
             self._preview_ring.visible = False
+
+    def arm_box_tool(self, armed: bool = True, *, keep_preview: bool = False) -> None:
+        """Arm (or disarm) the "Search box" tool: the next drag on the map is a global search's box
+        (keep_preview: disarming leaves the drawn box shown, while its search runs)."""
+        if armed:
+            self.arm_pose_tool(False)
+        with self._lock:
+            if armed == self.box_tool_armed:
+                return
+            self.box_tool_armed = armed
+            self._drag_start = None
+        self.orthophoto.set_drag(self._on_box_drag if armed else None)
+        self._box_button.label = _BOX_ARMED_LABEL if armed else _BOX_LABEL
+        self._box_button.hint = "Click again to cancel." if armed else _BOX_TOOL_HINT
+        self._box_button.color = "yellow" if armed else None
+        if not armed and not keep_preview:
+            self._preview.visible = False
 
     def fit_map(self, client: viser.ClientHandle | None = None) -> None:
         """Top-down, north-up view of the whole map, for one browser or (None) all of them."""
@@ -944,6 +991,62 @@ class MapScene:
 
         future.add_done_callback(done)
         return future
+
+    async def _on_box_drag(self, event: Any) -> None:
+        # As `_on_pose_drag`: start → update… → end on viser's event loop; the two corners of the box.
+        camera_position = np.asarray(event.client.camera.position, dtype=np.float64)
+        if event.phase == "start":
+            self._drag_start = ray_to_ground(camera_position, np.asarray(event.start_position, dtype=np.float64))
+        start = self._drag_start
+        if start is None:
+            return
+        end = ray_to_ground(camera_position, np.asarray(event.end_position, dtype=np.float64))
+        if end is None:
+            return
+        if event.phase != "end":
+            self._show_box_preview(start, end)
+            return
+        self._drag_start = None
+        self.arm_box_tool(False, keep_preview=True)
+        self.submit_box_search(start, end, client=event.client)
+
+    def submit_box_search(self, corner_a_local: np.ndarray, corner_b_local: np.ndarray, *,
+                          client: viser.ClientHandle | None = None):
+        """Send `GlobalLocalise` on the box of two opposite map-local corners (`SearchRegion.box`, UTM).
+
+        Returns:
+            The session's future, or None for a box of zero area (errors are also shown to `client`
+            as a notification).
+        """
+        a = self._geomap.local_to_utm(np.asarray(corner_a_local, dtype=np.float64))
+        b = self._geomap.local_to_utm(np.asarray(corner_b_local, dtype=np.float64))
+
+        def failed(error: BaseException) -> None:
+            self._preview.visible = False
+            if client is not None:
+                client.add_notification("Global localisation failed", str(error), color="red",
+                                        auto_close_seconds=10.0)
+
+        try:
+            region = SearchRegion.box((float(a[0]), float(a[1])), (float(b[0]), float(b[1])))
+        except ValueError as exc:
+            failed(exc)
+            return None
+        future = self.session.submit(GlobalLocalise(region))
+
+        def done(f) -> None:
+            if f.exception() is not None:
+                failed(f.exception())
+            else:
+                self._preview.visible = False
+
+        future.add_done_callback(done)
+        return future
+
+    def _show_box_preview(self, a: np.ndarray, b: np.ndarray) -> None:
+        corners = np.array([[a[0], a[1]], [b[0], a[1]], [b[0], b[1]], [a[0], b[1]]], dtype=np.float64)
+        self._preview.points = _square_segments(corners, _Z_TOOL)
+        self._preview.visible = True
 
     def _show_preview(self, start: np.ndarray, vector: np.ndarray) -> None:
         length = float(np.hypot(*vector))

@@ -629,9 +629,12 @@ class AerialFeatureCache:
         """
         self.stats.requests += 1
         current = self._current
-        if self.wide is None and (self.policy == "per_frame" or current is None):
-            return self.compute(self.crop_center_for(pose_local))
         corners = footprint_corners(poses_local, self.net.bev_hw, self.res_m_per_px)
+        # A non-finite cloud (diverged particles) has no window: it is served as without wide tiles, and the
+        # filter's own checks see the non-finite estimate.
+        wide = self.wide is not None and bool(np.isfinite(pose_local).all()) and bool(torch.isfinite(corners).all())
+        if not wide and (self.policy == "per_frame" or current is None):
+            return self.compute(self.crop_center_for(pose_local))
         candidate = self.crop_center_for(pose_local)
         inside_new = footprint_inside_fraction(corners, candidate, self.crop_side_m, self.margin_m, weights)
         if self.policy == "reuse" and current is not None:
@@ -640,8 +643,8 @@ class AerialFeatureCache:
             fits_crop = inside_new >= self.min_inside_frac
             if inside_now >= self.min_inside_frac and not (current.wide and fits_crop):
                 return current
-            if self.wide is None and inside_new <= inside_now:  # a new crop would hold no more of the cloud
+            if not wide and inside_new <= inside_now:  # a new crop would hold no more of the cloud
                 return current
-        if self.wide is None or inside_new >= self.min_inside_frac:
+        if not wide or inside_new >= self.min_inside_frac:
             return self.compute(candidate)
         return self.compute_wide(pose_local, corners, weights)

@@ -27,6 +27,7 @@ CONTRACT_ROUTES = {
     ("post", "/api/step_back"), ("post", "/api/seek"), ("post", "/api/play"), ("post", "/api/pause"),
     ("post", "/api/speed"), ("post", "/api/rerun"), ("get", "/api/logs"), ("post", "/api/log"),
     ("get", "/api/report"), ("get", "/api/panels/{name}.png"), ("get", "/api/history"),
+    ("get", "/api/region_tool"), ("post", "/api/region_tool"),
 }
 
 

@@ -265,6 +265,52 @@ def test_click_and_drag_on_the_map_initialise_the_pose_like_rviz(ui, console):
     assert f"{abs(click.lat_deg):.6f}°" in readout.inner_text()
 
 
+def test_global_localise_in_a_radius_typed_in_the_page(ui, console):
+    gt = state(console)["gt"]
+    page = ui.page
+    box = page.frame_locator("#map").locator("canvas").first.bounding_box()
+    before = console.scene.last_click  # an earlier test's click, if any
+    page.mouse.click(box["x"] + 0.7 * box["width"], box["y"] + 0.6 * box["height"])  # clear of the map panel
+    click = _wait(lambda: (lambda c: c if c is not None and c is not before else None)(console.scene.last_click),
+                  "a click on the map")
+    page.select_option("#global-region", "disc")
+    assert page.locator("#global-disc").is_visible() and not page.locator("#global-box-hint").is_visible()
+    centre = f"{click.xy_utm[0]:.2f}, {click.xy_utm[1]:.2f}"  # the last click prefills the centre
+    _wait(lambda: page.locator("#global-centre").input_value() == centre, "the centre from the click", timeout_s=5.0)
+    page.fill("#global-centre", "12, 34, 56")  # not a position: the page says so, nothing is sent
+    page.click("#btn-global")
+    _wait(lambda: "enter the centre" in page.locator("#toast").inner_text(), "the page's complaint", timeout_s=5.0)
+    page.fill("#global-centre", f"{gt['x'] + 5:.2f}, {gt['y']:.2f}")
+    page.fill("#global-radius", "20")
+    page.click("#btn-global")
+    s = _wait(lambda: (lambda s: s if s["estimate"] else None)(state(console)), "the global search")
+    assert f"disc of 20 m around ({gt['x'] + 5:.1f}, {gt['y']:.1f})" in s["message"]
+    assert np.hypot(s["estimate"]["x"] - gt["x"] - 5, s["estimate"]["y"] - gt["y"]) <= 20.0 + 5.0
+    _wait(lambda: "disc of 20 m" in page.locator("#events").inner_text(), "the search in the page's events",
+          timeout_s=10.0)
+    page.fill("#global-radius", "-3")  # the API's 400 shows in the toast
+    page.click("#btn-global")
+    _wait(lambda: "radius" in page.locator("#toast").inner_text(), "the API's error in the toast", timeout_s=10.0)
+
+    page.select_option("#global-region", "box")  # Global arms the map view's Search box tool
+    page.click("#btn-global")
+    _wait(lambda: console.scene.box_tool_armed, "the box tool to arm", timeout_s=10.0)
+    page.frame_locator("#map").get_by_role("button", name="Drag a box on the map…").wait_for(timeout=10_000)
+    fit_and_settle(console, ui.client)
+    centre = console.session.geomap.utm_to_local(np.array([gt["x"], gt["y"]]))
+    (x0, y0), (x1, y1) = to_page(ui, centre + [-15.0, 12.0]), to_page(ui, centre + [15.0, -12.0])
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    for i in range(1, 9):
+        page.mouse.move(x0 + (x1 - x0) * i / 8, y0 + (y1 - y0) * i / 8)
+        time.sleep(0.04)
+    page.mouse.up()
+    s = _wait(lambda: (lambda s: s if " box x " in (s["message"] or "") else None)(state(console)),
+              "the search on the box")
+    assert not console.scene.box_tool_armed
+    assert np.hypot(s["estimate"]["x"] - gt["x"], s["estimate"]["y"] - gt["y"]) < 25.0
+
+
 def test_step_and_seek_change_the_frame(ui, console):
     ui.page.click("#init-from-estimate")  # before initialisation: the ground truth of the cursor frame
     ui.page.click("#btn-init")

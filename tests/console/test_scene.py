@@ -362,3 +362,49 @@ def test_submit_initialise_starts_the_filter_at_the_pose_with_the_live_spread(ma
             scene.submit_initialise(np.array([1e4, 0.0]), 0.0).result(TIMEOUT_S)
     finally:
         scene.close()
+
+
+def test_a_box_dragged_on_the_map_runs_a_global_search_on_its_utm_corners(make_session, viser_server):
+    import asyncio
+    from types import SimpleNamespace
+
+    from app.console.scene import scene_of
+    from app.console.session import GlobalLocalise
+
+    session = make_session()
+    scene = MapScene(viser_server, session)
+    try:
+        assert scene_of(session) is scene
+        sent, submit = [], session.submit
+        session.submit = lambda command: (sent.append(command), submit(command))[1]  # a spy on the commands
+        scene.arm_pose_tool(True)
+        scene.arm_box_tool(True)  # one tool at a time
+        assert scene.box_tool_armed and not scene.pose_tool_armed
+        assert scene.orthophoto._drag == scene._on_box_drag
+
+        gt = session.geomap.utm_to_local(session.snapshot().frame.gt_pose_utm[:2])
+        a, b = gt + np.array([-15.0, 12.0]), gt + np.array([18.0, -10.0])
+        camera = SimpleNamespace(position=np.array([gt[0], gt[1] - 0.01, 150.0]))
+        client = SimpleNamespace(camera=camera, add_notification=lambda *args, **kwargs: None)
+
+        def drag(phase: str, end: np.ndarray):
+            return SimpleNamespace(phase=phase, client=client, start_position=np.r_[a, 0.0], end_position=np.r_[end, 0.0])
+
+        asyncio.run(scene._on_box_drag(drag("start", a)))
+        asyncio.run(scene._on_box_drag(drag("update", (a + b) / 2)))
+        assert scene._preview.visible and not sent  # a preview rectangle, nothing submitted yet
+        asyncio.run(scene._on_box_drag(drag("end", b)))
+        assert not scene.box_tool_armed and scene.orthophoto._drag is None
+        (command,) = sent
+        assert isinstance(command, GlobalLocalise) and command.region.kind == "box"
+        utm_a, utm_b = session.geomap.local_to_utm(a), session.geomap.local_to_utm(b)
+        np.testing.assert_allclose(command.region.lo_xy, np.minimum(utm_a, utm_b), atol=1e-6)
+        np.testing.assert_allclose(command.region.hi_xy, np.maximum(utm_a, utm_b), atol=1e-6)
+        _wait(lambda: session.snapshot().result is not None, "the box search", TIMEOUT_S)
+        pose = session.snapshot().result.pose_utm
+        assert command.region.lo_xy[0] - 5 <= pose[0] <= command.region.hi_xy[0] + 5
+        _wait(lambda: not scene._preview.visible, "the preview to go")
+        assert scene.submit_box_search(a, a) is None  # zero area: refused before the session
+    finally:
+        scene.close()
+    assert scene_of(session) is None
