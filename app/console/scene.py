@@ -944,18 +944,25 @@ class MapScene:
         self._click_mark.points = cross
         self._click_mark.visible = True
 
-    async def _on_pose_drag(self, event: Any) -> None:
-        # async (run on viser's event loop, in order, never interleaved): the phases of one gesture
-        # arrive start → update… → end, and this holds no awaits.
+    def _drag_on_ground(self, event: Any) -> tuple[np.ndarray, np.ndarray] | None:
+        """A drag event's (start, end) on the ground, map-local; None when either misses it. The start
+        is the gesture's first point, kept from its "start" phase."""
         camera_position = np.asarray(event.client.camera.position, dtype=np.float64)
         if event.phase == "start":
             self._drag_start = ray_to_ground(camera_position, np.asarray(event.start_position, dtype=np.float64))
         start = self._drag_start
         if start is None:
-            return
+            return None
         end = ray_to_ground(camera_position, np.asarray(event.end_position, dtype=np.float64))
-        if end is None:
+        return None if end is None else (start, end)
+
+    async def _on_pose_drag(self, event: Any) -> None:
+        # async (run on viser's event loop, in order, never interleaved): the phases of one gesture
+        # arrive start → update… → end, and this holds no awaits.
+        ground = self._drag_on_ground(event)
+        if ground is None:
             return
+        start, end = ground
         vector = end - start
         if event.phase != "end":
             self._show_preview(start, vector)
@@ -994,15 +1001,10 @@ class MapScene:
 
     async def _on_box_drag(self, event: Any) -> None:
         # As `_on_pose_drag`: start → update… → end on viser's event loop; the two corners of the box.
-        camera_position = np.asarray(event.client.camera.position, dtype=np.float64)
-        if event.phase == "start":
-            self._drag_start = ray_to_ground(camera_position, np.asarray(event.start_position, dtype=np.float64))
-        start = self._drag_start
-        if start is None:
+        ground = self._drag_on_ground(event)
+        if ground is None:
             return
-        end = ray_to_ground(camera_position, np.asarray(event.end_position, dtype=np.float64))
-        if end is None:
-            return
+        start, end = ground
         if event.phase != "end":
             self._show_box_preview(start, end)
             return
