@@ -22,11 +22,7 @@ PACKAGES = ("bevpf_core", "app")
 
 #: Known cycles, as the edges that close them (importer, imported); each must still exist, so that
 #: the entry is removed once the cycle is broken.
-KNOWN_CYCLE_EDGES = {
-    # issue 13 item 2: runner ↔ baselines/recovery, being split
-    ("bevpf_core.localization.baselines", "bevpf_core.localization.runner"),
-    ("bevpf_core.localization.recovery", "bevpf_core.localization.runner"),
-}
+KNOWN_CYCLE_EDGES: set[tuple[str, str]] = set()
 
 
 def _module_files() -> dict[str, Path]:

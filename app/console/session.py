@@ -99,7 +99,12 @@ import torch
 import yaml
 from pydantic import ValidationError
 
-from app.console.journal import JOURNAL_NAME, JOURNAL_VERSION, SessionJournal, read_journal
+from app.console.journal import (
+    JOURNAL_NAME,
+    JOURNAL_VERSION,
+    SessionJournal,
+    read_journal,
+)
 from bevpf_core.config.schema import BevpfConfig, FilterConfig, SourceConfig
 from bevpf_core.data.dataset import Dataset
 from bevpf_core.data.frame import Frame, Log
@@ -109,17 +114,28 @@ from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.geometry import se2
 from bevpf_core.live.assembler import AssemblerConfig, FrameAssembler
 from bevpf_core.live.live_log import LiveLog
-from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB, AerialFeatureCache, MapFeatureTiles
-from bevpf_core.localization.global_init import GlobalInitResult, global_localize, particles_from_modes, relative_poses
+from bevpf_core.localization.feature_cache import (
+    DEFAULT_TILE_CACHE_MB,
+    AerialFeatureCache,
+    MapFeatureTiles,
+)
+from bevpf_core.localization.global_init import (
+    GlobalInitResult,
+    global_localize,
+    particles_from_modes,
+    relative_poses,
+)
+from bevpf_core.localization.localizer import (
+    ParticleFilterLocalizer,
+    odometry_increment,
+)
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     FrameResult,
-    ParticleFilterLocalizer,
     RunSpec,
     RunStepper,
     StepperCheckpoint,
     build_localizer,
-    odometry_increment,
 )
 from bevpf_core.localization.search_region import (
     GPS_K_SIGMA,

@@ -22,7 +22,23 @@ Usage::
     stepper.step(); stepper.restore(mark)
 """
 
-from bevpf_core.localization.feature_cache import AerialFeatureCache, AerialFeatures, CacheStats
+from bevpf_core.localization.baselines import (  # noqa: E402  (imports the runner's Estimate)
+    DeadReckoningLocalizer,
+    GpsLocalizer,
+    RetrievalConfig,
+    RetrievalObservationModel,
+)
+from bevpf_core.localization.feature_cache import (
+    AerialFeatureCache,
+    AerialFeatures,
+    CacheStats,
+)
+from bevpf_core.localization.localizer import (
+    Estimate,
+    Localizer,
+    ParticleFilterLocalizer,
+    ParticleFilterState,
+)
 from bevpf_core.localization.observation import (
     BevObservation,
     LearnedObservationModel,
@@ -33,11 +49,7 @@ from bevpf_core.localization.observation import (
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     METHODS,
-    Estimate,
     FrameResult,
-    Localizer,
-    ParticleFilterLocalizer,
-    ParticleFilterState,
     RunSpec,
     RunStepper,
     RunSummary,
@@ -48,12 +60,6 @@ from bevpf_core.localization.runner import (
     parse_init,
     resolve_init_pose,
     run_localization,
-)
-from bevpf_core.localization.baselines import (  # noqa: E402  (imports the runner's Estimate)
-    DeadReckoningLocalizer,
-    GpsLocalizer,
-    RetrievalConfig,
-    RetrievalObservationModel,
 )
 
 __all__ = [

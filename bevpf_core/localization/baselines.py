@@ -27,8 +27,12 @@ from bevpf_core.filter.dead_reckoning import dead_reckoning
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.geometry import se2
 from bevpf_core.localization.feature_cache import AerialFeatureCache, CachePolicy
-from bevpf_core.localization.observation import BevObservation, LearnedObservationModel, ScoreRecord
-from bevpf_core.localization.runner import Estimate
+from bevpf_core.localization.localizer import Estimate
+from bevpf_core.localization.observation import (
+    BevObservation,
+    LearnedObservationModel,
+    ScoreRecord,
+)
 from bevpf_core.networks.model import BevPatchNet
 from bevpf_core.networks.patch_sampler import cell_sampling_grid
 

@@ -58,7 +58,11 @@ from bevpf_core.localization.global_init import (
     particles_from_modes,
     relative_poses,
 )
-from bevpf_core.localization.runner import Estimate, FrameObservationModel, ParticleFilterLocalizer
+from bevpf_core.localization.localizer import (
+    Estimate,
+    FrameObservationModel,
+    ParticleFilterLocalizer,
+)
 from bevpf_core.networks.model import BevPatchNet
 
 __all__ = [

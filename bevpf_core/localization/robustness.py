@@ -52,7 +52,10 @@ from bevpf_core.data.dataset import Dataset, DatasetError, RecordingSpec, load_d
 from bevpf_core.data.frame import Frame
 from bevpf_core.filter.particle_filter import ParticleFilter
 from bevpf_core.geo.geomap import GeoMap
-from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB, AerialFeatureCache
+from bevpf_core.localization.feature_cache import (
+    DEFAULT_TILE_CACHE_MB,
+    AerialFeatureCache,
+)
 from bevpf_core.localization.global_init import (
     GlobalInitConfig,
     MapFeatureCache,
@@ -63,9 +66,13 @@ from bevpf_core.localization.global_init import (
     region_features,
     relative_poses,
 )
+from bevpf_core.localization.localizer import Estimate, odometry_increment
 from bevpf_core.localization.observation import LearnedObservationModel
-from bevpf_core.localization.recovery import RecoveringLocalizer, RecoveryConfig, ScoreTap
-from bevpf_core.localization.runner import Estimate, odometry_increment
+from bevpf_core.localization.recovery import (
+    RecoveringLocalizer,
+    RecoveryConfig,
+    ScoreTap,
+)
 from bevpf_core.localization.search_region import SearchRegion
 from bevpf_core.networks.model import BevPatchNet
 

@@ -19,7 +19,8 @@ from bevpf_core.localization.baselines import (
     bev_global_descriptor,
     quantize_poses,
 )
-from bevpf_core.localization.runner import ParticleFilterLocalizer, run_localization
+from bevpf_core.localization.localizer import ParticleFilterLocalizer
+from bevpf_core.localization.runner import run_localization
 
 
 def test_dead_reckoning_baseline_equals_filter_dead_reckoning(world_map, world_log, tmp_path):

@@ -4,6 +4,7 @@ mixing, and `RecoveringLocalizer` with the learned model on a generated world.""
 from __future__ import annotations
 
 import math
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +14,10 @@ from bevpf_core.filter.particle_filter import ParticleFilter
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.geometry import se2
 from bevpf_core.localization.global_init import MapFeatureCache, encode_map_features
+from bevpf_core.localization.localizer import (
+    ParticleFilterLocalizer,
+    odometry_increment,
+)
 from bevpf_core.localization.observation import LearnedObservationModel
 from bevpf_core.localization.recovery import (
     FrameHealth,
@@ -25,7 +30,6 @@ from bevpf_core.localization.recovery import (
     mix_particles,
     update_monitor,
 )
-from bevpf_core.localization.runner import ParticleFilterLocalizer, odometry_increment
 
 # ---------------------------------------------------------------------------------------- the monitor
 

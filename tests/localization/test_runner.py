@@ -15,10 +15,10 @@ from bevpf_core.evaluation.trajectory import read_csv
 from bevpf_core.filter import ParticleFilter
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.baselines import DeadReckoningLocalizer
+from bevpf_core.localization.localizer import ParticleFilterLocalizer
 from bevpf_core.localization.observation import LearnedObservationModel
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
-    ParticleFilterLocalizer,
     RunSpec,
     localize,
     parse_init,

@@ -10,8 +10,9 @@ from bevpf_core.config.schema import FilterConfig
 from bevpf_core.filter import ParticleFilter
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.localization.baselines import DeadReckoningLocalizer
+from bevpf_core.localization.localizer import ParticleFilterLocalizer
 from bevpf_core.localization.observation import LearnedObservationModel
-from bevpf_core.localization.runner import ParticleFilterLocalizer, RunStepper, run_localization
+from bevpf_core.localization.runner import RunStepper, run_localization
 
 
 def _localizer(net, geomap, n=32, seed=0, **filter_values):
