@@ -21,8 +21,6 @@ from bevpf_core.geo.geotiff import (
     MapSource,
     Resolution,
     check_raster,
-    inspect_geotiff,
-    open_geotiff,
     save_geotiff,
 )
 from bevpf_core.geo.prepare import open_utm_file
@@ -196,11 +194,10 @@ class GeoMap:
                 `bevpf_core.geo.geotiff.inspect_geotiff`); every message names the file.
         """
         file, source = open_utm_file(path, res_m_per_px=res_m_per_px, cache_dir=cache_dir)
-        with open_geotiff(file) as ds:
-            info = inspect_geotiff(ds, file)
-            transform = ds.transform
+        pixels = FileSource(file)
+        t = pixels.transform
         geomap = cls.__new__(cls)
-        geomap._init(FileSource(file, info.bands), info.epsg, transform.c, transform.f, transform.a, source, cache_mb)
+        geomap._init(pixels, pixels.info.epsg, t.c, t.f, t.a, source, cache_mb)
         geomap._open_args = {"path": Path(path), "res_m_per_px": res_m_per_px, "cache_dir": cache_dir,
                              "cache_mb": cache_mb}
         return geomap

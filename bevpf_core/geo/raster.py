@@ -36,6 +36,8 @@ import rasterio
 from rasterio.enums import Resampling
 from rasterio.windows import Window
 
+from bevpf_core.geo.geotiff import inspect_geotiff, open_geotiff
+
 __all__ = [
     "BLOCK_PX",
     "DEFAULT_CACHE_MB",
@@ -110,18 +112,19 @@ class FileSource:
     its file offset must not be shared between processes.
 
     Args:
-        path: the GeoTIFF (already checked by `bevpf_core.geo.geotiff.inspect_geotiff`).
-        bands: 1-based band indexes read as R, G, B (`(b, b, b)` for grey).
+        path: a north-up UTM GeoTIFF (checked with `bevpf_core.geo.geotiff.inspect_geotiff`: `info`).
     """
 
-    def __init__(self, path: Path, bands: tuple[int, int, int]) -> None:
+    def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self.bands = bands
         self._lock = threading.Lock()  # a GDAL dataset handle is not thread-safe
-        self._dataset = rasterio.open(self.path)
+        self._dataset = open_geotiff(self.path)
         self._pid = os.getpid()
+        self.info = inspect_geotiff(self._dataset, self.path)
+        self.bands = self.info.bands
+        self.transform = self._dataset.transform
         self.shape = (int(self._dataset.height), int(self._dataset.width))
-        self.overviews: tuple[int, ...] = tuple(self._dataset.overviews(bands[0]))
+        self.overviews: tuple[int, ...] = self.info.overviews
         self._warned_no_overview = False
 
     def read(self, col0: int, row0: int, width: int, height: int, level: int) -> tuple[np.ndarray, np.ndarray]:
