@@ -111,7 +111,6 @@ from bevpf_core.data.frame import Frame, Log
 from bevpf_core.filter.dead_reckoning import dead_reckoning
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.geo.geomap import GeoMap
-from bevpf_core.geometry import se2
 from bevpf_core.live.assembler import AssemblerConfig, FrameAssembler
 from bevpf_core.live.live_log import LiveLog
 from bevpf_core.localization.feature_cache import (
@@ -125,10 +124,7 @@ from bevpf_core.localization.global_init import (
     particles_from_modes,
     relative_poses,
 )
-from bevpf_core.localization.localizer import (
-    ParticleFilterLocalizer,
-    odometry_increment,
-)
+from bevpf_core.localization.localizer import ParticleFilterLocalizer
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     FrameResult,
@@ -1818,8 +1814,7 @@ class ConsoleSession:
             if before is not None:
                 self._stepper.restore(before)
             else:
-                self._stepper = RunStepper(self._view, self.geomap, self._localizer)
-                self._localizer.state = None
+                self._stepper.reset()
                 self._localizer.generator.set_state(generator)
             self._init = init
             raise
@@ -1899,7 +1894,8 @@ class ConsoleSession:
 
     def _skip(self, before: StepperCheckpoint, j: int, why: str) -> str:
         """Go past frame j without processing it: the state of frame j − 1, with frame j as the last one."""
-        self._stepper.restore(dataclasses.replace(before, index=j))
+        self._stepper.restore(before)
+        self._stepper.skip_next()
         self._drop_after(j - 1)
         self._rows.skip(j)
         self._kept[j] = _Kept(self._stepper.checkpoint(), self._init)
@@ -1917,14 +1913,8 @@ class ConsoleSession:
         anchor = last.pose_utm if last is not None else (None if self._init is None else self._init.anchor_utm)
         if anchor is None or not np.isfinite(anchor).all():
             return self._skip(before, j, f"{why}; no finite estimate to re-initialise around")
-        pose = np.asarray(anchor, dtype=np.float64)
-        try:
-            increment = odometry_increment(before.previous_odom, self._frame(j).odom_pose)
-            carried = se2.compose(torch.as_tensor(pose), torch.as_tensor(increment)).numpy()
-            if np.isfinite(carried).all():
-                pose = carried
-        except Exception:  # noqa: BLE001 - the frame itself is unusable: stay at the last estimate
-            pass
+        self._stepper.restore(before)
+        pose = self._stepper.carried_pose(anchor, j)
         init = _Init(j, "pose", pose.copy())
         try:
             self._transaction(lambda: self._start(init, recovery=True))

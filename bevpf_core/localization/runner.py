@@ -280,6 +280,44 @@ class RunStepper:
         self._previous_odom = checkpoint.previous_odom
         self.last = checkpoint.result
 
+    def skip_next(self) -> None:
+        """Go past the next frame without processing it.
+
+        The localizer's state and `last` stay those of the current frame and so does the odometry
+        reference: the next `step` predicts with the increment that spans the skipped frame.
+
+        Raises:
+            RuntimeError: before `start`, or after the last frame.
+        """
+        if self.index is None:
+            raise RuntimeError("RunStepper.skip_next before start")
+        if self.at_end:
+            raise RuntimeError(f"RunStepper.skip_next: frame {self.index} is the last of {len(self.log)}")
+        self.index += 1
+
+    def reset(self) -> None:
+        """Back to before `start`: the localizer is uninitialised, no frame processed."""
+        self.index = None
+        self.last = None
+        self._previous_odom = None
+        if isinstance(self.localizer, ParticleFilterLocalizer):
+            self.localizer.state = None
+
+    def carried_pose(self, pose_utm: np.ndarray, index: int) -> np.ndarray:
+        """`pose_utm` (an estimate at the current frame) carried by the odometry to frame `index`.
+
+        Returns the pose unchanged when frame `index` or its odometry cannot be used.
+        """
+        pose = np.asarray(pose_utm, dtype=np.float64)
+        if self._previous_odom is None:
+            return pose.copy()
+        try:
+            increment = odometry_increment(self._previous_odom, self._frame(index).odom_pose)
+            carried = se2.compose(torch.as_tensor(pose), torch.as_tensor(increment)).numpy()
+        except Exception:  # noqa: BLE001 - the frame itself is unusable: stay where the estimate is
+            return pose.copy()
+        return carried if np.isfinite(carried).all() else pose.copy()
+
     def _frame(self, index: int) -> Frame:
         if not 0 <= int(index) < len(self.log):
             raise IndexError(f"frame {index} is outside the log's {len(self.log)} frames")
