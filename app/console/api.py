@@ -61,29 +61,9 @@ from pydantic import BaseModel, Field, model_validator
 
 from app.console.auth import COOKIE_NAME, MAX_BODY_BYTES, AccessPolicy, ConsoleGuard
 from app.console.bandwidth import LatestWinsSender, parse_ack
-from app.console.session import (
-    CommandError,
-    ConsoleSession,
-    GlobalLocalise,
-    Initialise,
-    InitialiseFromGps,
-    Interrupted,
-    LoadLog,
-    NotAvailable,
-    NotReady,
-    Pause,
-    Play,
-    Rerun,
-    Reset,
-    ResetLiveSource,
-    ResetParams,
-    Seek,
-    SessionSnapshot,
-    SetParams,
-    SetSpeed,
-    StepBack,
-    StepForward,
-)
+from app.console.commands import CommandError, GlobalLocalise, Initialise, InitialiseFromGps, Interrupted, LoadLog, NotAvailable, NotReady, Pause, Play, Rerun, Reset, ResetLiveSource, ResetParams, Seek, SetParams, SetSpeed, StepBack, StepForward
+from app.console.session import ConsoleSession
+from app.console.snapshot import SessionSnapshot
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.runner import CSV_COLUMNS

@@ -83,7 +83,7 @@ def render_panel(name: str, snapshot: Any, session: Any) -> bytes:
 
     Args:
         name: one of `PANEL_NAMES`.
-        snapshot: an `app.console.session.SessionSnapshot` (reads `frame`, `result`, `aerial`, `params`).
+        snapshot: an `app.console.snapshot.SessionSnapshot` (reads `frame`, `result`, `aerial`, `params`).
         session: the `ConsoleSession` (reads `geomap`, and `net` for the likelihood).
 
     Returns:

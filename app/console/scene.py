@@ -73,7 +73,7 @@ from viser import _messages as _viser_messages  # RunJavascriptMessage (see `_re
 from app.console.bandwidth import LINK_PROBE_KEY, LinkMonitor
 from app.console.map_tiles import OrthophotoLayer
 from app.console.panels import weight_colors, weight_ramp
-from app.console.session import GlobalLocalise, Initialise
+from app.console.commands import GlobalLocalise, Initialise
 from bevpf_core.localization.search_region import SearchRegion
 
 __all__ = [

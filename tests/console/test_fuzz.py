@@ -24,7 +24,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.console.journal import read_journal
-from app.console.session import ConsoleSession, Pause
+from app.console.commands import Pause
+from app.console.session import ConsoleSession
 from bevpf_core.data import open_log
 from bevpf_core.evaluation.trajectory import read_csv
 from bevpf_core.live import IngestClient, codec

@@ -11,16 +11,7 @@ import pytest
 import torch
 
 from app.console.journal import JOURNAL_NAME, TRAJECTORY_NAME, read_journal
-from app.console.session import (
-    Initialise,
-    Play,
-    Rerun,
-    Seek,
-    SetParams,
-    SetSpeed,
-    StepBack,
-    StepForward,
-)
+from app.console.commands import Initialise, Play, Rerun, Seek, SetParams, SetSpeed, StepBack, StepForward
 from bevpf_core.evaluation.trajectory import read_csv
 from bevpf_core.localization.runner import CSV_COLUMNS
 

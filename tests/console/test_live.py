@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import websockets
 
-from app.console.session import Initialise, NotReady, Pause, Play, ResetLiveSource, StepBack, StepForward
+from app.console.commands import Initialise, NotReady, Pause, Play, ResetLiveSource, StepBack, StepForward
 from bevpf_core.data import open_log
 from bevpf_core.live import IngestClient, replay_log
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from app.console import panels as P
-from app.console.session import Initialise, StepForward
+from app.console.commands import Initialise, StepForward
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.feature_cache import AerialFeatureCache
 from bevpf_core.networks.model import seeded_model

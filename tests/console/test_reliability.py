@@ -11,16 +11,8 @@ import pytest
 import torch
 import yaml
 
-from app.console.session import (
-    ConsoleSession,
-    Initialise,
-    LoadLog,
-    Play,
-    SetParams,
-    SetSpeed,
-    StepForward,
-    load_network,
-)
+from app.console.commands import Initialise, LoadLog, Play, SetParams, SetSpeed, StepForward
+from app.console.session import ConsoleSession, load_network
 from bevpf_core.config import SourceConfig
 from bevpf_core.data import FrameList, open_log
 
@@ -169,7 +161,7 @@ def test_a_non_finite_estimate_reinitialises_around_the_last_finite_one(make_ses
     ({"motion_noise_frac": [0.1, float("nan"), 0.1]}, "must be finite"),
 ])
 def test_parameters_that_would_break_the_filter_are_refused(make_session, values, what):
-    from app.console.session import InvalidCommand
+    from app.console.commands import InvalidCommand
 
     session = make_session()
     with pytest.raises(InvalidCommand, match=what):

@@ -24,7 +24,7 @@ from app.console.scene import (
     screen_to_ground,
     top_down_camera,
 )
-from app.console.session import Initialise, SetParams, StepForward
+from app.console.commands import Initialise, SetParams, StepForward
 
 TIMEOUT_S = 60.0
 
@@ -369,7 +369,7 @@ def test_a_box_dragged_on_the_map_runs_a_global_search_on_its_utm_corners(make_s
     from types import SimpleNamespace
 
     from app.console.scene import scene_of
-    from app.console.session import GlobalLocalise
+    from app.console.commands import GlobalLocalise
 
     session = make_session()
     scene = MapScene(viser_server, session)

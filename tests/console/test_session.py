@@ -12,25 +12,7 @@ import pytest
 import torch
 import yaml
 
-from app.console.session import (
-    GlobalLocalise,
-    Initialise,
-    Interrupted,
-    InvalidCommand,
-    LoadLog,
-    NotAvailable,
-    NotReady,
-    Pause,
-    Play,
-    Rerun,
-    Reset,
-    ResetParams,
-    Seek,
-    SetParams,
-    SetSpeed,
-    StepBack,
-    StepForward,
-)
+from app.console.commands import GlobalLocalise, Initialise, Interrupted, InvalidCommand, LoadLog, NotAvailable, NotReady, Pause, Play, Rerun, Reset, ResetParams, Seek, SetParams, SetSpeed, StepBack, StepForward
 from bevpf_core.config import FilterConfig
 from bevpf_core.evaluation.trajectory import read_csv
 from bevpf_core.localization.runner import CSV_COLUMNS
@@ -406,7 +388,7 @@ def test_a_global_localisation_resumes_from_the_journal_exactly(make_session, tm
 
 
 def test_a_dataset_lists_and_opens_exactly_its_recordings_on_the_map(make_session, console_world, tmp_path):
-    from app.console.session import InvalidCommand
+    from app.console.commands import InvalidCommand
     from bevpf_core.data.dataset import DatasetSpec, MapSpec, RecordingSpec, load_dataset
 
     # A dataset elsewhere whose recordings are the world's bags: one on this map, one on another map.
