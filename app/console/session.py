@@ -102,6 +102,7 @@ from app.console.session_logs import LogSwitching
 from app.console.session_reports import SessionReports
 from app.console.session_search import GlobalSearchCommands
 from app.console.snapshot import FAULT_KEYS, SessionSnapshot, SnapshotBuilding
+from app.console.user_text import printable
 from bevpf_core.config.schema import BevpfConfig, FilterConfig, SourceConfig
 from bevpf_core.data.dataset import Dataset
 from bevpf_core.data.frame import Frame, Log
@@ -890,6 +891,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         return full
 
     def _add_event(self, text: str) -> None:
+        text = printable(text)  # an event may quote user text: keep the shared state valid Unicode, bounded
         stamp = datetime.datetime.now().strftime("%H:%M:%S")
         self._events.append(f"{stamp} {text}")
         self._journal_write("event", text=text)

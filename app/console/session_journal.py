@@ -29,6 +29,7 @@ from app.console.journal import (
     JOURNAL_NAME,
     JOURNAL_VERSION,
 )
+from app.console.user_text import bounded_args, printable
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.localization.runner import (
     FrameResult,
@@ -127,8 +128,10 @@ class JournalReplay:
         if self._journal is None:
             return
         args = {f.name: getattr(command, f.name) for f in dataclasses.fields(command)}
+        if error is not None:  # a refused command is kept as what was refused and why, bounded
+            args = bounded_args(args)
         self._journal_write("command", command=type(command).__name__, args=args, ok=error is None,
-                            error=None if error is None else f"{type(error).__name__}: {error}")
+                            error=None if error is None else printable(f"{type(error).__name__}: {error}"))
 
 
     def _estimate_fields(self) -> dict[str, Any]:

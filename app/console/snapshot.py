@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from app.console.history import reachable_nbytes
+from app.console.user_text import printable
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.data.frame import Frame
 from bevpf_core.evaluation.trajectory import wrap_angle
@@ -250,7 +251,7 @@ class SnapshotBuilding:
             aerial=None if cache is None or k is None else cache.current,
             history=self._history(),
             status=status,
-            message=message,
+            message=None if message is None else printable(message),
             events=tuple(self._events),
             progress=self._work_progress if progress is None else progress,
             achieved_rate_hz=rate,
