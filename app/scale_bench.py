@@ -185,7 +185,7 @@ def _peak_rss_mb(pid: int) -> float:
 
 def _console_figures(log: Path, map_path: Path, model: Path, chromium: Path, warmup_s: float, play_s: float
                      ) -> tuple[float, float]:
-    from app.console.bandwidth import keep_playing, page_load
+    from app.console_probe import keep_playing, page_load
 
     with _console(log, map_path, model) as (url, process), \
             page_load(url, chromium=chromium, viewport={"width": 1600, "height": 1000}, warmup_s=warmup_s) as (page, initial):

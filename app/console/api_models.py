@@ -14,7 +14,7 @@ from pydantic import BaseModel, Field, model_validator
 
 from app.console.session import ConsoleSession
 from app.console.snapshot import SessionSnapshot
-from bevpf_core.config.schema import FilterConfig
+from bevpf_core.config.schema import MAX_INIT_SIGMA_XY_M, MAX_INIT_SIGMA_YAW_RAD, FilterConfig
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.search_region import GPS_K_SIGMA, GPS_MIN_RADIUS_M, SearchRegion
 
@@ -164,9 +164,12 @@ class InitRequest(BaseModel):
     frame: Literal["utm", "latlon", "gps"] = Field(
         "utm", description="utm / latlon: x, y as above; gps: the position of the frame's GPS fix (x, y unused)."
     )
-    sigma_xy_m: float | None = Field(None, ge=0, description="Position spread (std, m); default the parameters' "
-                                     "(gps: at least the fix's std).")
-    sigma_yaw_rad: float | None = Field(None, ge=0, description="Heading spread (std, rad); default the parameters'.")
+    # The same bounds as the parameters init_sigma_xy_m / init_sigma_yaw_rad (`FilterConfig`), which the session
+    # checks the spread against too.
+    sigma_xy_m: float | None = Field(None, ge=0, le=MAX_INIT_SIGMA_XY_M, description="Position spread (std, m); "
+                                     "default the parameters' (gps: at least the fix's std).")
+    sigma_yaw_rad: float | None = Field(None, ge=0, le=MAX_INIT_SIGMA_YAW_RAD,
+                                        description="Heading spread (std, rad); default the parameters'.")
 
     @model_validator(mode="after")
     def _position_given(self) -> InitRequest:

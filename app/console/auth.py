@@ -17,7 +17,10 @@ The policy (docs/console_security.md has the operator's view):
 - Without a token (loopback only) control is open to whoever can reach 127.0.0.1: the users of this
   machine. Requests whose ``Host`` header is not a loopback name are refused (DNS rebinding), and so
   is, always, a control request or a websocket whose ``Origin`` is another site (a web page in the
-  operator's browser). No CORS headers are ever sent.
+  operator's browser; the scheme counts: an ``https://`` page is not the ``http://`` console). No CORS
+  headers are ever sent.
+- Wrong tokens at ``/login`` are throttled per client address (`LoginThrottle`: five free guesses,
+  then 429 with ``Retry-After`` for 1 s, 2 s, 4 s … up to 5 min).
 - HTTP bodies are limited to `MAX_BODY_BYTES` (413 beyond); websocket messages are limited per route
   (`app.console.api`), and by uvicorn's ``ws_max_size`` overall.
 
@@ -33,7 +36,10 @@ import json
 import os
 import secrets
 import stat
-from collections.abc import Mapping
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -48,6 +54,7 @@ __all__ = [
     "TOKEN_ENV",
     "AccessPolicy",
     "ConsoleGuard",
+    "LoginThrottle",
     "is_loopback",
     "presented_token",
     "resolve_token",
@@ -191,14 +198,59 @@ def presented_token(headers: Mapping[str, str]) -> str | None:
     return None
 
 
-def _same_origin(origin: str, host: str | None) -> bool:
+def _same_origin(origin: str, host: str | None, scheme: str) -> bool:
+    """`origin` is this server's own: the same host and port, and the same scheme as the connection
+    (``ws`` counts as ``http``, ``wss`` as ``https``): an https page is not the http console's origin."""
     if not host or origin == "null":
         return False
     try:
         parts = urlsplit(origin)
     except ValueError:
         return False
-    return parts.scheme in ("http", "https") and parts.netloc.lower() == host.lower()
+    own = {"ws": "http", "wss": "https"}.get(scheme, scheme)
+    return parts.scheme == own and own in ("http", "https") and parts.netloc.lower() == host.lower()
+
+
+class LoginThrottle:
+    """Wrong operator tokens per client address: after `free_attempts` wrong guesses, each next guess
+    waits twice as long as the one before (from `base_delay_s`, at most `max_delay_s`); a right token
+    clears the address. At most `max_addresses` are remembered (the oldest are forgotten).
+
+    Args:
+        clock: seconds, monotonic (injectable for tests).
+    """
+
+    def __init__(self, *, free_attempts: int = 5, base_delay_s: float = 1.0, max_delay_s: float = 300.0,
+                 max_addresses: int = 4096, clock: Callable[[], float] = time.monotonic) -> None:
+        self.free_attempts = int(free_attempts)
+        self.base_delay_s = float(base_delay_s)
+        self.max_delay_s = float(max_delay_s)
+        self.max_addresses = int(max_addresses)
+        self.clock = clock
+        self._failures: OrderedDict[str, tuple[int, float]] = OrderedDict()  # address → (wrong guesses, blocked until)
+        self._lock = threading.Lock()
+
+    def retry_after_s(self, address: str) -> float:
+        """Seconds until `address` may guess again (0: now)."""
+        with self._lock:
+            _, until = self._failures.get(address, (0, 0.0))
+        return max(0.0, until - self.clock())
+
+    def failed(self, address: str) -> None:
+        """Count a wrong guess from `address`."""
+        with self._lock:
+            count, _ = self._failures.pop(address, (0, 0.0))
+            count += 1
+            extra = count - self.free_attempts
+            delay = 0.0 if extra <= 0 else min(self.max_delay_s, self.base_delay_s * 2.0 ** (extra - 1))
+            self._failures[address] = (count, self.clock() + delay)
+            while len(self._failures) > self.max_addresses:
+                self._failures.popitem(last=False)
+
+    def succeeded(self, address: str) -> None:
+        """A right token from `address`: forget its wrong guesses."""
+        with self._lock:
+            self._failures.pop(address, None)
 
 
 class ConsoleGuard:
@@ -234,7 +286,7 @@ class ConsoleGuard:
             return
         origin = headers.get("origin")
         if origin is not None and (kind == "websocket" or method not in _SAFE_METHODS):
-            if not _same_origin(origin, headers.get("host")):
+            if not _same_origin(origin, headers.get("host"), scope.get("scheme", "http")):
                 await self._refuse(scope, receive, send, 403, f"cross-origin request from {origin[:100]} refused")
                 return
         role = self.policy.role(headers)

@@ -62,7 +62,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import ValidationError
 
 from app.console.commands import (
     COMMANDS,
@@ -94,7 +93,7 @@ from app.console.journal import (
     SessionJournal,
     read_journal,
 )
-from app.console.params import MAX_PARTICLES, check_attenuation, format_validation
+from app.console.params import validate_params
 from app.console.session_chain import FrameChain
 from app.console.session_journal import JournalReplay
 from app.console.session_live import LIVE_IDLE_S, LIVE_STEP_WAIT_S, LiveFollowing
@@ -591,9 +590,10 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
     def _initialise(self, pose: np.ndarray, sigma_xy_m: float | None, sigma_yaw_rad: float | None, what: str) -> str:
         if pose.shape != (3,) or not np.isfinite(pose).all():
             raise InvalidCommand(f"pose_utm must be a finite (x, y, theta), got {pose.tolist()}")
-        for name, value in (("sigma_xy_m", sigma_xy_m), ("sigma_yaw_rad", sigma_yaw_rad)):
-            if value is not None and not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise InvalidCommand(f"{name} must be a finite number ≥ 0, got {value!r}")
+        # The spread is checked as the parameters are (the same schema as PUT /api/params).
+        spread = {key: value for key, value in (("init_sigma_xy_m", sigma_xy_m), ("init_sigma_yaw_rad", sigma_yaw_rad))
+                  if value is not None}
+        validate_params(self._params, spread)
         index = self._init_index()
         init = ChainStart(index, "pose", pose.copy(), sigma_xy_m, sigma_yaw_rad)
         self._transaction(lambda: self._start(init))
@@ -687,20 +687,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         return f"speed {self._speed:g}x"
 
     def _on_set_params(self, command: SetParams, future: Future) -> str:
-        try:
-            params = FilterConfig.model_validate({**self._params.model_dump(), **dict(command.values)})
-        except ValidationError as err:
-            raise InvalidCommand(format_validation(err)) from None
-        except TypeError as err:  # keys that are not strings
-            raise InvalidCommand(f"parameters must map names to values: {err}") from None
-        if params.num_particles > MAX_PARTICLES:
-            raise InvalidCommand(f"parameter 'num_particles': at most {MAX_PARTICLES} in the console, "
-                                 f"got {params.num_particles}")
-        for key, value in params.model_dump().items():
-            numbers = value if isinstance(value, tuple | list) else (value,)
-            if any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
-                raise InvalidCommand(f"parameter '{key}' must be finite, got {value!r}")
-        check_attenuation(params)
+        params = validate_params(self._params, command.values)
         return self._apply_params(params, "params")
 
     def _on_reset_params(self, command: ResetParams, future: Future) -> str:

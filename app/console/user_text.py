@@ -46,7 +46,7 @@ def lone_surrogate_at(value: Any, where: tuple[str | int, ...] = ()) -> tuple[st
 def printable(text: str, limit: int = MAX_TEXT_CHARS) -> str:
     """`text` as valid Unicode (lone surrogates as backslash escapes), at most `limit` characters."""
     if not _encodable(text):
-        text = text.encode("utf-8", "surrogatepass").decode("utf-8", "backslashreplace")
+        text = text.encode("utf-8", "backslashreplace").decode("utf-8")
     if len(text) > limit:
         text = f"{text[:limit]}… ({len(text) - limit} more characters)"
     return text

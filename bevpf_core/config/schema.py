@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import ConfigDict, Field
 
 from bevpf_core.config.base import Schema
 from bevpf_core.config.localization import GlobalInitConfig, RecoveryConfig
@@ -19,12 +19,26 @@ from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
 
 
+MAX_INIT_SIGMA_XY_M = 10_000.0
+"""The widest initial position spread (std, m): wider is a global search (`GlobalInitConfig`), not a spread."""
+MAX_INIT_SIGMA_YAW_RAD = 2 * math.pi
+"""The widest initial heading spread (std, rad): beyond a turn the heading is uniform anyway."""
+
+
 class FilterConfig(Schema):
-    """The particle filter (docs/design.md §3.1: paper Sec. III-B, IV-B and the authors' released code)."""
+    """The particle filter (docs/design.md §3.1: paper Sec. III-B, IV-B and the authors' released code).
+
+    Every number must be finite (``allow_inf_nan=False``); the console validates every parameter change
+    and every initial spread against this schema (`app.console.params.validate_params`).
+    """
+
+    model_config = ConfigDict(**Schema.model_config, allow_inf_nan=False)
 
     num_particles: int = Field(128, gt=0, description="Number of particles N.")
-    init_sigma_xy_m: float = Field(3.0, ge=0, description="Std of the Gaussian initialisation in x and y.")
-    init_sigma_yaw_rad: float = Field(math.radians(10.0), ge=0, description="Std of the initial heading.")
+    init_sigma_xy_m: float = Field(3.0, ge=0, le=MAX_INIT_SIGMA_XY_M,
+                                   description="Std of the Gaussian initialisation in x and y.")
+    init_sigma_yaw_rad: float = Field(math.radians(10.0), ge=0, le=MAX_INIT_SIGMA_YAW_RAD,
+                                      description="Std of the initial heading.")
     motion_noise: Literal["paper", "authors"] = Field(
         "paper",
         description="'paper': σ = frac · |u| per axis; 'authors': σ = frac · |u| · (1 + CV of the last "

@@ -36,15 +36,35 @@ Convention:
     camera-optical coordinates (z forward, x right, y down) into the robot frame. Depth is metres
     after scaling; 0, NaN, ±inf (float32) and 65535 (png16) are invalid pixels.
 
-Rejection reasons (`MessageRejected.reason`) are "<where>.<what>" strings: "message.too_large",
-"message.truncated", "message.header_too_large", "message.header_not_json",
-"message.unsupported_version", "message.unknown_type", "<type>.invalid" (a field is missing or
-wrong: the detail names it), "<type>.missing_payload", "<type>.unexpected_payload".
+`decode_message` turns every way a message can fail to decode into a `MessageRejected` (the
+endpoint counts it and the connection stays open); nothing else escapes it. Rejection reasons
+(`MessageRejected.reason`) are "<where>.<what>" strings:
+
+* "message.too_large": over `IngestLimits.max_message_bytes`;
+* "message.truncated": a binary message shorter than its 4-byte header length, or than the header
+  that length announces;
+* "message.header_too_large": a header (or text message) over `IngestLimits.max_header_bytes`;
+* "message.header_too_deep": arrays and objects nested deeper than `MAX_HEADER_DEPTH` (checked on the
+  raw bytes, before parsing: a 30 000-deep header would exhaust the parser's recursion);
+* "message.header_not_json": not UTF-8, not JSON, or not a JSON object;
+* "message.integer_too_long": an integer of more than `MAX_INTEGER_DIGITS` digits (refused while
+  parsing: the interpreter refuses to convert one over 4 300 digits, and no field holds one over 19);
+* "message.invalid_unicode": a string or key holding a lone UTF-16 surrogate (a ``\\ud800`` escape
+  without its pair), which UTF-8 cannot encode, or a text message that holds one;
+* "message.unsupported_version", "message.unknown_type": field `v` or `type`;
+* "<type>.invalid": a field is missing, of the wrong type, out of range or not finite (NaN, ±inf, a
+  number that overflows to inf): the detail names it;
+* "<type>.missing_payload", "<type>.unexpected_payload": rgb / depth without an image, others with one;
+* "message.undecodable": any other failure while decoding (a bug of these checks: the detail names the
+  exception).
+
+Details quote what the sender sent only through `repr`, shortened: they are ASCII-safe and short.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import struct
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
@@ -58,6 +78,8 @@ __all__ = [
     "GpsHeader",
     "IngestLimits",
     "IngestMessage",
+    "MAX_HEADER_DEPTH",
+    "MAX_INTEGER_DIGITS",
     "MESSAGE_TYPES",
     "MessageRejected",
     "OdometryHeader",
@@ -73,8 +95,16 @@ __all__ = [
 
 #: The version of this wire format; a message with another `"v"` is rejected.
 SCHEMA_VERSION = 1
+#: Deepest nesting of arrays and objects in a header; the deepest valid one (camera_info's `K`: the
+#: object, the matrix, its rows) has 3.
+MAX_HEADER_DEPTH = 8
+#: Most digits of an integer in a header; the largest valid one (a stamp, 2⁶³ − 1) has 19.
+MAX_INTEGER_DIGITS = 24
 _HEADER_LENGTH = struct.Struct(">I")
 _MAX_STAMP_NS = 2**63 - 1
+_JSON_STRING = re.compile(rb'"(?:[^"\\]++|\\.)*+"', re.DOTALL)
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+_SHOWN_CHARS = 80
 
 
 class MessageRejected(ValueError):
@@ -275,7 +305,12 @@ def encode_message(header: BaseModel, payload: bytes = b"") -> bytes:
 
 def _split(data: bytes | str, limits: IngestLimits) -> tuple[bytes, bytes]:
     if isinstance(data, str):
-        raw = data.encode("utf-8")
+        try:
+            raw = data.encode("utf-8")
+        except UnicodeEncodeError as exc:
+            raise MessageRejected(
+                "message.invalid_unicode", f"the text message holds a lone surrogate at character {exc.start}"
+            ) from None
         if len(raw) > limits.max_header_bytes:
             raise MessageRejected(
                 "message.header_too_large", f"text message of {len(raw)} B exceeds {limits.max_header_bytes} B"
@@ -300,16 +335,97 @@ def _split(data: bytes | str, limits: IngestLimits) -> tuple[bytes, bytes]:
     return bytes(data[_HEADER_LENGTH.size : end]), bytes(data[end:])
 
 
+def _show(value: Any) -> str:
+    """`repr(value)` (ASCII-safe: surrogates and control characters escaped), cut to `_SHOWN_CHARS`."""
+    text = ascii(value)
+    return text if len(text) <= _SHOWN_CHARS else text[: _SHOWN_CHARS - 1] + "…"
+
+
 def _field_errors(err: ValidationError) -> str:
     parts = []
     for e in err.errors(include_url=False)[:5]:
-        loc = ".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and p in MESSAGE_TYPES)) or "(header)"
+        names = (str(p) for p in e["loc"] if not (isinstance(p, str) and p in MESSAGE_TYPES))
+        loc = ".".join(n if len(n) <= _SHOWN_CHARS and n.isascii() else _show(n) for n in names) or "(header)"
         parts.append(f"field '{loc}': {e['msg']}")
     return "; ".join(parts)
 
 
+def _check_nesting(raw: bytes) -> None:
+    """Refuse a header nested deeper than `MAX_HEADER_DEPTH`, from its raw bytes (brackets outside strings).
+
+    A string the pattern does not close (not JSON) leaves its brackets counted: such a header is refused
+    either here or by the parser.
+    """
+    depth = 0
+    for byte in _JSON_STRING.sub(b"", raw).translate(None, _NOT_BRACKETS):
+        depth += 1 if byte in b"[{" else -1
+        if depth > MAX_HEADER_DEPTH:
+            raise MessageRejected(
+                "message.header_too_deep",
+                f"arrays and objects nested deeper than MAX_HEADER_DEPTH = {MAX_HEADER_DEPTH}",
+            )
+
+
+def _parse_int(digits: str) -> int:
+    """The JSON parser's integer hook: refuses an integer of more than `MAX_INTEGER_DIGITS` digits."""
+    if len(digits.lstrip("-")) > MAX_INTEGER_DIGITS:
+        raise MessageRejected(
+            "message.integer_too_long",
+            f"an integer of {len(digits.lstrip('-'))} digits; at most MAX_INTEGER_DIGITS = {MAX_INTEGER_DIGITS}",
+        )
+    return int(digits)
+
+
+def _lone_surrogate(obj: Any) -> str | None:
+    """Where the parsed header holds a key or string UTF-8 cannot encode (a lone surrogate), or None."""
+    stack: list[tuple[str, Any]] = [("", obj)]
+    while stack:
+        path, value = stack.pop()
+        if isinstance(value, str) and not _encodable(value):
+            return f"field '{path or '(header)'}' holds {_show(value)}"
+        children = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+        for key, child in children:
+            if isinstance(key, str) and not _encodable(key):
+                return f"a key of '{path or '(header)'}', {_show(key)}"
+            stack.append((f"{path}.{key}" if path else str(key), child))
+    return None
+
+
+def _encodable(text: str) -> bool:
+    if text.isascii():
+        return True
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def _parse_header(raw: bytes) -> dict[str, Any]:
+    """The header's JSON object; refusals for the nesting, the encoding, the syntax, integers and strings."""
+    _check_nesting(raw)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MessageRejected(
+            "message.header_not_json", f"the header is not UTF-8 ({exc.reason} at byte {exc.start})"
+        ) from None
+    try:
+        obj = json.loads(text, parse_int=_parse_int)
+    except json.JSONDecodeError as exc:
+        raise MessageRejected("message.header_not_json", f"the header is not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageRejected("message.header_not_json", f"the header is a JSON {type(obj).__name__}, not an object")
+    if "\\u" in text and (where := _lone_surrogate(obj)) is not None:  # only a \u escape makes one
+        raise MessageRejected("message.invalid_unicode", f"{where}: a lone surrogate, which UTF-8 cannot encode")
+    return obj
+
+
 def decode_message(data: bytes | str, limits: IngestLimits | None = None) -> IngestMessage:
     """Parse one websocket message (binary framed, or a text JSON header).
+
+    Every failure, whatever the bytes, is a `MessageRejected`: the ones this module foresees under
+    their own reasons, any other under "message.undecodable".
 
     Args:
         data: the message as received.
@@ -321,24 +437,27 @@ def decode_message(data: bytes | str, limits: IngestLimits | None = None) -> Ing
     Raises:
         MessageRejected: with one of the reasons in the module docstring; the detail names the field.
     """
-    limits = limits or IngestLimits()
-    raw_header, payload = _split(data, limits)
     try:
-        obj = json.loads(raw_header)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageRejected("message.header_not_json", f"the header is not UTF-8 JSON ({exc})") from None
-    if not isinstance(obj, dict):
-        raise MessageRejected("message.header_not_json", f"the header is a JSON {type(obj).__name__}, not an object")
+        return _decode(data, limits or IngestLimits())
+    except MessageRejected:
+        raise
+    except Exception as exc:  # a bad message is refused, never an error that ends the link
+        raise MessageRejected("message.undecodable", f"{type(exc).__name__}: {_show(str(exc))}") from exc
+
+
+def _decode(data: bytes | str, limits: IngestLimits) -> IngestMessage:
+    raw_header, payload = _split(data, limits)
+    obj = _parse_header(raw_header)
     version = obj.get("v")
     if version != SCHEMA_VERSION:
         raise MessageRejected(
-            "message.unsupported_version", f"field 'v' is {version!r}; this server speaks schema {SCHEMA_VERSION}"
+            "message.unsupported_version", f"field 'v' is {_show(version)}; this server speaks schema {SCHEMA_VERSION}"
         )
     kind = obj.get("type")
     schema = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if schema is None:
         raise MessageRejected(
-            "message.unknown_type", f"field 'type' is {kind!r}; expected one of {', '.join(MESSAGE_TYPES)}"
+            "message.unknown_type", f"field 'type' is {_show(kind)}; expected one of {', '.join(MESSAGE_TYPES)}"
         )
     try:
         header = schema.model_validate(obj)

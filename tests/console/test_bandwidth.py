@@ -1,28 +1,27 @@
 """Bandwidth over a thin link: the latest-wins sender, the link monitor, and a real browser's traffic.
 
-The last test measures a real console (`console_server`) with Debian's Chromium (headless, Playwright):
-the bytes per second the page receives at the default settings while playing, and what two slow raw
-readers (one message a second, on the map view's websocket and on the state stream) read while the
-normal page and the filter keep their rates.
+The flow-control tests run on a fake clock the test steps (`_FakeClock`): no sleeping, no wall time.
+The last test measures a real console (`console_server`) with Debian's Chromium (headless, Playwright,
+`app.console_probe`): the bytes per second the page receives at the default settings while playing,
+and what two slow raw readers (one message a second, on the map view's websocket and on the state
+stream) read while the normal page and the filter keep their rates. It runs in real time, and its
+bounds on time are generous (it catches a backlog or a stall, not scheduling noise).
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-import time
 
 import httpx
 import pytest
 
-from app.console.bandwidth import (
+from app.console.bandwidth import LatestWinsSender, LinkMonitor, parse_ack
+from app.console_probe import (
     CHROMIUM,
-    LatestWinsSender,
-    LinkMonitor,
     Received,
     decode_viser_frame,
     encode_viser_message,
-    parse_ack,
     run_experiment,
     staleness_s,
 )
@@ -34,35 +33,80 @@ BUDGET_KB_S = 300.0
 # ------------------------------------------------------------------------------------------ LatestWinsSender
 
 
-class _Link:
-    """A client link for the sender: records what was sent; `send` waits while the link is `blocked`."""
+async def _settle() -> None:
+    """Let every task that can run, run (event-loop turns only; the fake clock does not move)."""
+    for _ in range(50):
+        await asyncio.sleep(0)
+
+
+class _FakeClock:
+    """A monotonic clock the test steps: `sleep` returns once `advance` has moved the clock past its end.
+
+    Times are multiples of 1/32 s from 1000 s, exact in binary floating point.
+    """
 
     def __init__(self) -> None:
+        self.now = 1000.0
+        self._sleepers: list[tuple[float, asyncio.Future[None]]] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    async def sleep(self, seconds: float) -> None:
+        if seconds <= 0:
+            await asyncio.sleep(0)
+            return
+        future = asyncio.get_running_loop().create_future()
+        self._sleepers.append((self.now + seconds, future))
+        await future
+
+    async def advance(self, seconds: float) -> None:
+        """Move the clock on by `seconds`, stopping at each sleeper's end to wake it and let the tasks run."""
+        target = self.now + seconds
+        while True:
+            due = [(t, f) for t, f in self._sleepers if t <= target and not f.done()]
+            if not due:
+                break
+            t, future = min(due, key=lambda item: item[0])
+            self._sleepers.remove((t, future))
+            self.now = max(self.now, t)
+            future.set_result(None)
+            await _settle()
+        self._sleepers = [(t, f) for t, f in self._sleepers if not f.done()]  # cancelled sleepers
+        self.now = target
+        await _settle()
+
+
+class _Link:
+    """A client link for the sender: records (clock time, value) sent; `send` waits while `open` is clear."""
+
+    def __init__(self, clock: _FakeClock) -> None:
+        self.clock = clock
         self.sent: list[tuple[float, object]] = []
         self.open = asyncio.Event()
         self.open.set()
 
     async def send(self, value: object) -> None:
         await self.open.wait()
-        self.sent.append((time.monotonic(), value))
+        self.sent.append((self.clock(), value))
 
     @property
     def values(self) -> list[object]:
         return [v for _, v in self.sent]
 
 
-async def _settle(seconds: float = 0.05) -> None:
-    await asyncio.sleep(seconds)
+def _sender(link: _Link, **kwargs) -> LatestWinsSender:
+    return LatestWinsSender(link.send, clock=link.clock, sleep=link.clock.sleep, **kwargs)
 
 
 def _run(coroutine) -> None:
-    asyncio.run(asyncio.wait_for(coroutine, 10.0))
+    asyncio.run(asyncio.wait_for(coroutine, 10.0))  # a guard against a hang, not a measurement
 
 
 def test_a_blocked_send_makes_the_sender_drop_all_but_the_newest_value():
     async def scenario() -> None:
-        link = _Link()
-        sender = LatestWinsSender(link.send)
+        link = _Link(_FakeClock())
+        sender = _sender(link)
         task = asyncio.create_task(sender.run())
         link.open.clear()  # a slow link: the next send blocks
         sender.offer(1)
@@ -81,17 +125,20 @@ def test_a_blocked_send_makes_the_sender_drop_all_but_the_newest_value():
 
 def test_the_rate_cap_spaces_sends_and_still_ends_on_the_newest_value():
     async def scenario() -> None:
-        link = _Link()
-        sender = LatestWinsSender(link.send, min_interval_s=0.1)
+        clock = _FakeClock()
+        link = _Link(clock)
+        sender = _sender(link, min_interval_s=0.125)
         task = asyncio.create_task(sender.run())
-        for value in range(50):  # one every 10 ms for 0.5 s
+        for value in range(50):  # one every 1/32 s for 1.5625 s
             sender.offer(value)
-            await asyncio.sleep(0.01)
-        await asyncio.sleep(0.2)
-        times = [t for t, _ in link.sent]
-        assert 4 <= len(times) <= 7, link.values
-        assert min(b - a for a, b in zip(times, times[1:])) >= 0.1 - 0.005
-        assert link.values[-1] == 49 and sender.dropped == 50 - len(times)
+            await _settle()
+            await clock.advance(1 / 32)
+        await clock.advance(0.25)
+        times = [t - 1000.0 for t, _ in link.sent]
+        # The first at once, then one per 0.125 s, each the newest offered by then; the last one is 49.
+        assert times == [k * 0.125 for k in range(14)], times
+        assert link.values == [0, *range(3, 48, 4), 49]
+        assert sender.sent == 14 and sender.dropped == 50 - 14
         task.cancel()
 
     _run(scenario())
@@ -99,25 +146,28 @@ def test_the_rate_cap_spaces_sends_and_still_ends_on_the_newest_value():
 
 def test_with_a_window_the_next_value_waits_for_the_ack_of_the_last():
     async def scenario() -> None:
-        link = _Link()
-        sender = LatestWinsSender(link.send, window=1, key=lambda v: v, ack_timeout_s=0.3)
+        clock = _FakeClock()
+        link = _Link(clock)
+        sender = _sender(link, window=1, key=lambda v: v, ack_timeout_s=0.25)
         task = asyncio.create_task(sender.run())
         sender.offer(1)
         await _settle()
         sender.offer(2)
         sender.offer(3)
-        await _settle()
+        await clock.advance(0.125)
         assert link.values == [1] and sender.in_flight == 1
         assert not sender.ack(7)  # not a value in flight
         assert sender.ack(1)
         await _settle()
-        assert link.values == [1, 3] and sender.dropped == 1
+        assert link.values == [1, 3] and sender.dropped == 1 and sender.acked == 1
+        sent_3 = clock()
         sender.offer(3)  # the value sent last: not again
         sender.offer(4)
-        await _settle()
-        assert link.values == [1, 3]
-        await asyncio.sleep(0.35)  # no ack: after the timeout the window no longer holds
+        await clock.advance(0.25)  # no ack for 3, but its timeout (0.25 s after it was sent) has not passed
+        assert link.values == [1, 3] and sender.ack_timeouts == 0
+        await clock.advance(1 / 32)  # now it has: the window no longer holds
         assert link.values == [1, 3, 4] and sender.ack_timeouts == 1
+        assert link.sent[-1][0] - sent_3 == pytest.approx(0.25, abs=2e-3)
         task.cancel()
 
     _run(scenario())
@@ -125,9 +175,9 @@ def test_with_a_window_the_next_value_waits_for_the_ack_of_the_last():
 
 def test_sender_arguments_are_checked():
     with pytest.raises(ValueError, match="window"):
-        LatestWinsSender(_Link().send, window=1)  # acks need a key
+        _sender(_Link(_FakeClock()), window=1)  # acks need a key
     with pytest.raises(ValueError, match="min_interval_s"):
-        LatestWinsSender(_Link().send, min_interval_s=-1.0)
+        _sender(_Link(_FakeClock()), min_interval_s=-1.0)
 
 
 def test_parse_ack_takes_only_an_integer_version():
@@ -211,7 +261,9 @@ def test_a_browser_gets_at_most_300_kb_s_and_slow_readers_get_the_newest_state(c
     states = {name: [r for r in read if r.version is not None]
               for name, read in (("map", report.slow_map), ("state", report.slow_state))}
     assert len(states["map"]) >= 3 and len(states["state"]) >= 5, states
-    slack_s = 0.6  # scheduling on a loaded two-core machine
+    # The slack is generous (a loaded two-core machine schedules late): a backlog grows by about a second
+    # per read, so after the reads here it is past these bounds whatever the machine's load.
+    slack_s = 1.5
     assert max(report.state_staleness_s) <= interval_s + slack_s, report.state_staleness_s
     # The map view's first read may still carry the scene sent at connect (seen: 3.9 s, then 1.9, 1.0 s):
     # a backlog grows read by read, so the bound holds from the second read on.

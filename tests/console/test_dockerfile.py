@@ -144,7 +144,7 @@ def _console_imports() -> set[str]:
                 modules |= {alias.name.split(".")[0] for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 modules.add(node.module.split(".")[0])
-    # Playwright drives the bandwidth measurement (`python -m app.console.bandwidth`), a developer tool
+    # Playwright drives the bandwidth measurement (`python -m app.console_probe`), a developer tool
     # imported lazily with an install hint; the console itself never imports it.
     dev_tools = ("playwright",)
     return {

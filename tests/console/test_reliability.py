@@ -157,8 +157,9 @@ def test_a_non_finite_estimate_reinitialises_around_the_last_finite_one(make_ses
 
 @pytest.mark.parametrize("values, what", [
     ({"num_particles": 10**9}, "at most 65536"),
-    ({"tau_alpha": float("inf")}, "must be finite"),
-    ({"motion_noise_frac": [0.1, float("nan"), 0.1]}, "must be finite"),
+    ({"tau_alpha": float("inf")}, "'tau_alpha': Input should be a finite number"),
+    ({"motion_noise_frac": [0.1, float("nan"), 0.1]}, r"'motion_noise_frac\.1': Input should be a finite number"),
+    ({"init_sigma_xy_m": 1e308}, "'init_sigma_xy_m': Input should be less than or equal to 10000"),
 ])
 def test_parameters_that_would_break_the_filter_are_refused(make_session, values, what):
     from app.console.commands import InvalidCommand

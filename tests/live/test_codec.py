@@ -1,13 +1,17 @@
 """RGB and depth payloads: real camera files, round trips, every refusal by name, fuzzed corruptions.
 
+Nothing here reads the wall clock: that a decompression bomb is refused before decoding is shown by the
+memory the refusal allocates (`tracemalloc`), not by how long it takes.
+
 Real data: Open3D's RGB-D test frames (isl-org/Open3D, MIT): 640 × 480 JPEG colour and 16-bit PNG depth
 in millimetres.
 """
 
 from __future__ import annotations
 
+import contextlib
 import struct
-import time
+import tracemalloc
 import zlib
 
 import cv2
@@ -105,14 +109,34 @@ def test_rgb_refusals(real_data_dir):
         assert exc.reason == "rgb.corrupt"
 
 
+def _peak_allocated_bytes(fn, *args, **kwargs) -> int:
+    """The most memory Python and numpy (OpenCV's output arrays included) held at once during `fn(...)`;
+    whether it returned or raised."""
+    tracemalloc.start()
+    try:
+        with contextlib.suppress(MessageRejected):
+            fn(*args, **kwargs)
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
 def test_a_decompression_bomb_is_refused_before_decoding():
-    bomb = png_header_only(200_000, 200_000)  # would be 120 GB as RGB
-    start = time.perf_counter()
+    # A real 2000 × 2000 PNG of ~15 KB that decodes to 12 MB: refused under limits below its size
+    # without the decode's allocation (measured, not timed: decoding it allocates the image and more).
+    flat = codec.encode_rgb(np.zeros((2000, 2000, 3), np.uint8), "png")
+    assert len(flat) < 50_000
+    assert _peak_allocated_bytes(codec.decode_rgb, flat, "png") > 12_000_000
+    tight = IngestLimits(max_pixels=1000 * 1000)
+    assert reason(codec.decode_rgb, flat, "png", tight) == "rgb.too_large"
+    assert _peak_allocated_bytes(codec.decode_rgb, flat, "png", tight) < 1_000_000
+    # Headers alone declaring huge images (120 GB as RGB; 20 GB of depth): refused by their declared size.
+    bomb = png_header_only(200_000, 200_000)
     assert reason(codec.decode_rgb, bomb, "png") == "rgb.too_large"
+    assert _peak_allocated_bytes(codec.decode_rgb, bomb, "png") < 1_000_000
     assert reason(codec.decode_depth, png_header_only(100_000, 100_000, 16, 0),
                   DepthHeader(stamp_ns=0, encoding="png16")) == "depth.too_large"
     assert reason(codec.decode_rgb, png_header_only(0, 10), "png") == "rgb.empty"
-    assert time.perf_counter() - start < 0.5
     # A real JPEG with its SOF patched to 60000 × 60000.
     jpeg = bytearray(codec.encode_rgb(np.zeros((8, 8, 3), np.uint8)))
     sof = next(i for i in range(2, len(jpeg) - 1) if jpeg[i] == 0xFF and jpeg[i + 1] == 0xC0)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
@@ -25,7 +26,7 @@ border:1px solid #334155;background:#1e293b;color:inherit}button{background:#036
 
 def access_router(ctx: ApiContext) -> APIRouter:
     """``/login``, ``/logout`` and ``/api/whoami``."""
-    session, policy = ctx.session, ctx.policy
+    session, policy, throttle = ctx.session, ctx.policy, ctx.login_throttle
     router = APIRouter()
 
     @router.get("/login", include_in_schema=False)
@@ -36,8 +37,15 @@ def access_router(ctx: ApiContext) -> APIRouter:
             return RedirectResponse("/", status_code=303)
         if not token:
             return HTMLResponse(_LOGIN_PAGE, headers={"Cache-Control": "no-store"})
+        address = request.client.host if request.client is not None else "?"
+        wait_s = throttle.retry_after_s(address)
+        if wait_s > 0:
+            raise HTTPException(429, detail=f"too many wrong tokens from {address}: try again in {math.ceil(wait_s)} s",
+                                headers={"Retry-After": str(math.ceil(wait_s))})
         if not policy.token_matches(token):
+            throttle.failed(address)
             raise HTTPException(403, detail="wrong operator token")
+        throttle.succeeded(address)
         response = RedirectResponse("/", status_code=303)
         response.set_cookie(COOKIE_NAME, token, httponly=True, samesite="strict", path="/",
                             secure=request.url.scheme == "https")

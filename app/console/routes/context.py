@@ -13,7 +13,7 @@ from fastapi import HTTPException
 from fastapi.responses import JSONResponse
 
 from app.console.api_models import state_dict
-from app.console.auth import AccessPolicy
+from app.console.auth import AccessPolicy, LoginThrottle
 from app.console.commands import CommandError, Interrupted, NotAvailable, NotReady
 from app.console.session import ConsoleSession
 from app.console.user_text import printable
@@ -43,6 +43,7 @@ class ApiContext:
         hub: the state stream's fan-out (`routes.stream.StateHub`).
         started: `time.monotonic()` when the app was made (the health route's uptime).
         http: the lifespan's shared clients (``"client"``: the httpx client of the viser proxy).
+        login_throttle: wrong tokens per address at ``/login`` (`app.console.auth.LoginThrottle`).
     """
 
     session: ConsoleSession
@@ -51,6 +52,7 @@ class ApiContext:
     hub: Any
     started: float = field(default_factory=time.monotonic)
     http: dict[str, Any] = field(default_factory=dict)
+    login_throttle: LoginThrottle = field(default_factory=LoginThrottle)
 
     async def command(self, cmd: Any) -> JSONResponse | dict[str, Any]:
         """Send one command to the session; the state after it, 202 with the state so far when it takes
