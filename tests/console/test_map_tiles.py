@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import viser
 
-from app.console.bandwidth import ViserReader
 from app.console.map_tiles import CameraView, OrthophotoLayer, Pyramid, TileKey, ground_footprint, select_tiles
 from app.console.scene import MapScene, top_down_camera
+from app.console_probe import ViserReader
 from bevpf_core.geo import GeoMap
 from bevpf_core.geo.bench_map import write_bench_map
 

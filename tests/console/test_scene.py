@@ -1,10 +1,13 @@
-"""The map scene: camera math, and `MapScene` drawing a real session into a real viser server, checked on
-what raw websocket clients (`bandwidth.ViserReader`, which answer the lag probes like a browser) receive."""
+"""The map scene: camera math, the update schedule and the client-fault log on injected clocks, and
+`MapScene` drawing a real session into a real viser server, checked on what raw websocket clients
+(`app.console_probe.ViserReader`, which answer the lag probes like a browser) receive (real time, generous
+timeouts, no speed assertions)."""
 
 from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import math
 import time
 
@@ -12,7 +15,9 @@ import numpy as np
 import pytest
 import viser
 
-from app.console.bandwidth import ViserReader
+from app.console.bandwidth import LinkMonitor
+from app.console.client_faults import ClientFaults
+from app.console.commands import Initialise, SetParams, StepForward
 from app.console.panels import weight_colors
 from app.console.scene import (
     MapScene,
@@ -24,7 +29,8 @@ from app.console.scene import (
     screen_to_ground,
     top_down_camera,
 )
-from app.console.commands import Initialise, SetParams, StepForward
+from app.console.scene_views import IDLE_PROBE_S, ClientView, schedule
+from app.console_probe import ViserReader, encode_viser_message
 
 TIMEOUT_S = 60.0
 
@@ -284,7 +290,50 @@ def test_layers_and_rates_are_per_browser_and_hidden_layers_are_not_sent(make_se
         scene.close()
 
 
-def test_updates_are_throttled_to_the_newest_snapshot(make_session, viser_server, connect):
+def _views(count: int, rate_hz: float) -> list[ClientView]:
+    """Views for the schedule alone (it reads their state, never their client or nodes)."""
+    return [ClientView(None, LinkMonitor(), None, max_rate_hz=rate_hz) for _ in range(count)]
+
+
+def test_the_schedule_sends_the_newest_snapshot_at_most_at_each_browsers_rate_and_waits_for_its_probe():
+    fast, slow, silent = _views(3, 2.0)
+    answer_after = {id(fast): 0.02, id(slow): 1.0, id(silent): math.inf}  # its probe's round trip
+    sent: dict[int, list[tuple[float, int]]] = {id(v): [] for v in (fast, slow, silent)}
+    answers: dict[int, float] = {}
+    version = 0
+    for step in range(600):  # 6 s on a fake clock; a new snapshot every 50 ms for the first 3 s
+        now = step * 0.01
+        if step % 5 == 0 and now < 3.0:
+            version += 1
+        for view in (fast, slow, silent):
+            if id(view) in answers and answers[id(view)] <= now:  # what the probe thread does on an answer
+                view.link.record(answer_after[id(view)])
+                view.in_flight = False
+                view.last_probe = answers.pop(id(view))
+        draws, probes, _ = schedule([fast, slow, silent], version, now)
+        assert not probes  # none is idle: each has a newer snapshot until the end
+        for view in draws:
+            sent[id(view)].append((now, version))
+            view.drawn_version = version
+            answers[id(view)] = now + answer_after[id(view)]
+    times = np.array([t for t, _ in sent[id(fast)]])
+    assert np.diff(times).min() >= 0.5 - 1e-9  # at most its 2 updates a second …
+    assert len(times) >= 7 and sent[id(fast)][-1][1] == version  # … the newest each time, the last one too
+    assert len(sent[id(slow)]) < len(times) and sent[id(slow)][-1][1] == version  # fewer, newer
+    slow_times = np.array([t for t, _ in sent[id(slow)]])
+    assert np.diff(slow_times).min() >= 1.0 - 1e-9  # each after the previous one's answer …
+    assert slow_times[-1] - slow_times[-2] >= 2.0 - 1e-9  # … and, once its round trip is known, twice that apart
+    assert len(sent[id(silent)]) == 1  # nothing more until its probe answers (or times out)
+
+
+def test_an_idle_browser_is_probed_every_few_seconds():
+    (view,) = _views(1, 5.0)
+    view.dirty, view.drawn_version, view.last_probe = False, 7, 100.0
+    assert schedule([view], 7, 100.0 + IDLE_PROBE_S - 0.01) == ([], [], pytest.approx(0.01))
+    assert schedule([view], 7, 100.0 + IDLE_PROBE_S) == ([], [view], None) and view.in_flight
+
+
+def test_updates_follow_the_newest_snapshot_one_per_answered_probe(make_session, viser_server, connect):
     session = make_session()
     scene = MapScene(viser_server, session)
     try:
@@ -292,16 +341,13 @@ def test_updates_are_throttled_to_the_newest_snapshot(make_session, viser_server
         snapshot = _start(session, 0)
         _wait_received(reader, snapshot.version)
         scene.set_view(view.client.client_id, max_rate_hz=2.0)
-        time.sleep(0.6)  # let the change itself go out
-        before = view.draws
-        start = time.monotonic()
+        _wait(lambda: not view.in_flight and not view.dirty, "the change itself to go out")
+        before = view.draws, view.link.probes
         futures = [session.submit(StepForward()) for _ in range(6)]
         last = futures[-1].result(TIMEOUT_S)
-        elapsed = time.monotonic() - start
         _wait_received(reader, last.version)
-        drawn = view.draws - before
-        assert drawn <= 2 + 2.0 * (time.monotonic() - start), (drawn, elapsed)
-        assert drawn < 6 or elapsed > 2.5  # six snapshots, fewer updates (unless the steps were slower than 2 Hz)
+        drawn, probes = view.draws - before[0], view.link.probes - before[1]
+        assert drawn <= probes + 1, (drawn, probes)  # each update waited for the previous one's probe
         assert view.drawn_version == last.version
     finally:
         scene.close()
@@ -314,20 +360,17 @@ def test_a_slow_browser_gets_fewer_newer_updates_and_does_not_hold_up_a_fast_one
         fast, fast_view = connect(scene)
         slow, slow_view = connect(scene, read_interval_s=1.0)  # takes one message a second
         snapshot = _start(session, 0)
-        start = time.monotonic()
         for _ in range(12):
             snapshot = session.submit(StepForward()).result(TIMEOUT_S)
-            time.sleep(0.15)
-        elapsed = time.monotonic() - start
-        _wait_received(fast, snapshot.version, timeout_s=5.0)
-        assert time.monotonic() - start < elapsed + 2.0  # the fast one is not held up by the slow one
-        # The slow one reads the newest state within a few of its reads: no backlog builds up.
-        _wait_received(slow, snapshot.version, timeout_s=6.0)
+            time.sleep(0.15)  # pacing the steps (a player), not a measurement
+        _wait_received(fast, snapshot.version)
+        # The slow one reads the newest state too: no backlog it would have to work through first.
+        _wait_received(slow, snapshot.version)
         fast_updates = len({r.version for r in fast.received if r.version is not None})
         slow_updates = len({r.version for r in slow.received if r.version is not None})
         assert slow_updates < fast_updates / 2, (slow_updates, fast_updates)
         assert slow_view.link.degraded and not fast_view.link.degraded
-        assert slow_view.link.rtt_s > 0.5 > fast_view.link.rtt_s
+        assert slow_view.link.rtt_s > fast_view.link.rtt_s
         status = next(v for k, v in slow.gui.items() if "data-bevpf-version" in str(v.get("content", "")))
         assert "link degraded" in status["content"]
     finally:
@@ -340,9 +383,10 @@ def test_a_browser_that_never_answers_gets_one_update_per_probe_timeout(make_ses
     try:
         reader, view = connect(scene, answer_probes=False)
         snapshot = _start(session, 4)
-        _wait_received(reader, snapshot.version, timeout_s=5.0)  # it still gets the newest state …
-        _wait(lambda: view.link.timeouts >= 1 and view.link.degraded, "the timeouts to mark the link degraded", 5.0)
-        assert view.draws <= 2 + (time.monotonic() - view.draw_times[0]) / 0.5  # … once per timeout at most
+        _wait_received(reader, snapshot.version)  # it still gets the newest state …
+        _wait(lambda: view.link.timeouts >= 1 and view.link.degraded, "the timeouts to mark the link degraded")
+        draws = view.draws
+        assert draws <= view.link.probes + 1  # … one update per timed-out probe at most
     finally:
         scene.close()
 
@@ -380,7 +424,7 @@ def test_a_box_dragged_on_the_map_runs_a_global_search_on_its_utm_corners(make_s
         scene.arm_pose_tool(True)
         scene.arm_box_tool(True)  # one tool at a time
         assert scene.box_tool_armed and not scene.pose_tool_armed
-        assert scene.orthophoto._drag == scene._on_box_drag
+        assert scene.orthophoto._drag == scene.tools.on_box_drag
 
         gt = session.geomap.utm_to_local(session.snapshot().frame.gt_pose_utm[:2])
         a, b = gt + np.array([-15.0, 12.0]), gt + np.array([18.0, -10.0])
@@ -390,10 +434,10 @@ def test_a_box_dragged_on_the_map_runs_a_global_search_on_its_utm_corners(make_s
         def drag(phase: str, end: np.ndarray):
             return SimpleNamespace(phase=phase, client=client, start_position=np.r_[a, 0.0], end_position=np.r_[end, 0.0])
 
-        asyncio.run(scene._on_box_drag(drag("start", a)))
-        asyncio.run(scene._on_box_drag(drag("update", (a + b) / 2)))
-        assert scene._preview.visible and not sent  # a preview rectangle, nothing submitted yet
-        asyncio.run(scene._on_box_drag(drag("end", b)))
+        asyncio.run(scene.tools.on_box_drag(drag("start", a)))
+        asyncio.run(scene.tools.on_box_drag(drag("update", (a + b) / 2)))
+        assert scene.tools.preview.visible and not sent  # a preview rectangle, nothing submitted yet
+        asyncio.run(scene.tools.on_box_drag(drag("end", b)))
         assert not scene.box_tool_armed and scene.orthophoto._drag is None
         (command,) = sent
         assert isinstance(command, GlobalLocalise) and command.region.kind == "box"
@@ -403,8 +447,96 @@ def test_a_box_dragged_on_the_map_runs_a_global_search_on_its_utm_corners(make_s
         _wait(lambda: session.snapshot().result is not None, "the box search", TIMEOUT_S)
         pose = session.snapshot().result.pose_utm
         assert command.region.lo_xy[0] - 5 <= pose[0] <= command.region.hi_xy[0] + 5
-        _wait(lambda: not scene._preview.visible, "the preview to go")
+        _wait(lambda: not scene.tools.preview.visible, "the preview to go")
         assert scene.submit_box_search(a, a) is None  # zero area: refused before the session
     finally:
         scene.close()
     assert scene_of(session) is None
+
+
+# ------------------------------------------------------------------------------------------ client faults
+
+
+class _FakeClock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_client_faults_log_a_bounded_number_of_lines_per_kind_and_interval(caplog):
+    clock = _FakeClock()
+    faults = ClientFaults(logging.getLogger("test.client_faults"), lines_per_interval=3, interval_s=10.0, clock=clock)
+    with caplog.at_level(logging.WARNING, logger="test.client_faults"):
+        written = [faults.report("camera", "browser %d: fov = %r", 7, math.nan) for _ in range(500)]
+        faults.report("widget", "x" * 10_000)
+        assert sum(written) == 3 and len(caplog.records) == 4  # 3 camera lines, 1 widget line
+        assert caplog.records[0].getMessage() == "client fault (camera): browser 7: fov = nan"
+        assert len(caplog.records[-1].getMessage()) < 400  # a client's long text is cut
+        clock.now += 10.0  # the next interval: a summary of the suppressed, then lines again
+        assert faults.report("camera", "again")
+        assert "497 more not logged in the last 10 s (501 in all)" in caplog.records[-2].getMessage()
+        assert faults.counts == {"camera": 501, "widget": 1}
+        faults.report("camera", "later")
+        faults.report("camera", "later")
+        faults.report("camera", "suppressed")
+        faults.flush()
+        assert caplog.records[-1].getMessage().startswith("client fault (camera): 1 more not logged")
+    with pytest.raises(ValueError, match="lines_per_interval"):
+        ClientFaults(logging.getLogger("test.client_faults"), lines_per_interval=0)
+
+
+_GOOD_CAMERA = {
+    "type": "ViewerCameraMessage", "wxyz": (0.0, 1.0, 0.0, 0.0), "position": (0.0, 0.0, 300.0), "fov": 1.0,
+    "near": 1.0, "far": 1e4, "image_height": 720, "image_width": 1280, "look_at": (0.0, 0.0, 0.0),
+    "up_direction": (0.0, 0.0, 1.0),
+}
+
+
+class _CameraSender(ViserReader):
+    """A raw map-view client that can also send camera messages of its own making."""
+
+    def _on_open(self, ws) -> None:
+        super()._on_open(ws)
+        self.ws = ws
+
+    def send_camera(self, **fields) -> None:
+        self.ws.send(encode_viser_message({**_GOOD_CAMERA, **fields}))
+
+
+def test_camera_messages_with_bad_numbers_are_counted_client_faults_and_the_view_keeps_working(
+        make_session, viser_server, connect, caplog, capfd):
+    session = make_session()
+    clock = _FakeClock()  # one interval for the whole test: no summaries in between
+    faults = ClientFaults(logging.getLogger("app.console.scene"), lines_per_interval=5, interval_s=60.0, clock=clock)
+    scene = MapScene(viser_server, session, faults=faults)
+    readers = []
+    try:
+        reader = _CameraSender(f"http://127.0.0.1:{scene.server.get_port()}", direct=True).start()
+        readers.append(reader)
+        view = _wait(lambda: next(iter(scene.views.values()), None), "the scene to see the client")
+        reader.send_camera()  # its first report counted by the view (the one on connecting came before it)
+        _wait(lambda: math.isfinite(view.m_per_px), "the first camera report")
+        bad = [{"fov": math.nan}, {"fov": math.inf}, {"fov": -math.inf}, {"position": (math.nan, 0.0, 300.0)},
+               {"look_at": (0.0, 0.0, 300.0)}, {"image_width": 0}, {"wxyz": (0.0, 0.0, 0.0, 0.0)}]
+        with caplog.at_level(logging.DEBUG):
+            for i in range(1000):
+                reader.send_camera(**bad[0 if i % 2 else i // 2 % len(bad)])
+            _wait(lambda: faults.counts.get("camera", 0) >= 1000, "the 1000 camera faults to be counted")
+            lines = [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert faults.counts == {"camera": 1000}
+        assert len(lines) <= 5, [r.getMessage() for r in lines]  # bounded: 5 lines, the rest counted
+        assert "Traceback" not in capfd.readouterr().err  # no exception escaped to viser's thread pool
+
+        # The view keeps working: a good camera still sets its scale, and updates still arrive.
+        reader.send_camera(position=(0.0, -0.03, 150.0))
+        expected = meters_per_pixel(150.0, 1.0, 720)
+        _wait(lambda: view.m_per_px == pytest.approx(expected, rel=1e-3), "the good camera to count")
+        snapshot = _start(session, 1)
+        _wait_received(reader, snapshot.version)
+        assert view.drawn_version == snapshot.version
+    finally:
+        for reader in readers:
+            reader.stop()
+        scene.close()
