@@ -158,7 +158,7 @@ def create_app(
             tags=["live"],
         )
     app.include_router(stream_router(ctx))
-    app.include_router(viser_router(viser_url, lambda: ctx.http["client"]))
+    app.include_router(viser_router(viser_url, lambda: ctx.http["client"], ctx.faults))
 
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:

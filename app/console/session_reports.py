@@ -11,7 +11,7 @@ import yaml
 
 from app.console.snapshot import FAULT_KEYS, SessionSnapshot
 from bevpf_core.config.schema import FilterConfig
-from bevpf_core.evaluation.trajectory import wrap_angle
+from bevpf_core.geometry import se2_np
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
 )
@@ -79,7 +79,7 @@ class SessionReports:
             ]
             for name, poses in (("estimate", h.est_utm), ("dead reckoning", h.odom_utm)):
                 err = np.hypot(*(poses[has_gt, :2] - h.gt_utm[has_gt, :2]).T)
-                heading = wrap_angle(poses[has_gt, 2] - h.gt_utm[has_gt, 2])
+                heading = se2_np.wrap_angle(poses[has_gt, 2] - h.gt_utm[has_gt, 2])
                 a = AteResult.from_errors(h.t[has_gt], err, heading)
                 lines.append(
                     f"| {name} | {a.n} | {a.rmse_m:.3f} | {a.mean_m:.3f} | {a.max_m:.3f} | {a.heading_rmse_deg:.2f} |"

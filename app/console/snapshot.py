@@ -15,14 +15,12 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 import numpy as np
-import torch
 
 from app.console.history import reachable_nbytes
 from app.console.user_text import printable
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.data.frame import Frame
-from bevpf_core.evaluation.trajectory import wrap_angle
-from bevpf_core.filter.dead_reckoning import dead_reckoning
+from bevpf_core.filter.dead_reckoning import dead_reckoning_utm
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     FrameResult,
@@ -181,11 +179,7 @@ class SnapshotBuilding:
         odom = np.full_like(est, np.nan)
         init = self._init
         if init is not None and np.isfinite(init.anchor_utm).all() and init.anchor_odom is not None:
-            anchor = init.anchor_utm
-            seq = torch.as_tensor(np.vstack([init.anchor_odom, rows.take("odom", sel)]))
-            odom = dead_reckoning(seq, torch.tensor([0.0, 0.0, float(anchor[2])], dtype=torch.float64)).numpy()[1:]
-            odom[:, :2] += anchor[:2]
-            odom[:, 2] = wrap_angle(odom[:, 2])
+            odom = dead_reckoning_utm(init.anchor_utm, init.anchor_odom, rows.take("odom", sel))
         error = np.hypot(est[:, 0] - gt[:, 0], est[:, 1] - gt[:, 1])
         col = CSV_COLUMNS.index
         return TrackHistory(

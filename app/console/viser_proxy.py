@@ -21,6 +21,8 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import RedirectResponse, Response
 
+from app.console.client_faults import ClientFaults
+
 logger = logging.getLogger("bevpf.console")
 
 VISER_WATCHER_MESSAGES = frozenset({"ViewerCameraMessage", "LocalStorageGetItemResponseMessage"})
@@ -48,9 +50,10 @@ def viser_message_for_watcher(data: bytes | str) -> bool:
     return isinstance(decoded, dict) and decoded.get("type") in VISER_WATCHER_MESSAGES
 
 
-def viser_router(viser_url: str | None, http: Callable[[], Any]) -> APIRouter:
+def viser_router(viser_url: str | None, http: Callable[[], Any], faults: ClientFaults) -> APIRouter:
     """The ``/viser`` routes: HTTP forwarded with the shared httpx client `http()`, the websocket both ways
-    (a watcher's messages filtered by `viser_message_for_watcher`); `viser_url` None: 503 / close 1011."""
+    (a watcher's messages filtered by `viser_message_for_watcher`, those dropped reported to `faults`);
+    `viser_url` None: 503 / close 1011."""
     router = APIRouter()
 
     @router.get("/viser", include_in_schema=False)
@@ -104,6 +107,9 @@ def viser_router(viser_url: str | None, http: Callable[[], Any]) -> APIRouter:
                 data = data if data is not None else message.get("text", "")
                 if operator or viser_message_for_watcher(data):
                     await upstream.send(data)
+                else:  # a watcher may move its own camera only: the rest is dropped, counted, logged within bounds
+                    faults.report("viser_message", "a watcher's map view sent a %d-byte message it may not send "
+                                  "(dropped)", len(data))
 
         async def to_browser() -> None:
             with contextlib.suppress(ConnectionClosed):

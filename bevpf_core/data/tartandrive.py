@@ -30,6 +30,7 @@ from bevpf_core.config.schema import SourceConfig, TopicsConfig
 from bevpf_core.data import messages as rosmsg
 from bevpf_core.data.frame import Frame
 from bevpf_core.data.interpolation import interpolate_se2, match_nearest
+from bevpf_core.geometry.se2_np import wrap_angle
 
 __all__ = [
     "TARTANDRIVE_IMAGE_HW",
@@ -93,10 +94,6 @@ def kitti_source() -> SourceConfig:
     )
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def tartandrive_to_utm(poses_td: np.ndarray) -> np.ndarray:
     """TartanDrive absolute poses `(x = N, y = −E, yaw)` → UTM `(E, N, θ)` with `θ = yaw + π/2`.
 
@@ -107,13 +104,13 @@ def tartandrive_to_utm(poses_td: np.ndarray) -> np.ndarray:
         (..., 3) float64 UTM poses, θ wrapped to `[-π, π)`.
     """
     p = np.asarray(poses_td, dtype=np.float64)
-    return np.stack([-p[..., 1], p[..., 0], _wrap(p[..., 2] + np.pi / 2)], axis=-1)
+    return np.stack([-p[..., 1], p[..., 0], wrap_angle(p[..., 2] + np.pi / 2)], axis=-1)
 
 
 def utm_to_tartandrive(poses_utm: np.ndarray) -> np.ndarray:
     """The inverse of `tartandrive_to_utm`: UTM `(E, N, θ)` → `(x = N, y = −E, θ − π/2)`."""
     p = np.asarray(poses_utm, dtype=np.float64)
-    return np.stack([p[..., 1], -p[..., 0], _wrap(p[..., 2] - np.pi / 2)], axis=-1)
+    return np.stack([p[..., 1], -p[..., 0], wrap_angle(p[..., 2] - np.pi / 2)], axis=-1)
 
 
 # ------------------------------------------------------------------------------------ file helpers
@@ -167,7 +164,7 @@ def _columns(names: list[str] | None, data: np.ndarray, wanted: tuple[str, ...])
 def _yaw_of(quat_xyzw: np.ndarray) -> np.ndarray:
     q = np.asarray(quat_xyzw, dtype=np.float64)
     x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return _wrap(np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
+    return wrap_angle(np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
 
 
 def _se3_rows_to_matrices(rows: np.ndarray, where: Path) -> np.ndarray:

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bevpf_core.evaluation.trajectory import DEFAULT_MAX_DT_S, Trajectory, associate, wrap_angle
+from bevpf_core.evaluation.trajectory import DEFAULT_MAX_DT_S, Trajectory, associate
+from bevpf_core.geometry.se2_np import wrap_angle
 
 STATISTICS = ("rmse", "mean", "median", "max", "std")
 

@@ -16,7 +16,6 @@ File formats:
 
 from __future__ import annotations
 
-import math
 import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -24,22 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bevpf_core.geometry.se2_np import wrap_angle
+
 CSV_REQUIRED_COLUMNS = ("t", "x", "y", "theta")
 TUM_FIELDS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
 TRAJECTORY_FORMATS = ("auto", "csv", "tum")
 DEFAULT_MAX_DT_S = 1.0
-
-
-def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray:
-    """Wrap angles to [-π, π) (float64, same shape as the input).
-
-    Angles already in range are returned unchanged (bit for bit), so wrapping is idempotent and
-    files round-trip exactly.
-    """
-    angle = np.asarray(angle_rad, dtype=np.float64)
-    wrapped = np.mod(angle + math.pi, 2.0 * math.pi) - math.pi
-    wrapped = np.where(wrapped >= math.pi, wrapped - 2.0 * math.pi, wrapped)  # mod can round up to 2π
-    return np.where((angle >= -math.pi) & (angle < math.pi), angle, wrapped)
 
 
 def yaw_from_quaternion(qx, qy, qz, qw) -> np.ndarray:

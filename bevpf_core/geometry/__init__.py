@@ -1,16 +1,19 @@
 """Geometry: batched SE(2) functions, SE(3) → SE(2) conversions and the pinhole camera.
 
 The leaf of the package: imports only torch and numpy. All functions are pure and batched over
-leading dimensions; see each module's "Convention" block for frames and parameterisations.
+leading dimensions; see each module's "Convention" block for frames and parameterisations. `se2`
+works on tensors; `se2_np` is its float64 numpy twin (angle wrap, compose, inverse, relative) for
+host-side poses such as UTM trajectories and odometry streams.
 
 Usage::
 
-    from bevpf_core.geometry import se2
+    from bevpf_core.geometry import se2, se2_np
     T_map_robot = se2.compose(T_map_odom, T_odom_robot)   # (..., 3) = (x, y, θ)
     u_t = se2.relative(T_odom_prev, T_odom_curr)           # odometry increment
+    theta = se2_np.wrap_angle(theta_utm)                   # float64 numpy, same wrap as se2.wrap_angle
 """
 
-from bevpf_core.geometry import camera, se2, se3
+from bevpf_core.geometry import camera, se2, se2_np, se3
 from bevpf_core.geometry.camera import backproject, backproject_depth_image, camera_to_robot, project
 from bevpf_core.geometry.se2 import (
     compose,
@@ -45,6 +48,7 @@ __all__ = [
     "se2",
     "se2_from_matrix3",
     "se2_from_matrix4",
+    "se2_np",
     "se3",
     "transform_points",
     "transform_points3",

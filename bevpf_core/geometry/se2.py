@@ -3,6 +3,8 @@
 A pose is `(x, y, θ)`: a translation in metres and a heading in radians, counter-clockwise, wrapped
 to `[-π, π)`. Every function broadcasts over the leading dimensions `...`, keeps the input's dtype
 and device, and is differentiable (float64 `torch.autograd.gradcheck` passes, including at θ = 0).
+Host-side float64 numpy poses (UTM tracks, odometry streams) use the twin `se2_np`, whose
+`wrap_angle` agrees with this one bit for bit.
 
 Convention:
     `compose(T_a_b, T_b_c) = T_a_c`: the pose `b` is applied in the frame of `a` ("a ⊕ b"). As a

@@ -38,14 +38,13 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from bevpf_core.config.schema import SourceConfig
 from bevpf_core.data.frame import Frame, GpsFix
 from bevpf_core.data.interpolation import interpolate_linear, interpolate_se2
 from bevpf_core.geo.utm import latlon_to_utm, utm_epsg_for
-from bevpf_core.geometry import se2
+from bevpf_core.geometry import se2_np
 from bevpf_core.live import codec
 from bevpf_core.live.schema import (
     CameraInfoHeader,
@@ -247,18 +246,6 @@ class _Odometry:
     last_raw: np.ndarray | None = None
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # T_integrated_raw
     held: list[tuple[int, np.ndarray, int | None, str]] = field(default_factory=list)  # stamp, raw, seq, kind
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return se2.compose(torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64)).numpy()
-
-
-def _inverse(a: np.ndarray) -> np.ndarray:
-    return se2.inverse(torch.as_tensor(a, dtype=torch.float64)).numpy()
 
 
 def _is_rigid(T: np.ndarray) -> bool:
@@ -531,7 +518,7 @@ class FrameAssembler:
             return "leap"
         c = self.config
         dist = math.hypot(pose_b[0] - pose_a[0], pose_b[1] - pose_a[1])
-        dyaw = abs(_wrap(float(pose_b[2] - pose_a[2])))
+        dyaw = abs(float(se2_np.wrap_angle(pose_b[2] - pose_a[2])))
         if dist > c.max_speed_m_s * dt + c.jump_slack_m or dyaw > c.max_yaw_rate_rad_s * dt + c.jump_slack_rad:
             return "jump"
         return None
@@ -539,7 +526,7 @@ class FrameAssembler:
     def _append_odometry(self, t: int, raw: np.ndarray) -> None:
         odom = self._odom
         odom.stamps_ns.append(t)
-        odom.poses.append(_compose(odom.offset, raw) if odom.offset.any() else raw.copy())
+        odom.poses.append(se2_np.compose(odom.offset, raw) if odom.offset.any() else raw.copy())
         odom.last_raw = raw
         horizon = t - round(self.config.odometry_history_s * _NS)
         cut = bisect.bisect_left(odom.stamps_ns, horizon)
@@ -549,7 +536,7 @@ class FrameAssembler:
 
     def _on_odometry(self, header: OdometryHeader) -> str:
         t, seq = header.stamp_ns, header.seq
-        raw = np.array([header.x, header.y, _wrap(header.yaw)], dtype=np.float64)
+        raw = np.array([header.x, header.y, se2_np.wrap_angle(header.yaw)], dtype=np.float64)
         odom = self._odom
         if odom.last_raw is None:
             self._last_stamp["odometry"] = t
@@ -596,7 +583,7 @@ class FrameAssembler:
         first_t, first_raw, _, what = odom.held[0]
         if what == "jump":
             T_int_last = odom.poses[-1]
-            odom.offset = _compose(T_int_last, _inverse(first_raw))
+            odom.offset = se2_np.compose(T_int_last, se2_np.inverse(first_raw))
         held, odom.held = odom.held, []
         for stamp, raw, _, _ in held:
             self._last_stamp["odometry"] = stamp

@@ -19,13 +19,13 @@ import torch
 from torch import Tensor
 
 from bevpf_core.config.training import NegativesConfig
+from bevpf_core.geometry.se2_np import wrap_angle
 
 __all__ = [
     "NegativeSamplingError",
     "cross_batch_negative_mask",
     "sample_negative_poses",
     "sample_pose_offsets",
-    "wrap_angle_np",
 ]
 
 _MAX_ROUNDS = 64
@@ -33,11 +33,6 @@ _MAX_ROUNDS = 64
 
 class NegativeSamplingError(ValueError):
     """Too few candidate poses fit in the crop: the crop is too small for the distance band."""
-
-
-def wrap_angle_np(angle_rad: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [−π, π)."""
-    return np.mod(angle_rad + math.pi, 2.0 * math.pi) - math.pi
 
 
 def sample_pose_offsets(
@@ -141,7 +136,7 @@ def sample_negative_poses(
             "the crop is too small for the distance band or mostly off the map"
         )
     poses = np.concatenate(kept, axis=0)
-    poses[:, 2] = wrap_angle_np(poses[:, 2])
+    poses[:, 2] = wrap_angle(poses[:, 2])
     return poses
 
 

@@ -32,8 +32,9 @@ from bevpf_core.config.training import TrainingConfig
 from bevpf_core.data.dataset import Dataset, DatasetError, load_dataset
 from bevpf_core.data.frame import Log
 from bevpf_core.geo.geomap import GeoMap
+from bevpf_core.geometry.se2_np import wrap_angle
 from bevpf_core.training.augment import color_jitter, crop_center_offset, depth_dropout, resampled_crop
-from bevpf_core.training.negatives import NegativeSamplingError, sample_negative_poses, wrap_angle_np
+from bevpf_core.training.negatives import NegativeSamplingError, sample_negative_poses
 
 __all__ = [
     "PoseSampleDataset",
@@ -158,7 +159,7 @@ def make_sample(
     if augment and aug.map_res_range_m_per_px is not None:
         res = float(rng.uniform(*aug.map_res_range_m_per_px))
     gt = np.asarray(gt_pose_utm, dtype=np.float64)
-    positive = np.array([*geomap.utm_to_local(gt[:2]), wrap_angle_np(gt[2])])
+    positive = np.array([*geomap.utm_to_local(gt[:2]), wrap_angle(gt[2])])
     center = positive[:2] + crop_center_offset(aug.crop_center_jitter_px, res, rng)
     crop = resampled_crop(geomap, center, model.aerial_crop_px, res)
     negatives = sample_negative_poses(

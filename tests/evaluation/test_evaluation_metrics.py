@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from bevpf_core.evaluation.metrics import AteResult, ate, cumulative_error_distribution, error_statistics
-from bevpf_core.evaluation.trajectory import Trajectory, read_tum, wrap_angle
+from bevpf_core.evaluation.trajectory import Trajectory, read_tum
+from bevpf_core.geometry.se2_np import wrap_angle
 
 E0, N0 = 458_074.0, 5_429_380.0
 

@@ -16,11 +16,11 @@ from bevpf_core.evaluation.trajectory import (
     read_csv,
     read_trajectory,
     read_tum,
-    wrap_angle,
     write_csv,
     write_tum,
     yaw_from_quaternion,
 )
+from bevpf_core.geometry.se2_np import wrap_angle
 
 E0, N0 = 458_074.0, 5_429_380.0  # UTM 32N, where the evo example trajectory lies
 
@@ -79,11 +79,6 @@ def test_extras_may_hold_nan_and_select_keeps_them():
     sub = traj.select(np.array([False, True, True]))
     np.testing.assert_array_equal(sub.t_s, [1.0, 2.0])
     np.testing.assert_array_equal(sub.extras["alpha"], [0.5, 0.7])
-
-
-def test_wrap_angle_range():
-    a = np.array([-math.pi, math.pi, 3 * math.pi, -3 * math.pi - 0.5, 0.25])
-    np.testing.assert_allclose(wrap_angle(a), [-math.pi, -math.pi, -math.pi, math.pi - 0.5, 0.25], atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------- files

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from bevpf_core.filter import dead_reckoning, integrate_increments, odometry_increments
+from bevpf_core.filter.dead_reckoning import dead_reckoning_utm
 from bevpf_core.geometry import se2
 
 F64 = torch.float64
@@ -58,6 +60,28 @@ def test_dead_reckoning_accumulates_a_heading_error():
     torch.testing.assert_close(dr[-1, :2], torch.tensor([100 * math.cos(0.1), 100 * math.sin(0.1)], dtype=F64))
 
 
+def test_dead_reckoning_utm_recovers_a_utm_track_from_perfect_odometry():
+    local = wiggly_path(seed=3)  # map-local track; in UTM it lies 10^5-10^6 m from the origin
+    utm = local.numpy().copy()
+    utm[:, :2] += [458_074.0, 5_429_380.0]
+    odom = se2.compose(torch.tensor([-120.0, 55.0, 1.1], dtype=F64), local).numpy()  # another frame
+    dr = dead_reckoning_utm(utm[0], odom[0], odom[1:])
+    assert dr.shape == (400, 3) and dr.dtype == np.float64
+    np.testing.assert_allclose(dr[:, :2], utm[1:, :2], rtol=0, atol=1e-8)
+    assert float(se2.wrap_angle(torch.from_numpy(dr[:, 2] - utm[1:, 2])).abs().max()) < 1e-12
+    assert np.all((dr[:, 2] >= -math.pi) & (dr[:, 2] < math.pi))
+
+
+def test_dead_reckoning_utm_at_the_anchor_and_without_odometry():
+    anchor_utm, anchor_odom = np.array([612_345.25, 4_101_234.75, -2.5]), np.array([7.0, -3.0, 0.4])
+    np.testing.assert_array_equal(dead_reckoning_utm(anchor_utm, anchor_odom, anchor_odom[None]), anchor_utm[None])
+    assert dead_reckoning_utm(anchor_utm, anchor_odom, np.zeros((0, 3))).shape == (0, 3)
+    # Driving 10 m straight ahead in odometry moves 10 m along the anchor's UTM heading.
+    ahead = se2.compose(torch.from_numpy(anchor_odom), torch.tensor([10.0, 0.0, 0.0], dtype=F64)).numpy()
+    expected = anchor_utm[:2] + 10.0 * np.array([math.cos(-2.5), math.sin(-2.5)])
+    np.testing.assert_allclose(dead_reckoning_utm(anchor_utm, anchor_odom, ahead[None])[0, :2], expected, atol=1e-9)
+
+
 def test_shape_errors_name_the_argument():
     with pytest.raises(ValueError, match="odom_poses"):
         odometry_increments(torch.zeros(5, 2))
@@ -65,3 +89,9 @@ def test_shape_errors_name_the_argument():
         dead_reckoning(torch.zeros(5, 3), torch.zeros(2))
     with pytest.raises(ValueError, match="increments"):
         integrate_increments(torch.zeros(3), torch.zeros(3))
+    with pytest.raises(ValueError, match="anchor_utm"):
+        dead_reckoning_utm(np.zeros(2), np.zeros(3), np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="anchor_odom"):
+        dead_reckoning_utm(np.zeros(3), np.zeros((1, 3)), np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="odom_poses"):
+        dead_reckoning_utm(np.zeros(3), np.zeros(3), np.zeros(3))

@@ -9,12 +9,12 @@ import pytest
 import torch
 
 from bevpf_core.config.training import NegativesConfig
+from bevpf_core.geometry.se2_np import wrap_angle
 from bevpf_core.training.negatives import (
     NegativeSamplingError,
     cross_batch_negative_mask,
     sample_negative_poses,
     sample_pose_offsets,
-    wrap_angle_np,
 )
 
 
@@ -38,7 +38,7 @@ def test_negatives_lie_in_the_band_and_inside_the_crop(res):
         assert neg.shape == (63, 3)
         dist = np.hypot(*(neg[:, :2] - positive[:2]).T)
         assert dist.min() >= 5.0 - 1e-9 and dist.max() <= 100.0 + 1e-9
-        dyaw = wrap_angle_np(neg[:, 2] - positive[2])
+        dyaw = wrap_angle(neg[:, 2] - positive[2])
         assert np.abs(dyaw).max() <= math.pi / 2 + 1e-9
         assert np.all((neg[:, 2] >= -math.pi) & (neg[:, 2] < math.pi))
         cr = neg[:, :2] @ T_crop_local[:2, :2].T + T_crop_local[:2, 2]

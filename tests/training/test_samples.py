@@ -11,12 +11,12 @@ import pytest
 import torch
 
 from bevpf_core.geo.geomap import GeoMap
+from bevpf_core.geometry.se2_np import wrap_angle
 from bevpf_core.networks.bev_grid import robot_to_bev_index
 from bevpf_core.networks.bev_mapper import lift_feature_pixels, splat_softmax
 from bevpf_core.networks.patch_sampler import feature_transform, sample_patches
 from bevpf_core.training.augment import color_jitter, depth_dropout, resampled_crop
 from bevpf_core.training.losses import cell_cosine
-from bevpf_core.training.negatives import wrap_angle_np
 from bevpf_core.training.samples import (
     PoseSampleDataset,
     TrainingData,
@@ -108,7 +108,7 @@ def test_samples_hold_the_positive_first_and_negatives_in_the_band(world, tiny_m
             s = dataset[i]
             route_index, frame_index = items[i]
             gt = world.routes[route_index].log.gt_poses_utm[frame_index]
-            expected = np.array([*world.maps[0].utm_to_local(gt[:2]), wrap_angle_np(gt[2])])
+            expected = np.array([*world.maps[0].utm_to_local(gt[:2]), wrap_angle(gt[2])])
             np.testing.assert_allclose(s.poses_local[0], expected, atol=1e-9)
             assert s.poses_local.shape == (1 + config.negatives.count, 3)
             dist = np.hypot(*(s.poses_local[1:, :2] - s.poses_local[0, :2]).T)

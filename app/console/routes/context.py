@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse
 
 from app.console.api_models import state_dict
 from app.console.auth import AccessPolicy, LoginThrottle
+from app.console.client_faults import ClientFaults
 from app.console.commands import CommandError, Interrupted, NotAvailable, NotReady
 from app.console.session import ConsoleSession
 from app.console.user_text import printable
@@ -44,6 +45,7 @@ class ApiContext:
         started: `time.monotonic()` when the app was made (the health route's uptime).
         http: the lifespan's shared clients (``"client"``: the httpx client of the viser proxy).
         login_throttle: wrong tokens per address at ``/login`` (`app.console.auth.LoginThrottle`).
+        faults: the bounded, rate-limited log of client faults (`app.console.client_faults`).
     """
 
     session: ConsoleSession
@@ -53,6 +55,7 @@ class ApiContext:
     started: float = field(default_factory=time.monotonic)
     http: dict[str, Any] = field(default_factory=dict)
     login_throttle: LoginThrottle = field(default_factory=LoginThrottle)
+    faults: ClientFaults = field(default_factory=lambda: ClientFaults(logger))
 
     async def command(self, cmd: Any) -> JSONResponse | dict[str, Any]:
         """Send one command to the session; the state after it, 202 with the state so far when it takes

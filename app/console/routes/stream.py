@@ -79,6 +79,7 @@ def stream_router(ctx: ApiContext) -> APIRouter:
                         return
                     data = message.get("text") or message.get("bytes") or ""
                     if len(data) > STREAM_MAX_CLIENT_MESSAGE_BYTES:
+                        ctx.faults.report("stream_message", "a state-stream client sent %d bytes (closed)", len(data))
                         await websocket.close(code=1009, reason="the state stream takes no messages this large")
                         return
                     version = parse_ack(data if isinstance(data, str) else data.decode("utf-8", "replace"))
