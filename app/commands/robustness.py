@@ -1,5 +1,6 @@
 """`bevpf robustness`: global initialisation and kidnap recovery over a dataset's routes
-(`bevpf_core.localization.robustness`)."""
+(`bevpf_core.localization.robustness`, files by `robustness_report`), and the search-time benchmark
+(`search_bench`)."""
 
 from __future__ import annotations
 
@@ -205,17 +206,13 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from bevpf_core.localization import robustness
+    from bevpf_core.localization import robustness, robustness_report
     from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB
-    from bevpf_core.training.checkpoint import load_checkpoint
+    from bevpf_core.localization.runner import load_network
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    net, _ = load_checkpoint(args.model, device)
-    net.config = net.config.model_copy(
-        update={"score_normalization": config.model.score_normalization,
-                "score_memory_budget_mib": config.model.score_memory_budget_mib}
-    )
+    net, config = load_network(args.model, config, device)
     regions_only = args.experiment == "global-init" and (args.region_radius is not None or args.bench_map is not None)
     world = robustness.RobustnessWorld.open(
         args.manifest, net, splits=args.splits, routes=args.routes, device=device, search=search,
@@ -233,14 +230,14 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed, region_radius_m=args.region_radius,
         )
         report = robustness.run_global_init(world, spec, config, search, progress=not args.quiet)
-        written = robustness.write_global_init_report(report, args.out, command=command, plot=not args.no_plot)
+        written = robustness_report.write_global_init_report(report, args.out, command=command, plot=not args.no_plot)
         table = written["global_init.md"]
     else:
         spec = robustness.KidnapSpec(
             kidnaps_per_route=args.kidnaps, jump_m=args.jump_m, recover_within=args.within, seed=args.seed
         )
         report = robustness.run_kidnap(world, spec, config, recovery, search, progress=not args.quiet)
-        written = robustness.write_kidnap_report(report, args.out, command=command, plot=not args.no_plot)
+        written = robustness_report.write_kidnap_report(report, args.out, command=command, plot=not args.no_plot)
         table = written["kidnap.md"]
     print(table.read_text(), end="")
     print(f"-> {args.out} ({', '.join(sorted(written))})")
@@ -253,7 +250,7 @@ def _search_bench(
 ) -> dict[str, Path]:
     """`--bench-map`: region searches on the map with K frames from the middle of the first route."""
     from bevpf_core.geo.geomap import GeoMap
-    from bevpf_core.localization import robustness
+    from bevpf_core.localization import search_bench
     from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB
 
     route = world.routes[0]
@@ -266,10 +263,10 @@ def _search_bench(
         if hasattr(log, "close"):
             log.close()
     geomap = GeoMap.from_config(config.map.model_copy(update={"path": args.bench_map}))
-    bench = robustness.run_search_bench(
+    bench = search_bench.run_search_bench(
         world.view(route).net, geomap, frames, radius_m=args.region_radius or 500.0, places=args.bench_places,
         search=search, device=device, map_path=str(args.bench_map),
         tile_cache_mb=DEFAULT_TILE_CACHE_MB if args.tile_cache_mb is None else args.tile_cache_mb,
         progress=not args.quiet,
     )
-    return robustness.write_search_bench(bench, args.out, command=command)
+    return search_bench.write_search_bench(bench, args.out, command=command)

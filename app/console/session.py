@@ -110,7 +110,6 @@ from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.live.assembler import AssemblerConfig, FrameAssembler
 from bevpf_core.localization.feature_cache import (
     DEFAULT_TILE_CACHE_MB,
-    AerialFeatureCache,
     MapFeatureTiles,
 )
 from bevpf_core.localization.global_init import (
@@ -122,12 +121,13 @@ from bevpf_core.localization.runner import (
     RunSpec,
     RunStepper,
     build_localizer,
+    load_network,
 )
 from bevpf_core.localization.search_region import (
     WHOLE_MAP_MAX_KM2,
 )
 
-__all__ = ["ConsoleSession", "load_network"]
+__all__ = ["ConsoleSession"]
 
 logger = logging.getLogger("bevpf.console")
 
@@ -149,31 +149,6 @@ class _SeekJob:
     target: int
     start: int
     future: Future
-
-
-def load_network(model_path: Path | str, config: BevpfConfig, device: str = "cpu") -> tuple[Any, BevpfConfig]:
-    """Load a checkpoint as `localize` does: the architecture is the checkpoint's, the config's
-    inference-only settings (`score_normalization`, `score_memory_budget_mib`) apply.
-
-    Returns:
-        The network (`BevPatchNet`, eval mode) and the config with the checkpoint's model section.
-
-    Raises:
-        FileNotFoundError: no such checkpoint. ValueError: not a bevpf checkpoint.
-    """
-    from bevpf_core.training.checkpoint import load_checkpoint
-
-    path = Path(model_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--model {path}: no such checkpoint")
-    net, _ = load_checkpoint(path, device)
-    net.config = net.config.model_copy(
-        update={
-            "score_normalization": config.model.score_normalization,
-            "score_memory_budget_mib": config.model.score_memory_budget_mib,
-        }
-    )
-    return net.eval(), config.model_copy(update={"model": net.config})
 
 
 _STOP = object()
@@ -289,17 +264,15 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         name = "live" if live else (log_path if isinstance(log_path, str | Path) else "log")
         spec = RunSpec(log_path=Path(name), method=method, device=self.device, seed=self.seed,
                        aerial_cache=aerial_cache)
-        localizer, self.model = build_localizer(spec, config, self.geomap, net)
-        assert isinstance(localizer, ParticleFilterLocalizer)
-        self._localizer = localizer
-        self._map_tiles: MapFeatureTiles | None = None
         self.whole_map_max_km2 = float(whole_map_max_km2)
+        # Global localisation's tiles (BEV-Patch-PF); the filter scores a spread cloud on wide windows of them.
+        self._map_tiles: MapFeatureTiles | None = None
         if method == "bevpf":
-            # Global localisation's tiles; the filter scores a spread cloud on wide windows of them.
             self._map_tiles = MapFeatureTiles(net, self.geomap, device=self.device, tile_px=config.global_init.tile_px,
                                               overlap_px=config.global_init.overlap_px, cache_mb=tile_cache_mb)
-            self.model.cache = AerialFeatureCache(net, self.geomap, device=self.device, policy=aerial_cache,
-                                                  wide=self._map_tiles)
+        localizer, self.model = build_localizer(spec, config, self.geomap, net, map_tiles=self._map_tiles)
+        assert isinstance(localizer, ParticleFilterLocalizer)
+        self._localizer = localizer
         self._params = config.filter.model_copy(deep=True)
         self._params_view = self._params.model_copy(deep=True)
         self._config_params = config.filter.model_copy(deep=True)

@@ -807,28 +807,32 @@ def particles_from_modes(
 def start_global(
     stepper: Any,
     net: BevPatchNet,
-    features: MapFeatures,
+    features: MapFeatures | MapFeatureTiles,
     config: GlobalInitConfig,
     *,
     start: int = 0,
     num_particles: int | None = None,
+    region: SearchRegion | None = None,
 ) -> tuple[Any, GlobalInitResult]:
     """Globally initialise a `RunStepper`'s particle filter: search frames `start … start + config.frames − 1`
     of its log, seed particles at the modes and start the filter at the last of those frames.
 
     Args:
         stepper: a `bevpf_core.localization.runner.RunStepper` whose localizer is a `ParticleFilterLocalizer`
-            on a `LearnedObservationModel` (or a `ScoreTap` around one) — scoring on `MapFeatureCache(features)`,
-            so that every mode's particles are scored where they are.
-        net: the network; features: `encode_map_features` of the stepper's map; config: the search.
+            on a `LearnedObservationModel` (or a `ScoreTap` around one) that scores every mode's particles
+            where they are: on `MapFeatureCache(features)`, or on `AerialFeatureCache(wide=features)` for tiles.
+        net: the network; config: the search.
+        features: the stepper's map's features: `encode_map_features` (whole), or its `MapFeatureTiles`.
         start: the first frame searched.
         num_particles: N; default `config.num_particles`, else the filter's `num_particles`.
+        region: where to search (map-local, `global_localize`); None: the whole map.
 
     Returns:
         The `FrameResult` of the frame the filter started at, and the search's `GlobalInitResult`.
 
     Raises:
-        ValueError: the localizer is not a particle filter, or the log has no frame at `start`.
+        ValueError: the localizer is not a particle filter, the log has no frame at `start`, or the
+            search refuses the region (`global_localize`).
     """
     localizer = stepper.localizer
     model = getattr(localizer, "model", None)
@@ -840,7 +844,7 @@ def start_global(
     frames = [stepper.log[i] for i in indices]
     bevs = [model.observe(frame).bev for frame in frames]
     odom = np.stack([np.asarray(f.odom_pose, dtype=np.float64) for f in frames])
-    result = global_localize(net, features, bevs, relative_poses(odom), config)
+    result = global_localize(net, features, bevs, relative_poses(odom), config, region=region)
     count = num_particles or config.num_particles or localizer.pf.config.num_particles
     particles = particles_from_modes(
         result.modes, count, config.sigma_xy_m, config.sigma_yaw_rad, localizer.generator,

@@ -207,6 +207,23 @@ class ParticleFilterLocalizer:
         if cache is not None:
             cache.restore(state.aerial)
 
+    def shift_particles(self, offset_xy: np.ndarray) -> None:
+        """Move every particle by the same (dx, dy) map-local metres; headings and weights unchanged.
+
+        A kidnap: the filter is put where the robot is not (`bevpf_core.localization.robustness`).
+
+        Raises:
+            RuntimeError: before `start`. ValueError: the offset is not a finite (2,).
+        """
+        if self.state is None:
+            raise RuntimeError("ParticleFilterLocalizer.shift_particles before start")
+        offset = np.asarray(offset_xy, dtype=np.float64)
+        if offset.shape != (2,) or not np.isfinite(offset).all():
+            raise ValueError(f"the particles' offset must be a finite (dx, dy), got {offset.tolist()}")
+        particles = self.state.particles
+        shift = torch.tensor([offset[0], offset[1], 0.0], dtype=particles.poses.dtype, device=particles.device)
+        self.state = replace(self.state, particles=replace(particles, poses=particles.poses + shift))
+
     def set_filter_config(self, config: FilterConfig) -> None:
         """Use new filter parameters from the next step on.
 

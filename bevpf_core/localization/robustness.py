@@ -2,7 +2,7 @@
 
 * **global-init** (`run_global_init`): for a few start frames s of each route and each K of
   `frame_counts`, search the whole map — or, with `GlobalInitSpec.region_radius_m`, a region — with
-  frames s … s+K−1 (`global_init.global_localize`, their odometry joining them), seed the particles at
+  frames s … s+K−1 (`global_init.start_global`, their odometry joining them), seed the particles at
   the modes and run the filter on to frame s + `horizon_frames` − 1. A trial is localised when the
   position error is below `success_m`; the report gives the share localised right after the search
   (frame s+K−1, after that frame's update) and at the horizon, per split and K, with the search's time.
@@ -13,21 +13,20 @@
   they need (`MapFeatureTiles`, kept between trials) and score the filter's spread cloud on wide
   windows of them (`AerialFeatureCache(wide=...)`), as the console does.
 * **kidnap** (`run_kidnap`): track from the ground truth for `track_frames` frames, then at frame k
-  move every particle `jump_m` metres in a random direction (the images cannot be moved, so the filter
-  is put where the robot is not: the same as a robot teleported away from where the filter believes it
-  is) and run `recover_within` frames more, with recovery on (`RecoveryConfig.action`) and off (the
-  monitor still runs, action "none", to time its detection). A trial recovers at the first frame after k
-  from which the error stays below `success_m` for `hold_frames` frames; the report gives the recovery
-  rate and the time to recover (frames, seconds of the log, wall seconds), per split and arm.
-* **search time** (`run_search_bench`): region searches on a (large) map at a few places, each the
-  first there (its tiles encoded) and then repeated (its tiles cached, as when an operator searches
-  again): seconds per km² of region, wall and CPU, and the process's peak resident set.
+  move every particle `jump_m` metres in a random direction (`ParticleFilterLocalizer.shift_particles`:
+  the images cannot be moved, so the filter is put where the robot is not: the same as a robot
+  teleported away from where the filter believes it is) and run `recover_within` frames more, with
+  recovery on (`RecoveryConfig.action`) and off (the monitor still runs, action "none", to time its
+  detection). A trial recovers at the first frame after k from which the error stays below `success_m`
+  for `hold_frames` frames; the report gives the recovery rate and the time to recover (frames,
+  seconds of the log, wall seconds), per split and arm.
 
-Both experiments drive `RecoveringLocalizer` (a `ParticleFilterLocalizer` with the learned model
-behind a `ScoreTap`, scoring every particle where it is: `MapFeatureCache` on the whole map's features,
-or crops and wide windows of the tiles in region trials) frame by frame with the runner's odometry
-increments: the filtering is the runner's. `write_global_init_report` / `write_kidnap_report` write
-JSON, a Markdown table and a plot; `write_search_bench` JSON and a Markdown table.
+Both experiments are runs of the runner: `runner.build_localizer` builds BEV-Patch-PF (with lost-track
+monitoring and recovery, `RecoveringLocalizer`, in the kidnap trials) scoring every particle where it
+is — `MapFeatureCache` on the whole map's features, or crops and wide windows of the tiles in region
+trials — and a `runner.RunStepper` steps it frame by frame with the log's odometry increments. The
+routes are `bevpf eval`'s selection (`evaluate.select_routes`). The files are written by
+`robustness_report`; the search-time benchmark is `search_bench`.
 
 Convention: errors in metres / degrees against the bag's ground truth (UTM, no alignment); frame indices
 are the log's.
@@ -35,12 +34,11 @@ are the log's.
 
 from __future__ import annotations
 
-import json
 import math
 import statistics
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,30 +47,18 @@ import torch
 
 from bevpf_core.config.schema import BevpfConfig, MapConfig
 from bevpf_core.data.dataset import Dataset, DatasetError, RecordingSpec, load_dataset
-from bevpf_core.data.frame import Frame
-from bevpf_core.filter.particle_filter import ParticleFilter
 from bevpf_core.geo.geomap import GeoMap
-from bevpf_core.localization.feature_cache import (
-    DEFAULT_TILE_CACHE_MB,
-    AerialFeatureCache,
-)
+from bevpf_core.localization.evaluate import select_routes
+from bevpf_core.localization.feature_cache import DEFAULT_TILE_CACHE_MB
 from bevpf_core.localization.global_init import (
     GlobalInitConfig,
-    MapFeatureCache,
     MapFeatures,
     MapFeatureTiles,
-    global_localize,
-    particles_from_modes,
     region_features,
-    relative_poses,
+    start_global,
 )
-from bevpf_core.localization.localizer import Estimate, odometry_increment
-from bevpf_core.localization.observation import LearnedObservationModel
-from bevpf_core.localization.recovery import (
-    RecoveringLocalizer,
-    RecoveryConfig,
-    ScoreTap,
-)
+from bevpf_core.localization.recovery import RecoveringLocalizer, RecoveryConfig
+from bevpf_core.localization.runner import FrameResult, RunSpec, RunStepper, build_localizer
 from bevpf_core.localization.search_region import SearchRegion
 from bevpf_core.networks.model import BevPatchNet
 
@@ -85,17 +71,13 @@ __all__ = [
     "KidnapTrial",
     "MapView",
     "RobustnessWorld",
-    "SearchBench",
-    "SearchTiming",
     "gps_like_region",
     "recovery_frame",
     "run_global_init",
     "run_kidnap",
-    "run_search_bench",
     "settle_frame",
-    "write_global_init_report",
-    "write_kidnap_report",
-    "write_search_bench",
+    "summarize_global_init",
+    "summarize_kidnap",
 ]
 
 DEFAULT_SPLITS: tuple[str, ...] = ("seen_test", "unseen_test")
@@ -122,21 +104,6 @@ class MapView:
     tiles: MapFeatureTiles
     features: MapFeatures | None
     device: str
-
-    def localizer(
-        self, config: BevpfConfig, recovery: RecoveryConfig, search: GlobalInitConfig, seed: int
-    ) -> RecoveringLocalizer:
-        """A fresh BEV-Patch-PF localizer with lost-track monitoring that scores every particle where it
-        is: on the whole map's features (`MapFeatureCache`) when the view has them, else on crops and,
-        for a spread cloud, wide windows of the tiles (`AerialFeatureCache(wide=tiles)`)."""
-        if self.features is not None:
-            cache: Any = MapFeatureCache(self.features, self.geomap)
-        else:
-            cache = AerialFeatureCache(self.net, self.geomap, device=self.device, wide=self.tiles)
-        tap = ScoreTap(LearnedObservationModel(self.net, self.geomap, device=self.device, cache=cache))
-        pf = ParticleFilter(config.filter, self.device, observation_model=tap)
-        generator = torch.Generator().manual_seed(int(seed))
-        return RecoveringLocalizer(pf, tap, generator, recovery, net=self.net, map_features=self.features, search=search)
 
 
 @dataclass
@@ -171,7 +138,7 @@ class RobustnessWorld:
         tile_cache_mb: float = DEFAULT_TILE_CACHE_MB,
         progress: bool = False,
     ) -> RobustnessWorld:
-        """Open a dataset, select routes (`Dataset.select`, as `bevpf eval`), encode their maps' features.
+        """Open a dataset, select routes (`evaluate.select_routes`, as `bevpf eval`), encode their maps' features.
 
         Args:
             manifest_path: `dataset.yaml` or its folder.
@@ -194,7 +161,7 @@ class RobustnessWorld:
         dataset = load_dataset(manifest_path)
         if splits is None:  # the conventional test splits the dataset has
             splits = [s for s in DEFAULT_SPLITS if s in dataset.splits()] or None
-        selected = dataset.select(splits, routes)
+        selected = select_routes(dataset, splits, routes)
         geomaps = dataset.open_maps(list(dict.fromkeys(r.map for r in selected)), map_config)
         search = GlobalInitConfig() if search is None else search
         views = {}
@@ -215,6 +182,27 @@ class RobustnessWorld:
     def view(self, route: RecordingSpec) -> MapView:
         """The map the route drives on."""
         return self.views[route.map]
+
+    def stepper(self, route: RecordingSpec, log: Any, config: BevpfConfig, seed: int, *,
+                recovery: bool) -> RunStepper:
+        """A `RunStepper` on the route's log with a fresh BEV-Patch-PF (`runner.build_localizer`) that
+        scores every particle where it is: on the whole map's features when the route's view has them,
+        else on crops and, for a spread cloud, wide windows of the tiles.
+
+        Args:
+            route: the route; log: its log (`open_log`).
+            config: the filter section is used, and with `recovery` the recovery and global_init sections.
+            seed: the filter's seed.
+            recovery: a `RecoveringLocalizer` (lost-track monitoring, `config.recovery.action`); else the
+                filter alone.
+        """
+        view = self.view(route)
+        spec = RunSpec(log_path=self.dataset.recording_path(route), method="bevpf", device=view.device,
+                       seed=int(seed), recovery=recovery)
+        tiles = view.tiles if view.features is None else None
+        localizer, _ = build_localizer(spec, config, view.geomap, view.net, map_features=view.features,
+                                       map_tiles=tiles)
+        return RunStepper(log, view.geomap, localizer)
 
     @property
     def map_encode_s(self) -> float:
@@ -239,12 +227,11 @@ class RobustnessWorld:
         return log, start, stop
 
 
-def _errors(geomap: GeoMap, estimate: Estimate, frame: Frame) -> tuple[float, float]:
-    """Position error (m) and absolute heading error (deg) of an estimate against the frame's ground truth."""
-    gt = np.asarray(frame.gt_pose_utm, dtype=np.float64)
-    gt_local = geomap.utm_to_local(gt[:2])
-    position = float(np.hypot(*(estimate.pose_local[:2] - gt_local)))
-    heading = abs(math.remainder(float(estimate.pose_local[2] - gt[2]), 2 * math.pi))
+def _errors(result: FrameResult) -> tuple[float, float]:
+    """Position error (m) and absolute heading error (deg) of a frame's estimate against its ground truth (UTM)."""
+    gt = np.asarray(result.gt_pose_utm, dtype=np.float64)
+    position = float(np.hypot(*(result.pose_utm[:2] - gt[:2])))
+    heading = abs(math.remainder(float(result.pose_utm[2] - gt[2]), 2 * math.pi))
     return position, math.degrees(heading)
 
 
@@ -303,7 +290,8 @@ class GlobalInitTrial:
         route, split: the route.
         start: the first frame used; ref_frame = start + K − 1 is the frame the modes are poses of.
         frames: K.
-        search_s: wall time of the search (the K frames' ground branch, correlation, refinement), seconds.
+        search_s: wall time of the search (the K frames read, their ground branch, correlation, refinement,
+            the particles drawn at the modes), seconds.
         top_mode_error_m: position error of the best mode (the search alone).
         mode_rank: index of the first mode within `success_m` of the truth, or None.
         num_modes: modes found.
@@ -368,7 +356,7 @@ def gps_like_region(truth_local_xy: np.ndarray, error_xy: np.ndarray, radius_m: 
 
 
 def _global_init_trial(
-    world: MapView,
+    world: RobustnessWorld,
     log: Any,
     route: RecordingSpec,
     start: int,
@@ -378,49 +366,42 @@ def _global_init_trial(
     search: GlobalInitConfig,
     prior_error_xy: np.ndarray | None,
 ) -> GlobalInitTrial:
-    localizer = world.localizer(config, RecoveryConfig(action="none"), search, spec.seed)
-    frames = [log[i] for i in range(start, start + k)]
-    ref = frames[-1]
-    gt_local = world.geomap.utm_to_local(np.asarray(ref.gt_pose_utm)[:2])
+    view = world.view(route)
+    stepper = world.stepper(route, log, config, spec.seed, recovery=False)
+    ref_frame = start + k - 1
+    gt_local = view.geomap.utm_to_local(np.asarray(log[ref_frame].gt_pose_utm)[:2])
     region = None
     if spec.region_radius_m is not None:
         assert prior_error_xy is not None
         region = gps_like_region(gt_local, prior_error_xy, spec.region_radius_m)
+    features = view.features if region is None else view.tiles
+    assert features is not None
     t0 = time.perf_counter()
-    bevs = [localizer.tap.model.observe(frame).bev for frame in frames]
-    T_ref_robot = relative_poses(np.stack([f.odom_pose for f in frames]))
-    if region is None:
-        result = global_localize(world.net, world.features, bevs, T_ref_robot, search)
-    else:
-        result = global_localize(world.net, world.tiles, bevs, T_ref_robot, search, region=region)
-    search_s = time.perf_counter() - t0
-    mode_errors = [float(np.hypot(*(m.pose_local[:2] - gt_local))) for m in result.modes]
+    result, found = start_global(stepper, view.net, features, search.model_copy(update={"frames": k}), start=start,
+                                 region=region)
+    assert result is not None and stepper.index == ref_frame
+    filter_s = result.timings_s["total"]  # the first update, at the reference frame
+    search_s = time.perf_counter() - t0 - filter_s
+    mode_errors = [float(np.hypot(*(m.pose_local[:2] - gt_local))) for m in found.modes]
     rank = next((i for i, e in enumerate(mode_errors) if e < spec.success_m), None)
-    num = search.num_particles or config.filter.num_particles
-    particles = particles_from_modes(
-        result.modes, num, search.sigma_xy_m, search.sigma_yaw_rad, localizer.generator,
-        temperature=search.mode_temperature, timestamp_s=ref.timestamp_s, device=world.device,
-    )
-    t0 = time.perf_counter()
-    estimate = localizer.start_from_particles(ref, particles)
-    after_k = _errors(world.geomap, estimate, ref)
+    after_k = _errors(result)
     errors = [after_k[0]]
-    previous = ref
-    for i in range(start + k, start + spec.horizon_frames):
-        frame = log[i]
-        estimate = localizer.step(frame, odometry_increment(previous.odom_pose, frame.odom_pose))
-        errors.append(_errors(world.geomap, estimate, frame)[0])
-        previous = frame
-    horizon = _errors(world.geomap, estimate, previous)
+    t0 = time.perf_counter()
+    while stepper.index < start + spec.horizon_frames - 1:
+        result = stepper.step()
+        assert result is not None
+        errors.append(_errors(result)[0])
+    filter_s += time.perf_counter() - t0
+    horizon = _errors(result)
     inside = True if region is None else bool(region.contains(torch.as_tensor(gt_local, dtype=torch.float64)))
     return GlobalInitTrial(
-        route=route.name, split=route.split, start=start, frames=k, ref_frame=start + k - 1, search_s=search_s,
-        top_mode_error_m=mode_errors[0], mode_rank=rank, num_modes=len(result.modes),
+        route=route.name, split=route.split, start=start, frames=k, ref_frame=ref_frame, search_s=search_s,
+        top_mode_error_m=mode_errors[0], mode_rank=rank, num_modes=len(found.modes),
         error_after_k_m=after_k[0], heading_error_after_k_deg=after_k[1],
         error_horizon_m=horizon[0], heading_error_horizon_deg=horizon[1],
-        errors_m=errors, filter_s=time.perf_counter() - t0,
+        errors_m=errors, filter_s=filter_s,
         region=None if region is None else region.to_dict(), truth_in_region=inside,
-        searched_km2=result.searched_km2, tiles_encoded=result.tiles_encoded,
+        searched_km2=found.searched_km2, tiles_encoded=found.tiles_encoded,
     )
 
 
@@ -468,7 +449,7 @@ def run_global_init(
                 plan += [(route, start, k, error) for k in spec.frame_counts]
         for route, start, k, error in tqdm(plan, desc="global init", unit="trial", disable=not progress):
             trials.append(
-                _global_init_trial(world.view(route), logs[route.name], route, start, k, spec, config, search, error)
+                _global_init_trial(world, logs[route.name], route, start, k, spec, config, search, error)
             )
     finally:
         for log in logs.values():
@@ -623,23 +604,23 @@ def recovery_frame(errors_m: Sequence[float], after: int, within: int, hold: int
     return None
 
 
-def _jump(geomap: GeoMap, pose_local: np.ndarray, distance_m: float, rng: np.random.Generator) -> np.ndarray:
+def _jump(geomap: GeoMap, pose_utm: np.ndarray, distance_m: float, rng: np.random.Generator) -> np.ndarray:
     """A displacement of `distance_m` in a random direction that keeps the pose on the map (20 m margin)
     when one of 32 draws does; the last draw otherwise."""
     west, south, east, north = geomap.bounds_utm
-    lo = geomap.utm_to_local(np.array([west, south])) + 20.0
-    hi = geomap.utm_to_local(np.array([east, north])) - 20.0
+    lo = np.array([west, south]) + 20.0
+    hi = np.array([east, north]) - 20.0
     for _ in range(32):
         angle = rng.uniform(0.0, 2.0 * math.pi)
         offset = distance_m * np.array([math.cos(angle), math.sin(angle)])
-        target = pose_local[:2] + offset
+        target = pose_utm[:2] + offset
         if np.all(target >= lo) and np.all(target <= hi):
             break
     return offset
 
 
 def _kidnap_trial(
-    world: MapView,
+    world: RobustnessWorld,
     log: Any,
     route: RecordingSpec,
     route_index: int,
@@ -651,7 +632,10 @@ def _kidnap_trial(
     search: GlobalInitConfig,
 ) -> KidnapTrial:
     arm = recovery if recovery_on else recovery.model_copy(update={"action": "none"})
-    localizer = world.localizer(config, arm, search, spec.seed)
+    arm_config = config.model_copy(update={"recovery": arm, "global_init": search})
+    stepper = world.stepper(route, log, arm_config, spec.seed, recovery=True)
+    localizer = stepper.localizer
+    assert isinstance(localizer, RecoveringLocalizer)
     first = kidnap - spec.track_frames
     last = min(kidnap + spec.recover_within + spec.hold_frames, len(log))
     rng = np.random.default_rng([spec.seed, route_index, kidnap])
@@ -661,25 +645,16 @@ def _kidnap_trial(
     jump = np.zeros(2)
     error_before = math.nan
     kidnap_events = 0
-    previous: Frame | None = None
     for i in range(first, last):
-        frame = log[i]
-        if previous is None:
-            gt = np.asarray(frame.gt_pose_utm, dtype=np.float64)
-            estimate = localizer.start(frame, np.array([*world.geomap.utm_to_local(gt[:2]), gt[2]]))
-        else:
-            estimate = localizer.step(frame, odometry_increment(previous.odom_pose, frame.odom_pose))
-        previous = frame
-        errors.append(_errors(world.geomap, estimate, frame)[0])
-        timestamps.append(float(frame.timestamp_s))
+        result = stepper.start(i, np.asarray(log[i].gt_pose_utm, dtype=np.float64)) if i == first else stepper.step()
+        assert result is not None
+        errors.append(_errors(result)[0])
+        timestamps.append(result.timestamp_s)
         walls.append(time.perf_counter())
         if i == kidnap:
             # The teleport: every particle moves by the same offset (the robot stays where the images are).
-            assert localizer.state is not None
-            particles = localizer.state.particles
-            jump = _jump(world.geomap, estimate.pose_local, spec.jump_m, rng)
-            offset = torch.tensor([jump[0], jump[1], 0.0], dtype=particles.poses.dtype, device=particles.device)
-            localizer.state = replace(localizer.state, particles=replace(particles, poses=particles.poses + offset))
+            jump = _jump(world.view(route).geomap, result.pose_utm, spec.jump_m, rng)
+            localizer.shift_particles(jump)
             error_before = errors[-1]
             kidnap_events = len(localizer.events)
     at = kidnap - first
@@ -738,7 +713,7 @@ def run_kidnap(
                 plan += [(route, index, kidnap, on) for on in (True, False)]
         for route, index, kidnap, on in tqdm(plan, desc="kidnap", unit="trial", disable=not progress):
             trials.append(
-                _kidnap_trial(world.view(route), logs[route.name], route, index, kidnap, on, spec, config, recovery, search)
+                _kidnap_trial(world, logs[route.name], route, index, kidnap, on, spec, config, recovery, search)
             )
     finally:
         for log in logs.values():
@@ -774,401 +749,3 @@ def summarize_kidnap(trials: Sequence[KidnapTrial]) -> list[dict[str, Any]]:
                 "median_search_s": _median([e["search_s"] for t in group for e in t.events if e["action"] != "none"]),
             })
     return rows
-
-
-# ---------------------------------------------------------------------------------------- search time
-
-
-@dataclass(frozen=True)
-class SearchTiming:
-    """One place of the search-time benchmark: the first search there, then its repeat.
-
-    Attributes:
-        center_local_xy: (x, y) map-local centre of the disc searched.
-        searched_km2: area of the positions searched, km².
-        tiles_encoded: map tiles the first search encoded.
-        cold_s, cold_cpu_s: wall and process CPU seconds of the first search (BEVs given; tiles encoded).
-        warm_s, warm_cpu_s: the same for the repeat (every tile from the cache).
-        stages_s: the first search's `GlobalInitResult.timings_s` (features, correlation, refine, total).
-    """
-
-    center_local_xy: tuple[float, float]
-    searched_km2: float
-    tiles_encoded: int
-    cold_s: float
-    cold_cpu_s: float
-    warm_s: float
-    warm_cpu_s: float
-    stages_s: dict[str, float]
-
-
-@dataclass(frozen=True)
-class SearchBench:
-    """The search-time benchmark's outcome (`run_search_bench`).
-
-    Attributes:
-        map_path: the map searched.
-        map_km2: its area.
-        radius_m: the discs' radius.
-        frames: K, frames per search.
-        threads: torch CPU threads.
-        search: the search's configuration.
-        tile_cache_mb: the tiles' byte budget.
-        places: one `SearchTiming` per place.
-        rss_before_mb, peak_rss_mb: the process's peak resident set before the first search (network,
-            map opened, BEVs) and at the end, MiB.
-        load_avg: the 1-minute load average before and after (other work on the machine slows the wall times).
-    """
-
-    map_path: str
-    map_km2: float
-    radius_m: float
-    frames: int
-    threads: int
-    search: GlobalInitConfig
-    tile_cache_mb: float
-    places: list[SearchTiming]
-    rss_before_mb: float
-    peak_rss_mb: float
-    load_avg: tuple[float, float]
-
-    @property
-    def summary(self) -> dict[str, float]:
-        """Medians over the places: cold / warm wall and CPU seconds, and those per km² searched."""
-        def per_km2(key: str) -> float:
-            return _median([getattr(t, key) / t.searched_km2 for t in self.places])
-
-        def median(key: str) -> float:
-            return _median([getattr(t, key) for t in self.places])
-
-        keys = ("cold_s", "cold_cpu_s", "warm_s", "warm_cpu_s")
-        return {
-            "searched_km2": median("searched_km2"),
-            "tiles_encoded": median("tiles_encoded"),
-            **{key: median(key) for key in keys},
-            **{f"{key}_per_km2": per_km2(key) for key in keys},
-        }
-
-
-def _bench_places(geomap: GeoMap, radius_m: float, count: int) -> list[np.ndarray]:
-    """`count` disc centres on the map: its centre, then evenly round a ring half-way to its edge
-    (discs apart when the map is large enough), each at least `radius_m` inside the map."""
-    height, width = geomap.shape
-    half = np.array([width, height], dtype=np.float64) * geomap.res_m_per_px / 2
-    inner = np.maximum(half - radius_m, 0.0)
-    ring = inner / 2
-    places = [np.zeros(2)]
-    for i in range(count - 1):
-        angle = 2 * math.pi * i / max(count - 1, 1)
-        places.append(np.clip(ring * np.array([math.cos(angle), math.sin(angle)]), -inner, inner))
-    return places
-
-
-def _peak_rss_mb() -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
-
-
-def run_search_bench(
-    net: BevPatchNet,
-    geomap: GeoMap,
-    frames: Sequence[Frame],
-    *,
-    radius_m: float = 500.0,
-    places: int = 3,
-    search: GlobalInitConfig | None = None,
-    device: str = "cpu",
-    tile_cache_mb: float = DEFAULT_TILE_CACHE_MB,
-    map_path: str = "",
-    progress: bool = False,
-) -> SearchBench:
-    """Time region searches on a map: at each of `places` discs of `radius_m`, the first search (its
-    tiles encoded) and its repeat (the tiles cached), from the BEVs of `frames` (K frames joined by their
-    odometry; the scores do not depend on the map matching them, so any recording times any map).
-
-    Args:
-        net: the network.
-        geomap: the map searched (e.g. `bevpf_core.geo.bench_map.write_bench_map`'s 100 km²).
-        frames: the K frames of one search (a recording's, any map).
-        radius_m: the discs' radius.
-        places: discs searched (`_bench_places`: the centre, then round a ring).
-        search: the search's configuration; default `GlobalInitConfig()`.
-        device: where the network runs.
-        tile_cache_mb: the tiles' byte budget (`MapFeatureTiles`).
-        map_path: recorded in the result.
-        progress: a tqdm bar over the places.
-
-    Returns:
-        The `SearchBench`.
-    """
-    import os
-
-    from tqdm import tqdm
-
-    search = GlobalInitConfig() if search is None else search
-    model = LearnedObservationModel(net.eval(), geomap, device=device)
-    bevs = [model.observe(frame).bev for frame in frames]
-    T_ref_robot = relative_poses(np.stack([np.asarray(f.odom_pose, dtype=np.float64) for f in frames]))
-    tiles = MapFeatureTiles(net, geomap, device=device, tile_px=search.tile_px, overlap_px=search.overlap_px,
-                            cache_mb=tile_cache_mb)
-    rss_before, load_before = _peak_rss_mb(), os.getloadavg()[0]
-    timings = []
-    for center in tqdm(_bench_places(geomap, radius_m, places), desc="search time", unit="place", disable=not progress):
-        region = SearchRegion.disc(center, radius_m)
-        runs = []
-        for _ in range(2):  # the first search here, then its repeat
-            wall, cpu = time.perf_counter(), time.process_time()
-            result = global_localize(net, tiles, bevs, T_ref_robot, search, region=region)
-            runs.append((time.perf_counter() - wall, time.process_time() - cpu, result))
-        (cold_s, cold_cpu, first), (warm_s, warm_cpu, _) = runs
-        timings.append(SearchTiming(
-            center_local_xy=(float(center[0]), float(center[1])), searched_km2=first.searched_km2,
-            tiles_encoded=first.tiles_encoded, cold_s=cold_s, cold_cpu_s=cold_cpu, warm_s=warm_s, warm_cpu_s=warm_cpu,
-            stages_s=dict(first.timings_s),
-        ))
-    height, width = geomap.shape
-    return SearchBench(
-        map_path=map_path, map_km2=height * width * geomap.res_m_per_px**2 / 1e6, radius_m=float(radius_m),
-        frames=len(frames), threads=torch.get_num_threads(), search=search, tile_cache_mb=float(tile_cache_mb),
-        places=timings, rss_before_mb=rss_before, peak_rss_mb=_peak_rss_mb(),
-        load_avg=(load_before, os.getloadavg()[0]),
-    )
-
-
-def write_search_bench(bench: SearchBench, out_dir: Path | str, *, command: str = "") -> dict[str, Path]:
-    """Write ``search_bench.json`` (everything) and ``search_bench.md`` (per place and the medians).
-    Returns the paths by file name."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    summary = bench.summary
-    data = {"command": command, **asdict(bench), "search": bench.search.model_dump(mode="json"), "summary": summary}
-    written = {"search_bench.json": _write_json(out / "search_bench.json", data)}
-    lines = [
-        f"# Global search in a {bench.radius_m:g} m-radius region of a {bench.map_km2:.3g} km² map",
-        "",
-        f"Map `{bench.map_path}`; {bench.frames} frame(s) per search; {bench.search.yaw_bins} heading bins, "
-        f"search stride {bench.search.search_stride}, top {bench.search.top_k} modes; torch threads {bench.threads}; "
-        f"tile cache {bench.tile_cache_mb:g} MiB. 'First' is the first search at a place (its map tiles encoded), "
-        "'repeat' the same search again (the tiles from the cache, as when the operator searches again). CPU s is "
-        "the process's CPU time: what a quiet machine's wall time would be on one thread; the wall times ran "
-        f"at a load average of {bench.load_avg[0]:.1f} → {bench.load_avg[1]:.1f}.",
-        "",
-        "| place (map-local m) | km² searched | tiles encoded | first: wall s | CPU s | s / km² (wall) "
-        "| repeat: wall s | CPU s | features / correlation / refine s (first) |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for t in bench.places:
-        stages = " / ".join(f"{t.stages_s[k]:.2f}" for k in ("features", "correlation", "refine"))
-        lines.append(
-            f"| ({t.center_local_xy[0]:.0f}, {t.center_local_xy[1]:.0f}) | {t.searched_km2:.3f} | {t.tiles_encoded} "
-            f"| {t.cold_s:.2f} | {t.cold_cpu_s:.2f} | {t.cold_s / t.searched_km2:.2f} | {t.warm_s:.2f} "
-            f"| {t.warm_cpu_s:.2f} | {stages} |"
-        )
-    lines += [
-        "",
-        f"Median: first search {summary['cold_s']:.2f} s wall ({summary['cold_s_per_km2']:.2f} s/km²), "
-        f"{summary['cold_cpu_s']:.2f} s CPU ({summary['cold_cpu_s_per_km2']:.2f} s/km²); "
-        f"repeat {summary['warm_s']:.2f} s wall, {summary['warm_cpu_s']:.2f} s CPU. "
-        f"Peak resident set {bench.peak_rss_mb:.0f} MiB "
-        f"({bench.rss_before_mb:.0f} MiB before the first search).",
-    ]
-    if command:
-        lines += ["", f"Command: `{command}`"]
-    md = out / "search_bench.md"
-    md.write_text("\n".join(lines) + "\n")
-    written["search_bench.md"] = md
-    return written
-
-
-# ---------------------------------------------------------------------------------------- reports
-
-
-def _fmt(value: Any, digits: int = 2) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "–"
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
-def _pct(value: float) -> str:
-    return f"{100 * value:.0f} %"
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> Path:
-    def default(obj: Any) -> Any:
-        if isinstance(obj, np.ndarray):
-            return obj.tolist()
-        if isinstance(obj, (np.floating, np.integer)):
-            return obj.item()
-        if isinstance(obj, Path):
-            return str(obj)
-        raise TypeError(f"not JSON-serialisable: {type(obj).__name__}")
-
-    path.write_text(json.dumps(data, indent=2, default=default, allow_nan=True) + "\n")
-    return path
-
-
-def write_global_init_report(report: GlobalInitReport, out_dir: Path | str, *, command: str = "",
-                             plot: bool = True) -> dict[str, Path]:
-    """Write ``global_init.json`` (spec, configs, trials, summary), ``global_init.md`` (the table) and
-    ``global_init.png`` (error vs frame after the search, per K). Returns the paths by file name."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    spec = report.spec
-    data = {
-        "command": command,
-        "spec": asdict(spec),
-        "search": report.search.model_dump(mode="json"),
-        "map_encode_s": report.map_encode_s,
-        "threads": report.threads,
-        "summary": report.summary,
-        "trials": [asdict(t) for t in report.trials],
-    }
-    written = {"global_init.json": _write_json(out / "global_init.json", data)}
-    if spec.region_radius_m is None:
-        where = (f"the whole map; map features encoded in {report.map_encode_s:.1f} s")
-    else:
-        tiles = sum(t.tiles_encoded for t in report.trials)
-        where = (f"a {spec.region_radius_m:g} m disc: the 3σ disc of a GPS-like fix drawn around the truth with "
-                 f"σ = {spec.region_radius_m / 3:.0f} m per start (not centred on the truth: it held the truth in "
-                 f"{sum(t.truth_in_region for t in report.trials)} of {len(report.trials)} trials); {tiles} map tiles "
-                 f"encoded ({report.map_encode_s:.1f} s) as the searches needed them, kept for later trials (search s "
-                 "includes them)")
-    lines = [
-        f"# Global initialisation (no start pose): localised = error < {spec.success_m:g} m",
-        "",
-        f"{len(report.trials)} trials; searched: {where}; "
-        f"{report.search.yaw_bins} heading bins, search stride {report.search.search_stride}, "
-        f"top {report.search.top_k} modes; torch threads {report.threads}.",
-        "",
-        "At frame K the filter's estimate is the weighted mean of a cloud still spread over the modes; the "
-        "search's best mode is the estimate to read there. 'Settle' counts the frames after frame K until "
-        "the mean stays within the radius.",
-        "",
-        f"| split | K frames | trials | search: best mode < {spec.success_m:g} m | truth among the modes "
-        f"| filter mean < {spec.success_m:g} m at frame K | at frame {spec.horizon_frames} | settle (frames, median) "
-        f"| median error at frame {spec.horizon_frames} (m) | search s (median) | km² searched (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in report.summary:
-        lines.append(
-            f"| {r['split']} | {r['frames']} | {r['trials']} | {_pct(r['top_mode_within'])} | {_pct(r['any_mode_within'])} "
-            f"| {_pct(r['within_after_k'])} | {_pct(r['within_horizon'])} | {_fmt(r['median_settle_frames'], 0)} "
-            f"| {_fmt(r['median_error_horizon_m'])} | {_fmt(r['median_search_s'], 1)} "
-            f"| {_fmt(r['median_searched_km2'], 2)} |"
-        )
-    if command:
-        lines += ["", f"Command: `{command}`"]
-    md = out / "global_init.md"
-    md.write_text("\n".join(lines) + "\n")
-    written["global_init.md"] = md
-    if plot and report.trials:
-        written["global_init.png"] = _plot_global_init(report, out / "global_init.png")
-    return written
-
-
-def write_kidnap_report(report: KidnapReport, out_dir: Path | str, *, command: str = "",
-                        plot: bool = True) -> dict[str, Path]:
-    """Write ``kidnap.json`` (spec, configs, trials, summary), ``kidnap.md`` (the table) and
-    ``kidnap.png`` (error vs frame around the kidnap, recovery on and off). Returns the paths by name."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    spec = report.spec
-    data = {
-        "command": command,
-        "spec": asdict(spec),
-        "recovery": report.recovery.model_dump(mode="json"),
-        "search": report.search.model_dump(mode="json"),
-        "map_encode_s": report.map_encode_s,
-        "threads": report.threads,
-        "summary": report.summary,
-        "trials": [asdict(t) for t in report.trials],
-    }
-    written = {"kidnap.json": _write_json(out / "kidnap.json", data)}
-    lines = [
-        f"# Kidnap: the particles jump {spec.jump_m:g} m after {spec.track_frames} tracked frames; "
-        f"recovered = error < {spec.success_m:g} m for {spec.hold_frames} frames within {spec.recover_within} frames",
-        "",
-        f"{len(report.trials)} trials; recovery action '{report.recovery.action}'"
-        + (f" within {report.recovery.search_radius_m:g} m" if report.recovery.search_radius_m else "")
-        + f", {report.recovery.reinject_frac:.0%} of the particles re-injected; torch threads {report.threads}.",
-        "",
-        "| split | recovery | trials | recovered | frames to recover (median) | log s | wall s "
-        "| lost detected | detection delay (frames) | false alarms | search s (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in report.summary:
-        lines.append(
-            f"| {r['split']} | {r['recovery']} | {r['trials']} | {_pct(r['recovered'])} "
-            f"| {_fmt(r['median_recover_frames'], 0)} "
-            f"| {_fmt(r['median_recover_log_s'], 1)} | {_fmt(r['median_recover_wall_s'], 1)} | {_pct(r['detected'])} "
-            f"| {_fmt(r['median_detect_frames'], 0)} | {r['false_alarms']} | {_fmt(r['median_search_s'], 1)} |"
-        )
-    if command:
-        lines += ["", f"Command: `{command}`"]
-    md = out / "kidnap.md"
-    md.write_text("\n".join(lines) + "\n")
-    written["kidnap.md"] = md
-    if plot and report.trials:
-        written["kidnap.png"] = _plot_kidnap(report, out / "kidnap.png")
-    return written
-
-
-def _plot_global_init(report: GlobalInitReport, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    spec = report.spec
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for j, k in enumerate(spec.frame_counts):
-        colour = colours[j % len(colours)]
-        for n, t in enumerate(t for t in report.trials if t.frames == k):
-            x = np.arange(t.ref_frame - t.start, t.ref_frame - t.start + len(t.errors_m))
-            ax.plot(x, np.maximum(t.errors_m, 1e-2), color=colour, lw=0.8, alpha=0.6, label=f"K = {k}" if n == 0 else None)
-    ax.axhline(spec.success_m, color="k", ls="--", lw=0.8)
-    ax.set_yscale("log")
-    ax.set_xlabel("frames since the first frame of the search")
-    ax.set_ylabel("position error (m)")
-    ax.set_title(f"Global initialisation: error after the search from K frames ({len(report.trials)} trials)")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-def _plot_kidnap(report: KidnapReport, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    spec = report.spec
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for on, colour in ((True, "tab:blue"), (False, "tab:red")):
-        group = [t for t in report.trials if t.recovery == on]
-        for n, t in enumerate(group):
-            x = np.arange(len(t.errors_m)) - (t.kidnap_frame - t.first_frame)
-            label = (f"recovery on ({sum(g.recovered for g in group)}/{len(group)} recovered)" if on
-                     else f"recovery off ({sum(g.recovered for g in group)}/{len(group)})") if n == 0 else None
-            ax.plot(x, np.maximum(t.errors_m, 1e-2), color=colour, lw=0.8, alpha=0.6, label=label)
-            for e in t.events:
-                if e["action"] != "none" and e["frame_index"] >= t.kidnap_frame:
-                    ax.plot(e["frame_index"] - t.kidnap_frame, t.errors_m[e["frame_index"] - t.first_frame], "v",
-                            color=colour, ms=4)
-    ax.axhline(spec.success_m, color="k", ls="--", lw=0.8)
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_yscale("log")
-    ax.set_xlabel("frames since the kidnap (▼ recovery)")
-    ax.set_ylabel("position error (m)")
-    ax.set_title(f"Kidnap: {spec.jump_m:g} m jump of the particles")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path

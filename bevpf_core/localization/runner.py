@@ -39,7 +39,7 @@ from bevpf_core.filter.particle_filter import ParticleFilter, StepInfo
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.geometry import se2
-from bevpf_core.localization.feature_cache import CachePolicy, CacheStats
+from bevpf_core.localization.feature_cache import AerialFeatureCache, CachePolicy, CacheStats
 from bevpf_core.localization.localizer import (
     TIMING_KEYS,
     Estimate,
@@ -52,16 +52,19 @@ __all__ = [
     "CSV_COLUMNS",
     "METHODS",
     "FrameResult",
+    "INFERENCE_MODEL_KEYS",
     "RunSpec",
     "RunStepper",
     "RunSummary",
     "StepperCheckpoint",
     "TrajectoryCsvWriter",
     "build_localizer",
+    "load_network",
     "localize",
     "parse_init",
     "resolve_init_pose",
     "run_localization",
+    "with_inference_settings",
 ]
 
 Method = Literal["bevpf", "dead_reckoning", "retrieval", "gps"]
@@ -558,8 +561,58 @@ def _open_map(config: BevpfConfig, log: Log) -> GeoMap:
     return geomap
 
 
+INFERENCE_MODEL_KEYS = ("score_normalization", "score_memory_budget_mib")
+"""The keys of the config's model section that apply to a loaded network: the rest is its checkpoint's."""
+
+
+def with_inference_settings(net: Any, config: BevpfConfig) -> BevpfConfig:
+    """Give a loaded network the config's inference-only model settings (`INFERENCE_MODEL_KEYS`).
+
+    The architecture is the checkpoint's: every other key of `config.model` is ignored.
+
+    Args:
+        net: the network (`BevPatchNet`); its `config` is replaced.
+        config: the run's config.
+
+    Returns:
+        `config` with the network's model section.
+    """
+    net.config = net.config.model_copy(update={key: getattr(config.model, key) for key in INFERENCE_MODEL_KEYS})
+    return config.model_copy(update={"model": net.config})
+
+
+def load_network(model_path: Path | str, config: BevpfConfig, device: str = "cpu") -> tuple[Any, BevpfConfig]:
+    """Load a checkpoint (training state or weights export) to run with `config`: the architecture is
+    the checkpoint's, the config's inference-only settings apply (`with_inference_settings`).
+
+    Args:
+        model_path: the checkpoint.
+        config: the run's config.
+        device: where the network runs.
+
+    Returns:
+        The network (`BevPatchNet`, eval mode) and `config` with its model section.
+
+    Raises:
+        FileNotFoundError: no such checkpoint. CheckpointError: not a bevpf checkpoint.
+    """
+    from bevpf_core.training.checkpoint import load_checkpoint
+
+    path = Path(model_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--model {path}: no such checkpoint")
+    net, _ = load_checkpoint(path, device)
+    return net.eval(), with_inference_settings(net, config)
+
+
 def build_localizer(
-    spec: RunSpec, config: BevpfConfig, geomap: GeoMap, net: Any | None, *, map_features: Any | None = None
+    spec: RunSpec,
+    config: BevpfConfig,
+    geomap: GeoMap,
+    net: Any | None,
+    *,
+    map_features: Any | None = None,
+    map_tiles: Any | None = None,
 ) -> tuple[Localizer, Any]:
     """The localizer of a run and its observation model (None for the non-filter methods).
 
@@ -571,6 +624,13 @@ def build_localizer(
         map_features: the whole map's aerial features (`global_init.encode_map_features`); when given,
             BEV-Patch-PF scores every particle on them instead of on a crop around the cloud (needed
             while the cloud spans far-apart modes: global initialisation, recovery).
+        map_tiles: the map's `global_init.MapFeatureTiles` (not with `map_features`); when given,
+            BEV-Patch-PF scores on crops as usual and a cloud too spread for one crop on wide windows
+            of these tiles (`AerialFeatureCache(wide=map_tiles)`): global initialisation in a region.
+
+    Raises:
+        ValueError: an unknown method, no network for a network method, global initialisation or
+            recovery asked of the retrieval PF, or both `map_features` and `map_tiles`.
     """
     from bevpf_core.localization.baselines import (
         DeadReckoningLocalizer,
@@ -594,11 +654,15 @@ def build_localizer(
         model = RetrievalObservationModel(net, geomap, device=spec.device, cache_policy=spec.aerial_cache)
         pf = ParticleFilter(config.filter, spec.device, observation_model=model)
         return ParticleFilterLocalizer(pf, model, generator), model
-    cache = None
+    cache: Any = None
+    if map_features is not None and map_tiles is not None:
+        raise ValueError("build_localizer: give the whole map's features or its tiles, not both")
     if map_features is not None:
         from bevpf_core.localization.global_init import MapFeatureCache
 
         cache = MapFeatureCache(map_features, geomap)
+    elif map_tiles is not None:
+        cache = AerialFeatureCache(net, geomap, device=spec.device, policy=spec.aerial_cache, wide=map_tiles)
     model = LearnedObservationModel(net, geomap, device=spec.device, cache=cache, cache_policy=spec.aerial_cache)
     if not spec.recovery:
         pf = ParticleFilter(config.filter, spec.device, observation_model=model)
@@ -652,7 +716,7 @@ def localize(
     from bevpf_core.data.loginfo import open_log
     from bevpf_core.evaluation.metrics import ate
     from bevpf_core.evaluation.trajectory import Trajectory
-    from bevpf_core.filter.dead_reckoning import dead_reckoning
+    from bevpf_core.filter.dead_reckoning import dead_reckoning_utm
 
     log_path = Path(spec.log_path)
     if not log_path.exists():
@@ -667,17 +731,9 @@ def localize(
         if not Path(spec.model_path).is_file():
             raise FileNotFoundError(f"--model {spec.model_path}: no such checkpoint")
         if net is None:
-            from bevpf_core.training.checkpoint import load_checkpoint
-
-            net, _ = load_checkpoint(spec.model_path, spec.device)
-        # Inference-only settings of the config's model section apply; the architecture is the checkpoint's.
-        net.config = net.config.model_copy(
-            update={
-                "score_normalization": config.model.score_normalization,
-                "score_memory_budget_mib": config.model.score_memory_budget_mib,
-            }
-        )
-        config = config.model_copy(update={"model": net.config})
+            net, config = load_network(spec.model_path, config, spec.device)
+        else:
+            config = with_inference_settings(net, config)
 
     # Odometry- and GPS-only methods read no images: logs without a depth stream are fine for them.
     log = open_log(log_path, config.source, require_depth=spec.method in ("bevpf", "retrieval"))
@@ -747,14 +803,12 @@ def localize(
     frames_gt = [r for r in results if r.gt_pose_utm is not None]
     ground_truth = trajectory(frames_gt, np.stack([r.gt_pose_utm for r in frames_gt])) if frames_gt else None
     # Dead reckoning from the start pose at the first frame, at the frames that have an estimate
-    # (a method may skip frames: GPS without a fix). Rotation about the start, then the UTM offset in float64.
+    # (a method may skip frames: GPS without a fix).
     # A global start has no start pose: dead reckoning then starts from the ground truth where there is one.
     dr_start = init_pose if init_pose is not None else first_frame.gt_pose_utm
     dead = None
     if dr_start is not None:
-        odom = torch.as_tensor(np.stack([first_frame.odom_pose, *(r.odom_pose for r in results)]))
-        dr_utm = dead_reckoning(odom, torch.as_tensor(np.array([0.0, 0.0, dr_start[2]]))).numpy()[1:]
-        dr_utm[:, :2] += np.asarray(dr_start[:2], dtype=np.float64)
+        dr_utm = dead_reckoning_utm(dr_start, first_frame.odom_pose, np.stack([r.odom_pose for r in results]))
         dead = trajectory(results, dr_utm)
     ate_est = ate(estimate, ground_truth) if ground_truth is not None and len(ground_truth) >= 2 else None
     ate_dr = ate(dead, ground_truth) if ate_est is not None and dead is not None else None

@@ -7,8 +7,15 @@ import json
 
 import pytest
 import torch
+import yaml
 
 from app import cli
+from bevpf_core.config import BevpfConfig
+from bevpf_core.data.dataset import DatasetError, load_dataset
+from bevpf_core.localization.evaluate import select_routes
+from bevpf_core.localization.robustness import RobustnessWorld
+from bevpf_core.localization.runner import load_network
+from bevpf_core.training.checkpoint import load_checkpoint
 from tests.worlds import save_weights_checkpoint, small_world
 
 
@@ -122,3 +129,42 @@ def test_missing_inputs_and_unknown_routes(world, checkpoint, tmp_path, capsys):
     assert "each recording is read with its own source config" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["robustness", "teleport", "--manifest", manifest, "--model", str(checkpoint), "--out", "x"])
+
+
+def test_routes_lie_in_the_splits_as_in_bevpf_eval(world, checkpoint, tmp_path, capsys):
+    """--routes narrows --splits and must lie in them: `evaluate.select_routes`, the selection of `bevpf eval`."""
+    manifest = world / "two_splits.yaml"
+    manifest.write_text(yaml.safe_dump({
+        "format_version": 1, "name": "two_splits", "maps": {"aerial": {"path": "aerial.tif"}},
+        "recordings": [{"name": name, "path": "bags/route_00", "map": "aerial", "split": split}
+                       for name, split in (("route_00", "train"), ("again", "seen_test"))],
+    }))
+    dataset = load_dataset(manifest)
+    with pytest.raises(DatasetError, match="not in the selected splits") as refused:
+        select_routes(dataset, ["seen_test"], ["route_00"])
+    args = ["robustness", "kidnap", "--manifest", str(manifest), "--model", str(checkpoint), "--out", str(tmp_path)]
+    assert cli.main([*args, "--splits", "seen_test", "--routes", "route_00"]) == 2
+    assert str(refused.value) in capsys.readouterr().err
+    # Without --splits: the test splits the dataset has (seen_test here), and a train route lies outside them.
+    assert cli.main([*args, "--routes", "route_00"]) == 2
+    assert str(refused.value) in capsys.readouterr().err
+    net, _ = load_network(checkpoint, BevpfConfig())
+    both = ["train", "seen_test"]
+    for splits, routes, names in ((both, ["again"], ["again"]), (both, None, ["route_00", "again"]), (None, None, ["again"])):
+        expected = select_routes(dataset, ["seen_test"] if splits is None else splits, routes)
+        opened = RobustnessWorld.open(manifest, net, splits=splits, routes=routes, whole_maps=False)
+        assert [r.name for r in opened.routes] == [r.name for r in expected] == names
+
+
+def test_the_network_runs_with_the_configs_inference_settings(checkpoint):
+    """`runner.load_network` (`bevpf run`, `bevpf robustness`): the architecture is the checkpoint's, the
+    config's inference-only model settings apply."""
+    stored = load_checkpoint(checkpoint)[0].config
+    other = "grid_cells" if stored.score_normalization == "valid_cells" else "valid_cells"
+    config = BevpfConfig.model_validate({"model": {"score_normalization": other, "score_memory_budget_mib": 64.0,
+                                                   "bev_cells": 2 * stored.bev_cells}})
+    net, resolved = load_network(checkpoint, config)
+    assert net.config.score_normalization == other and net.config.score_memory_budget_mib == 64.0
+    assert net.config.bev_cells == stored.bev_cells and resolved.model == net.config and not net.training
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        load_network(checkpoint.with_name("none.pt"), config)

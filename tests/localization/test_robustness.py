@@ -1,6 +1,6 @@
 """The robustness experiments' bookkeeping: when a trial counts as recovered or settled, and the summaries
 (the experiments themselves run end to end in tests/app/test_cli_robustness.py); global initialisation
-in GPS-like regions and the search-time benchmark on the test world."""
+in GPS-like regions, the kidnap's move of the particles and the search-time benchmark on the test world."""
 
 from __future__ import annotations
 
@@ -22,13 +22,12 @@ from bevpf_core.localization.robustness import (
     gps_like_region,
     recovery_frame,
     run_global_init,
-    run_search_bench,
     settle_frame,
     summarize_global_init,
     summarize_kidnap,
-    write_global_init_report,
-    write_search_bench,
 )
+from bevpf_core.localization.robustness_report import write_global_init_report
+from bevpf_core.localization.search_bench import run_search_bench, write_search_bench
 
 
 def test_recovery_frame_needs_the_error_to_hold_below_the_radius():
@@ -154,6 +153,23 @@ def test_global_init_in_regions_encodes_only_their_tiles(region_world, tiny_net,
     assert "| km² searched (median) |" in text
     data = json.loads(written["global_init.json"].read_text())
     assert data["spec"]["region_radius_m"] == 40.0 and data["trials"][0]["region"]["kind"] == "disc"
+
+
+def test_a_kidnap_moves_every_particle_by_the_offset(region_world, world_log):
+    route = region_world.routes[0]
+    config = BevpfConfig.model_validate({"filter": {"num_particles": 32}})
+    stepper = region_world.stepper(route, world_log, config, 0, recovery=False)
+    localizer = stepper.localizer
+    stepper.start(0, world_log[0].gt_pose_utm)
+    before = localizer.state.particles
+    localizer.shift_particles(np.array([30.0, -40.0]))
+    after = localizer.state.particles
+    torch.testing.assert_close(after.poses - before.poses, torch.tensor([30.0, -40.0, 0.0]).expand_as(before.poses))
+    assert torch.equal(after.log_weights, before.log_weights)
+    moved = stepper.step()  # the filter believes the robot 50 m from where its images are
+    assert np.hypot(*(moved.pose_utm[:2] - world_log[1].gt_pose_utm[:2])) > 30.0
+    with pytest.raises(ValueError, match="finite"):
+        localizer.shift_particles(np.array([math.nan, 0.0]))
 
 
 def test_the_search_bench_times_first_and_repeated_searches(region_world, tiny_net, world_log, tmp_path):
