@@ -20,8 +20,14 @@ Writes OUT/bench.json and OUT/bench.md and prints the Markdown, which opens with
 (PASS / MISS): `lite` at ≥ 5 Hz end to end with N = 128 on the aerial cache, and a frame with N = 1024
 costing at most 2× one with N = 128 (measure both N to check them).
 
+With --per-module, compares architectures instead (--model takes a comma-separated list): each
+one's ground encoder, lift-splat, BEV encoder, aerial encoder and patch sampler + scoring head (per
+N of --particles) on the same inputs, with time, peak memory and parameters, written to
+OUT/modules_<first model>.json / .md (no end-to-end frames, no targets).
+
 Examples:
   bevpf bench --model lite --particles 128,512,1024,2048,8192 --threads 1
+  bevpf bench --per-module --model paper,paper_fast --particles 128 --threads 1 --out docs/results/bench
   bevpf bench --model paper --device cuda --particles 128,512,2048,8192 --out runs/bench_paper
   bevpf bench --map-km2 1,10,100 --out docs/results/bench      # map size: open, frame, console
 """
@@ -40,8 +46,11 @@ def _counts(text: str) -> list[int]:
 def register(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = EPILOG
-    parser.add_argument("--model", default="lite", metavar="lite|paper|PATH.yaml",
-                        help="registered architecture or a model config YAML (default: %(default)s)")
+    parser.add_argument("--model", default="lite", metavar="lite|paper|paper_fast|PATH.yaml",
+                        help="registered architecture or a model config YAML; with --per-module a comma-separated "
+                             "list of them (default: %(default)s)")
+    parser.add_argument("--per-module", action="store_true",
+                        help="compare the --model architectures stage by stage (OUT/modules_<first>.md)")
     parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
     parser.add_argument("--particles", type=_counts, default=[128, 512, 1024, 2048, 8192], metavar="N1,N2,...",
                         help="particle counts (default: 128,512,1024,2048,8192)")
@@ -93,32 +102,42 @@ def run_map_scale(args: argparse.Namespace) -> int:
     return 0
 
 
+def _model(spec: str, score_budget_mib: float | None):
+    """A registered model name or the `ModelConfig` of a YAML file, with the scoring budget overridden."""
+    from bevpf_core.config import ConfigError, ModelConfig
+    from bevpf_core.config.loader import load_section
+    from bevpf_core.networks.model import MODEL_CONFIGS, model_config
+
+    if spec in MODEL_CONFIGS:
+        model = spec
+    elif Path(spec).suffix in (".yaml", ".yml"):
+        model = load_section(Path(spec), ModelConfig)
+    else:
+        known = ", ".join(sorted(MODEL_CONFIGS))
+        raise ConfigError(f"--model {spec!r}: not a registered model ({known}) or a YAML file")
+    if score_budget_mib is not None:
+        base = model_config(model) if isinstance(model, str) else model
+        model = base.model_copy(update={"score_memory_budget_mib": score_budget_mib})
+    return model
+
+
 def run(args: argparse.Namespace) -> int:
     if args.map_km2 is not None:
         return run_map_scale(args)
     from app.commands.run import parse_device
-    from bevpf_core.config import ConfigError, ModelConfig
-    from bevpf_core.config.loader import load_section
     from bevpf_core.localization.bench import format_markdown, run_bench, write_bench
-    from bevpf_core.networks.model import MODEL_CONFIGS, model_config
 
-    if args.model in MODEL_CONFIGS:
-        model = args.model
-    elif Path(args.model).suffix in (".yaml", ".yml"):
-        model = load_section(Path(args.model), ModelConfig)
-    else:
-        known = ", ".join(sorted(MODEL_CONFIGS))
-        raise ConfigError(f"--model {args.model!r}: not a registered model ({known}) or a YAML file")
-    if args.score_budget_mib is not None:
-        if not args.score_budget_mib > 0:
-            raise ValueError(f"--score-budget-mib must be positive, got {args.score_budget_mib}")
-        base = model_config(model) if isinstance(model, str) else model
-        model = base.model_copy(update={"score_memory_budget_mib": args.score_budget_mib})
+    if args.score_budget_mib is not None and not args.score_budget_mib > 0:
+        raise ValueError(f"--score-budget-mib must be positive, got {args.score_budget_mib}")
     if args.repeats < 1 or args.warmup < 0:
         raise ValueError(f"--repeats must be ≥ 1 and --warmup ≥ 0, got {args.repeats} and {args.warmup}")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"--threads must be ≥ 1, got {args.threads}")
     device = parse_device(args.device)
+    progress = None if args.quiet else (lambda message: print(f"  timing {message} ...", flush=True))
+    if args.per_module:
+        return run_per_module(args, device, progress)
+    model = _model(args.model, args.score_budget_mib)
     result = run_bench(
         model,
         device=device,
@@ -127,9 +146,31 @@ def run(args: argparse.Namespace) -> int:
         warmup=args.warmup,
         threads=args.threads,
         seed=args.seed,
-        progress=None if args.quiet else (lambda message: print(f"  timing {message} ...", flush=True)),
+        progress=progress,
     )
     json_path, md_path = write_bench(result, args.out)
     print(format_markdown(result))
+    print(f"written: {json_path}, {md_path}")
+    return 0
+
+
+def run_per_module(args: argparse.Namespace, device, progress) -> int:
+    from bevpf_core.localization.bench import format_module_markdown, run_module_bench, write_module_bench
+
+    specs = [spec.strip() for spec in args.model.split(",") if spec.strip()]
+    if not specs:
+        raise ValueError(f"--model {args.model!r}: name at least one model")
+    result = run_module_bench(
+        [_model(spec, args.score_budget_mib) for spec in specs],
+        device=device,
+        particle_counts=args.particles,
+        repeats=args.repeats,
+        warmup=args.warmup,
+        threads=args.threads,
+        seed=args.seed,
+        progress=progress,
+    )
+    json_path, md_path = write_module_bench(result, args.out)
+    print(format_module_markdown(result))
     print(f"written: {json_path}, {md_path}")
     return 0

@@ -20,6 +20,7 @@ from bevpf_core.networks.model import (
     lite_config,
     model_config,
     paper_config,
+    paper_fast_config,
 )
 from bevpf_core.networks.patch_sampler import feature_transform, patch_grid, sample_patches
 from bevpf_core.networks.scoring import chunk_size_for_budget, score_poses
@@ -47,6 +48,7 @@ __all__ = [
     "lite_config",
     "model_config",
     "paper_config",
+    "paper_fast_config",
     "patch_grid",
     "robot_to_bev_index",
     "sample_patches",

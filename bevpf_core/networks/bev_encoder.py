@@ -1,9 +1,10 @@
 """BEV encoder: refine the splatted BEV into matching features G, distinctiveness logits C and the
 frame-level uncertainty (paper Sec. III-C, "BEV encoder").
 
-Paper: three residual blocks followed by UPerNet. Authors' code: two residual blocks, three
-self-attention blocks with 2-D positional encoding at the coarsest level, then UPerNet. Both are this
-module with different `residual_blocks` / `attention_blocks`.
+Paper text: three residual blocks followed by UPerNet. Authors' code (the `paper` config): two residual
+blocks (224² → 112² → 56²), three self-attention blocks over the 56² level with a 2-D sine/cosine
+positional encoding, then a UPerNet over the three levels 224², 112², 56². Both are this module with
+different `residual_blocks` / `attention_blocks` (`paper_fast` keeps the three residual blocks).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from bevpf_core.networks.layers import ResidualBlock, SelfAttentionBlock, conv_norm_act, sinusoidal_position_encoding_2d
-from bevpf_core.networks.upernet import UPerNet
+from bevpf_core.networks.upernet import Pooling, UPerNet
 
 __all__ = ["BevEncoder"]
 
@@ -23,9 +24,13 @@ class BevEncoder(nn.Module):
         in_channels: channels of the splatted BEV.
         hidden_channels: channels inside the encoder.
         feature_dim: D, channels of G.
-        residual_blocks: stride-2 residual blocks; H_b and W_b must be multiples of 2**residual_blocks.
+        residual_blocks: stride-2 residual blocks; H_b and W_b must be multiples of 2**residual_blocks. The
+            UPerNet fuses residual_blocks + 1 levels: the splatted BEV and each block's output.
         attention_blocks: self-attention blocks over the coarsest level (0: none).
         attention_heads: heads per attention block.
+        positional_encoding: add the fixed 2-D sine/cosine encoding to the coarsest level before the
+            attention blocks (ignored without them).
+        pooling: the UPerNet's pyramid pooling, "adaptive" or "strided" (`upernet.PyramidPooling`).
         dropout: dropout in UPerNet, attention and the head (training only).
 
     Forward:
@@ -47,10 +52,13 @@ class BevEncoder(nn.Module):
         residual_blocks: int = 3,
         attention_blocks: int = 0,
         attention_heads: int = 8,
+        positional_encoding: bool = True,
+        pooling: Pooling = "adaptive",
         dropout: float = 0.0,
     ) -> None:
         super().__init__()
         self.feature_dim = feature_dim
+        self.positional_encoding = positional_encoding
         self.residual = nn.ModuleList(
             ResidualBlock(in_channels if i == 0 else hidden_channels, hidden_channels, stride=2)
             for i in range(residual_blocks)
@@ -58,7 +66,9 @@ class BevEncoder(nn.Module):
         self.attention = nn.ModuleList(
             SelfAttentionBlock(hidden_channels, heads=attention_heads, dropout=dropout) for _ in range(attention_blocks)
         )
-        self.upernet = UPerNet((in_channels, *[hidden_channels] * residual_blocks), hidden_channels, dropout=dropout)
+        self.upernet = UPerNet(
+            (in_channels, *[hidden_channels] * residual_blocks), hidden_channels, pooling=pooling, dropout=dropout
+        )
         self.head = nn.Sequential(
             conv_norm_act(hidden_channels, hidden_channels, 3),
             nn.Dropout2d(dropout),
@@ -76,8 +86,9 @@ class BevEncoder(nn.Module):
         if len(self.attention):
             x = levels[-1]
             batch, channels, h, w = x.shape
-            x = x + sinusoidal_position_encoding_2d(channels, h, w, device=x.device, dtype=x.dtype)
-            tokens = x.flatten(2).transpose(1, 2)  # (B, h·w, C)
+            if self.positional_encoding:
+                x = x + sinusoidal_position_encoding_2d(channels, h, w, device=x.device, dtype=x.dtype)
+            tokens = x.flatten(2).transpose(1, 2)  # (B, h·w, C), row-major over the level
             for block in self.attention:
                 tokens = block(tokens)
             levels[-1] = tokens.transpose(1, 2).reshape(batch, channels, h, w)

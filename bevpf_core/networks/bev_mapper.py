@@ -2,10 +2,16 @@
 
 Each ground-feature pixel is lifted to 3-D with the depth image, moved into the robot frame, its height
 dropped, and splatted into the BEV cell below it. Each cell holds the softmax-weighted average of the
-features that fell into its vertical column, with per-point weights from a small MLP on (feature, depth).
+features that fell into its vertical column, with per-point weight logits from a small net on
+(feature, depth): a two-layer 1×1 MLP (paper text) or the authors' code's 3×3 conv + GroupNorm with a learnt
+temperature (`weight_net`). `BevMapper.forward` is the one implementation of the lift-splat; the ONNX
+export runs it with a different (same-valued) splat function (`networks.export.splat_softmax_scatter`).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -13,8 +19,15 @@ from torch import Tensor, nn
 
 from bevpf_core.geometry.camera import backproject, camera_to_robot
 from bevpf_core.networks.bev_grid import robot_to_bev_index
+from bevpf_core.networks.layers import group_norm
 
-__all__ = ["BevMapper", "lift_feature_pixels", "splat_softmax"]
+__all__ = ["BevMapper", "SplatFn", "WeightNet", "lift_feature_pixels", "splat_softmax"]
+
+WeightNet = Literal["mlp", "conv3x3"]
+"""The form of the splat weight net (`ModelConfig.lift_weight_net`)."""
+
+SplatFn = Callable[[Tensor, Tensor, Tensor, int], tuple[Tensor, Tensor]]
+"""`(values (B, P, C), logits (B, P), cell (B, P), num_cells) -> (averaged, occupied)`, as `splat_softmax`."""
 
 
 def lift_feature_pixels(
@@ -110,8 +123,13 @@ class BevMapper(nn.Module):
         channels: C of the ground feature map (and of the BEV output).
         bev_hw: (H_b, W_b) of the BEV grid.
         min_depth_m, max_depth_m: the valid depth range; `max_depth_m` also scales the depth fed to
-            the weight MLP.
-        upsample: bilinearly upsample the features by this factor before lifting (more points per frame).
+            the weight net.
+        upsample: bilinearly upsample the features by this factor before lifting (more points per frame;
+            the image's stride lifts every pixel, as the authors' code does).
+        weight_net: the per-point weight logits from (feature, depth / max_depth): "mlp" (paper text):
+            1×1 conv → SiLU → 1×1 conv, per point; "conv3x3" (authors' code): 3×3 conv (no bias) →
+            GroupNorm → SiLU → 1×1 conv, divided by a learnt temperature exp(log_temperature) (init 1).
+            Both are max(C / 2, 8) wide inside.
 
     Forward:
         features: (B, C, H_f, W_f) ground features.
@@ -120,9 +138,12 @@ class BevMapper(nn.Module):
         T_robot_camera: (B, 4, 4) camera optical → robot.
         res_m_per_px: (B,) cell size (the map's metres per pixel).
         image_hw: (H, W) of the image the features came from.
+        splat: the scatter of the per-cell softmax average (default `splat_softmax`; the ONNX export
+            passes `splat_softmax_scatter`, the same values with export-safe scatters).
         returns: bev (B, C, H_b, W_b) float32, empty cells 0; valid (B, 1, H_b, W_b) bool, cells with ≥ 1 point.
 
     Convention: the BEV grid of `bevpf_core.networks.bev_grid`; the point height (robot z) is dropped.
+    Gradients reach the features and the weight net, never the geometry (depth, K, T are constants).
     """
 
     def __init__(
@@ -133,16 +154,36 @@ class BevMapper(nn.Module):
         min_depth_m: float = 0.1,
         max_depth_m: float = 100.0,
         upsample: int = 1,
+        weight_net: WeightNet = "mlp",
     ) -> None:
         super().__init__()
         self.bev_hw = tuple(bev_hw)
         self.min_depth_m = min_depth_m
         self.max_depth_m = max_depth_m
         self.upsample = upsample
+        self.weight_net = weight_net
         hidden = max(channels // 2, 8)
-        self.weight_mlp = nn.Sequential(  # per point: (feature, depth / max_depth) → weight logit
-            nn.Conv2d(channels + 1, hidden, 1), nn.SiLU(inplace=True), nn.Conv2d(hidden, 1, 1)
-        )
+        if weight_net == "mlp":
+            self.weight_mlp = nn.Sequential(  # per point: (feature, depth / max_depth) → weight logit
+                nn.Conv2d(channels + 1, hidden, 1), nn.SiLU(inplace=True), nn.Conv2d(hidden, 1, 1)
+            )
+        elif weight_net == "conv3x3":
+            self.weight_conv = nn.Sequential(  # over each point's 3 × 3 neighbourhood on the lifted grid
+                nn.Conv2d(channels + 1, hidden, 3, padding=1, bias=False),
+                group_norm(hidden),
+                nn.SiLU(inplace=True),
+                nn.Conv2d(hidden, 1, 1),
+            )
+            self.log_temperature = nn.Parameter(torch.zeros(()))
+        else:
+            raise ValueError(f"weight_net must be 'mlp' or 'conv3x3', got {weight_net!r}")
+
+    def point_logits(self, features: Tensor, depth_in: Tensor) -> Tensor:
+        """(B, C, H, W) features and (B, 1, H, W) depth / max_depth → (B, 1, H, W) splat weight logits."""
+        x = torch.cat([features, depth_in], dim=1)
+        if self.weight_net == "mlp":
+            return self.weight_mlp(x)
+        return self.weight_conv(x) / torch.exp(self.log_temperature)
 
     def forward(
         self,
@@ -152,27 +193,27 @@ class BevMapper(nn.Module):
         T_robot_camera: Tensor,
         res_m_per_px: Tensor,
         image_hw: tuple[int, int],
+        splat: SplatFn = splat_softmax,
     ) -> tuple[Tensor, Tensor]:
         if self.upsample > 1:
             features = F.interpolate(features, scale_factor=self.upsample, mode="bilinear", align_corners=False)
         batch, channels, feat_h, feat_w = features.shape
         bev_h, bev_w = self.bev_hw
-        with torch.no_grad():
-            points, depth_f, valid = lift_feature_pixels(
-                depth_m,
-                K,
-                T_robot_camera,
-                (feat_h, feat_w),
-                image_hw,
-                min_depth_m=self.min_depth_m,
-                max_depth_m=self.max_depth_m,
-            )
-            res = res_m_per_px.to(points.device, torch.float32).reshape(batch, 1)
-            row, col, inside = robot_to_bev_index(points[..., :2], bev_h, bev_w, res)
-            cell = torch.where(valid & inside, row * bev_w + col, -1)  # (B, P)
+        points, depth_f, valid = lift_feature_pixels(
+            depth_m.detach(),
+            K.detach(),
+            T_robot_camera.detach(),
+            (feat_h, feat_w),
+            image_hw,
+            min_depth_m=self.min_depth_m,
+            max_depth_m=self.max_depth_m,
+        )
+        res = res_m_per_px.detach().to(points.device, torch.float32).reshape(batch, 1)
+        row, col, inside = robot_to_bev_index(points[..., :2], bev_h, bev_w, res)
+        cell = torch.where(valid & inside, row * bev_w + col, -1)  # (B, P)
         depth_in = (depth_f / self.max_depth_m).reshape(batch, 1, feat_h, feat_w).to(features.dtype)
-        logits = self.weight_mlp(torch.cat([features, depth_in], dim=1))  # (B, 1, H_f, W_f)
+        logits = self.point_logits(features, depth_in)  # (B, 1, H_f, W_f)
         values = features.flatten(2).transpose(1, 2)  # (B, P, C), P = H_f·W_f row-major like `points`
-        bev, occupied = splat_softmax(values, logits.flatten(1), cell, bev_h * bev_w)
+        bev, occupied = splat(values, logits.flatten(1), cell, bev_h * bev_w)
         bev = bev.transpose(1, 2).reshape(batch, channels, bev_h, bev_w)
         return bev, occupied.reshape(batch, 1, bev_h, bev_w)

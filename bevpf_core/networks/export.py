@@ -28,7 +28,8 @@ compute the same function (`onnx_graph_modules`; the tests hold them equal to `B
   ordered so that it loses no precision (large map-local values are only subtracted, never multiplied);
 - the lift-splat's per-cell max (`scatter_reduce(..., "amax")`) becomes `ScatterElements(reduction="max")`,
   which is why the opset is at least 18, and its sums use `scatter_add` rather than `index_add`, whose
-  `ScatterND` translation races on onnxruntime's CPU threads (`splat_softmax_scatter`).
+  `ScatterND` translation races on onnxruntime's CPU threads (`splat_softmax_scatter`); the rest of the
+  lift-splat is `BevMapper.forward` itself, which takes the splat function as an argument.
 
 Usage::
 
@@ -56,8 +57,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bevpf_core.networks.aerial_encoder import AERIAL_FEATURE_STRIDE
-from bevpf_core.networks.bev_grid import bev_index_to_robot, robot_to_bev_index
-from bevpf_core.networks.bev_mapper import lift_feature_pixels
+from bevpf_core.networks.bev_grid import bev_index_to_robot
 from bevpf_core.networks.model import BevPatchNet
 from bevpf_core.networks.patch_sampler import feature_transform
 from bevpf_core.networks.scoring import ScoreNormalization
@@ -207,7 +207,7 @@ def splat_softmax_scatter(values: Tensor, logits: Tensor, cell: Tensor, num_cell
 
 
 class _BevMapperGraph(nn.Module):
-    """`BevMapper.forward` with the image size fixed at export and the splat of `splat_softmax_scatter`."""
+    """`BevMapper.forward` itself, with the image size fixed at export and the splat of `splat_softmax_scatter`."""
 
     def __init__(self, model: BevPatchNet, image_hw: tuple[int, int]) -> None:
         super().__init__()
@@ -217,24 +217,9 @@ class _BevMapperGraph(nn.Module):
     def forward(
         self, features: Tensor, depth_m: Tensor, K: Tensor, T_robot_camera: Tensor, res_m_per_px: Tensor
     ) -> tuple[Tensor, Tensor]:
-        m = self.mapper
-        if m.upsample > 1:
-            features = F.interpolate(features, scale_factor=m.upsample, mode="bilinear", align_corners=False)
-        batch, channels, feat_h, feat_w = features.shape
-        bev_h, bev_w = m.bev_hw
-        points, depth_f, valid = lift_feature_pixels(
-            depth_m, K, T_robot_camera, (feat_h, feat_w), self.image_hw,
-            min_depth_m=m.min_depth_m, max_depth_m=m.max_depth_m,
-        )  # fmt: skip
-        res = res_m_per_px.to(torch.float32).reshape(batch, 1)
-        row, col, inside = robot_to_bev_index(points[..., :2], bev_h, bev_w, res)
-        cell = torch.where(valid & inside, row * bev_w + col, -1)  # (B, P)
-        depth_in = (depth_f / m.max_depth_m).reshape(batch, 1, feat_h, feat_w).to(features.dtype)
-        logits = m.weight_mlp(torch.cat([features, depth_in], dim=1))  # (B, 1, H_f, W_f)
-        values = features.flatten(2).transpose(1, 2)  # (B, P, C), P = H_f·W_f row-major like `points`
-        bev, occupied = splat_softmax_scatter(values, logits.flatten(1), cell, bev_h * bev_w)
-        bev = bev.transpose(1, 2).reshape(batch, channels, bev_h, bev_w)
-        return bev, occupied.reshape(batch, 1, bev_h, bev_w)
+        return self.mapper(
+            features, depth_m, K, T_robot_camera, res_m_per_px, self.image_hw, splat=splat_softmax_scatter
+        )
 
 
 class _BevEncoderGraph(nn.Module):

@@ -7,7 +7,7 @@ from pathlib import Path
 from torch import Tensor, nn
 
 from bevpf_core.networks.backbone import Backbone
-from bevpf_core.networks.upernet import UPerNet
+from bevpf_core.networks.upernet import Pooling, UPerNet
 
 __all__ = ["GroundEncoder"]
 
@@ -21,6 +21,7 @@ class GroundEncoder(nn.Module):
         stride: resolution of the output relative to the image (4 or 8).
         weights_path: local safetensors checkpoint of the backbone (see `Backbone`), or None.
         frozen: freeze the backbone (the UPerNet head always trains).
+        pooling: the UPerNet's pyramid pooling, "adaptive" or "strided" (`upernet.PyramidPooling`).
         dropout: dropout of the UPerNet head.
 
     Forward:
@@ -36,12 +37,13 @@ class GroundEncoder(nn.Module):
         stride: int = 4,
         weights_path: Path | None = None,
         frozen: bool = True,
+        pooling: Pooling = "adaptive",
         dropout: float = 0.0,
     ) -> None:
         super().__init__()
         reductions = tuple(r for r in (4, 8, 16, 32) if r >= stride)
         self.backbone = Backbone(architecture, reductions=reductions, weights_path=weights_path, frozen=frozen)
-        self.head = UPerNet(self.backbone.channels, out_channels, dropout=dropout)
+        self.head = UPerNet(self.backbone.channels, out_channels, pooling=pooling, dropout=dropout)
         self.stride = stride
 
     def forward(self, image: Tensor) -> Tensor:

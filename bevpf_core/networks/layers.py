@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -82,26 +83,42 @@ def sinusoidal_position_encoding_2d(channels: int, height: int, width: int, *, d
 
 
 class SelfAttentionBlock(nn.Module):
-    """Pre-norm transformer block over a token sequence: x + MHSA(LN(x)), then x + MLP(LN(x)).
+    """Pre-norm transformer block over a token sequence, in the authors' code's form:
+    x + Attention(query = LN_q(x), keys / values = LN_kv(x)), then x + MLP(LN(x)).
+
+    The query and the keys / values have LayerNorms of their own; their projections have no bias, the output
+    projection has one; the MLP (Linear → SiLU → Linear, `mlp_ratio` × wider inside) has no biases. Dropout
+    (training only) on the attention weights, after the output projection and after each MLP layer.
 
     Forward: `(B, L, C) -> (B, L, C)`.
     """
 
     def __init__(self, channels: int, *, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0) -> None:
         super().__init__()
-        self.norm_attn = nn.LayerNorm(channels)
-        self.attn = nn.MultiheadAttention(channels, heads, dropout=dropout, bias=False, batch_first=True)
+        if channels % heads:
+            raise ValueError(f"self-attention channels ({channels}) must be a multiple of the heads ({heads})")
+        self.heads = heads
+        self.dropout = dropout
+        self.norm_query = nn.LayerNorm(channels)
+        self.norm_source = nn.LayerNorm(channels)
+        self.to_query = nn.Linear(channels, channels, bias=False)
+        self.to_key_value = nn.Linear(channels, 2 * channels, bias=False)
+        self.out_proj = nn.Sequential(nn.Linear(channels, channels), nn.Dropout(dropout))
         self.norm_mlp = nn.LayerNorm(channels)
         hidden = int(channels * mlp_ratio)
         self.mlp = nn.Sequential(
-            nn.Linear(channels, hidden),
+            nn.Linear(channels, hidden, bias=False),
             nn.SiLU(),
             nn.Dropout(dropout),
-            nn.Linear(hidden, channels),
+            nn.Linear(hidden, channels, bias=False),
             nn.Dropout(dropout),
         )
 
     def forward(self, x: Tensor) -> Tensor:
-        y = self.norm_attn(x)
-        x = x + self.attn(y, y, y, need_weights=False)[0]
+        batch, length, channels = x.shape
+        query = self.to_query(self.norm_query(x))
+        key, value = self.to_key_value(self.norm_source(x)).chunk(2, dim=-1)
+        query, key, value = (t.reshape(batch, length, self.heads, -1).transpose(1, 2) for t in (query, key, value))
+        attended = F.scaled_dot_product_attention(query, key, value, dropout_p=self.dropout if self.training else 0.0)
+        x = x + self.out_proj(attended.transpose(1, 2).reshape(batch, length, channels))
         return x + self.mlp(self.norm_mlp(x))

@@ -33,6 +33,7 @@ __all__ = [
     "lite_config",
     "model_config",
     "paper_config",
+    "paper_fast_config",
     "seeded_model",
 ]
 
@@ -77,6 +78,7 @@ class BevPatchNet(nn.Module):
             stride=c.ground_feature_stride,
             weights_path=c.ground_weights_path,
             frozen=c.freeze_ground_backbone,
+            pooling=c.upernet_pooling,
             dropout=c.dropout,
         )
         self.bev_mapper = BevMapper(
@@ -85,6 +87,7 @@ class BevPatchNet(nn.Module):
             min_depth_m=c.lift_min_depth_m,
             max_depth_m=c.lift_max_depth_m,
             upsample=c.lift_upsample,
+            weight_net=c.lift_weight_net,
         )
         self.bev_encoder = BevEncoder(
             c.ground_hidden_dim,
@@ -93,6 +96,8 @@ class BevPatchNet(nn.Module):
             residual_blocks=c.bev_residual_blocks,
             attention_blocks=c.bev_attention_blocks,
             attention_heads=c.bev_attention_heads,
+            positional_encoding=c.bev_positional_encoding,
+            pooling=c.upernet_pooling,
             dropout=c.dropout,
         )
         self.aerial_encoder = AerialEncoder(
@@ -193,12 +198,32 @@ def _check_ground_inputs(rgb: Tensor, depth_m: Tensor, K: Tensor, T_robot_camera
 
 
 def paper_config() -> ModelConfig:
-    """The published network: frozen DINOv3 ConvNeXt-Tiny encoders, 512² ground image,
-    768² aerial crop, 224² BEV, D = 32, the paper's BEV encoder (3 residual blocks + UPerNet).
+    """The published network as the authors' code builds it (github.com/ut-amrl/bev-patch-pf, `src/model`).
 
-    The authors' BEV encoder is `bev_residual_blocks=2, bev_attention_blocks=3`.
+    Frozen DINOv3 ConvNeXt-Tiny encoders, 512² ground image, 768² aerial crop, 224² BEV, D = 32 (paper
+    Sec. IV-B); ground features (128² at stride 4) upsampled to the 512² depth image before lifting, splat
+    weights from a 3×3 conv + GroupNorm with a learnt temperature; a BEV encoder of 2 residual blocks
+    (224² → 56²), 3 self-attention blocks at 56² with 2-D positional encoding and a 3-level UPerNet; the
+    pyramid pooling of both UPerNets with the authors' fixed-stride windows (authors' code, each). The
+    paper's text describes 3 residual blocks and a two-layer weight MLP: see `paper_fast`.
     """
-    return ModelConfig(name="paper")
+    return ModelConfig(
+        name="paper",
+        lift_upsample=4,
+        lift_weight_net="conv3x3",
+        bev_residual_blocks=2,
+        bev_attention_blocks=3,
+        bev_positional_encoding=True,
+        upernet_pooling="strided",
+    )
+
+
+def paper_fast_config() -> ModelConfig:
+    """`paper`'s sizes with the cheaper choices `paper` had before it matched the authors' code (ours): lifting
+    at feature resolution (128² points) with a 1×1 weight MLP, 3 residual blocks and no attention, a 4-level
+    UPerNet, adaptive pooling. It is the paper's text (3 residual blocks, a two-layer MLP) and builds what
+    `paper` checkpoints saved before then hold; docs/results/bench/modules_paper.md times both."""
+    return ModelConfig(name="paper_fast")  # the schema's defaults
 
 
 def lite_config() -> ModelConfig:
@@ -221,7 +246,11 @@ def lite_config() -> ModelConfig:
     )
 
 
-MODEL_CONFIGS: dict[str, Callable[[], ModelConfig]] = {"paper": paper_config, "lite": lite_config}
+MODEL_CONFIGS: dict[str, Callable[[], ModelConfig]] = {
+    "paper": paper_config,
+    "paper_fast": paper_fast_config,
+    "lite": lite_config,
+}
 """Registered architectures, by name (explicit factories; `configs/model/<name>.yaml` mirrors each)."""
 
 
@@ -292,7 +321,7 @@ def seeded_model(config: ModelConfig | str, seed: int = 0) -> BevPatchNet:
     construction runs on a forked global state seeded with `seed`; the caller's random stream is untouched.
 
     Args:
-        config: a `ModelConfig` or a key of `bevpf_core.networks.MODEL_CONFIGS` ("lite", "paper").
+        config: a `ModelConfig` or a key of `bevpf_core.networks.MODEL_CONFIGS` ("lite", "paper", "paper_fast").
         seed: the weights' seed.
     """
     with torch.random.fork_rng(devices=[]):

@@ -12,6 +12,7 @@ ground_hidden_dim: 32
 
 # BEV mapper: features upsampled ×2 before lifting (128² points for a 128² grid).
 lift_upsample: 2
+lift_weight_net: mlp
 lift_min_depth_m: 0.1
 lift_max_depth_m: 100.0
 
@@ -21,6 +22,8 @@ bev_hidden_dim: 32
 bev_residual_blocks: 3
 bev_attention_blocks: 0
 bev_attention_heads: 8
+bev_positional_encoding: true      # no effect without attention blocks
+upernet_pooling: adaptive
 
 # Aerial encoder: trainable ConvNeXt-Atto, 384² crop (115 m at 0.3 m/px) → 96² features.
 aerial_backbone: convnext_atto

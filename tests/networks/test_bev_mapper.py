@@ -6,6 +6,7 @@ import math
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from bevpf_core.networks.bev_grid import bev_cell_centres, robot_to_bev_index
@@ -226,3 +227,58 @@ def test_real_open3d_depth_frame_gives_a_sane_footprint(real_data_dir, seeded):
     centres = bev_cell_centres(cells, cells, res)[bev_valid]
     assert (centres[:, 0] > 0.5 - res).all() and (centres[:, 0] < d_max + res).all()
     assert (torch.atan2(centres[:, 1], centres[:, 0]).abs() <= half_fov + 0.05).all()
+
+
+# --- (d) the weight nets, and the one forward the ONNX export runs -------------------------------------
+
+
+def test_conv3x3_weight_net_sees_neighbours_and_its_temperature(seeded):
+    """The authors' weight net: a point's logit depends on its 3 × 3 neighbours far more than on the rest of the
+    map (which reaches it only through GroupNorm's statistics), and is divided by exp(log_temperature)."""
+    mapper = BevMapper(16, bev_hw=(8, 8), weight_net="conv3x3").eval()
+    gen = torch.Generator().manual_seed(5)
+    features, depth_in = torch.randn(1, 16, 12, 12, generator=gen), torch.rand(1, 1, 12, 12, generator=gen)
+    with torch.no_grad():
+        logits = mapper.point_logits(features, depth_in)
+        moved = features.clone()
+        moved[..., 5, 6] += 3.0
+        change = (mapper.point_logits(moved, depth_in) - logits).abs()[0, 0]
+        neighbours = change[4:7, 5:8].min()
+        assert neighbours > 10 * change[0:3, 0:3].max()
+        mapper.log_temperature.fill_(math.log(2.0))
+        torch.testing.assert_close(mapper.point_logits(features, depth_in), logits / 2)
+    with pytest.raises(ValueError, match="weight_net must be 'mlp' or 'conv3x3', got 'attention'"):
+        BevMapper(16, bev_hw=(8, 8), weight_net="attention")
+
+
+@pytest.mark.parametrize("weight_net", ["mlp", "conv3x3"])
+def test_the_export_graph_runs_bev_mapper_forward(weight_net, tiny_model_config, seeded):
+    """The ONNX graph module is `BevMapper.forward` with the export-safe splat: equal outputs (the export's
+    image size is the config's square); the eager forward passes gradients to the features."""
+    from bevpf_core.networks.export import onnx_graph_modules
+    from bevpf_core.networks.model import build_model
+
+    net = build_model(tiny_model_config(lift_weight_net=weight_net, lift_upsample=2)).eval()
+    side = net.config.ground_image_px
+    K = np.array([[side / 2, 0.0, side / 2 - 0.5], [0.0, side / 2, side / 2 - 0.5], [0.0, 0.0, 1.0]])
+    T = camera_extrinsic(CAM_HEIGHT_M, PITCH_RAD)
+    u, v = np.meshgrid(np.arange(side, dtype=np.float64), np.arange(side, dtype=np.float64))
+    rays_z = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ T[2, :3]
+    depth = np.where(rays_z < 0, -CAM_HEIGHT_M / np.minimum(rays_z, -1e-9), 0.0)  # flat ground, sky = 0
+    stride = net.config.ground_feature_stride
+    features = torch.randn(1, 16, side // stride, side // stride, generator=torch.Generator().manual_seed(6))
+    features.requires_grad_(True)
+    args = (
+        features,
+        torch.tensor(depth[None], dtype=torch.float32),
+        torch.tensor(K[None], dtype=torch.float32),
+        torch.tensor(T[None], dtype=torch.float32),
+        torch.tensor([RES]),
+    )
+    bev, valid = net.bev_mapper(*args, image_hw=(side, side))
+    with torch.no_grad():
+        bev_graph, valid_graph = onnx_graph_modules(net)["bev_mapper"](*args)
+    assert torch.equal(valid, valid_graph) and valid.sum() > 50
+    torch.testing.assert_close(bev_graph, bev.detach(), rtol=0, atol=1e-6)
+    bev.square().sum().backward()
+    assert features.grad.abs().sum() > 0

@@ -65,8 +65,8 @@ def check_forward(net: BevPatchNet, batch: int, num_particles: int) -> None:
     assert bev.G.shape == (batch, dim, cells, cells)
     assert bev.C_logits.shape == bev.valid.shape == (batch, 1, cells, cells)
     assert bev.valid.dtype == torch.bool and bev.log_sigma2.shape == bev.res_m_per_px.shape == (batch,)
-    # Flat ground fills a wedge of the grid, densely near the robot, sparsely far out (points lifted at
-    # feature resolution): 3.2 % of the cells for `paper`, 8.5 % for `lite`.
+    # Flat ground fills a wedge of the grid, densely near the robot, sparsely far out: 8.5 % of the cells for
+    # `lite` (points lifted at half the image resolution), 11 % for `paper` (every pixel), 3.2 % for `paper_fast`.
     assert (bev.valid.flatten(1).sum(1) > 0.02 * cells * cells).all()
     for t in (bev.G, bev.C_logits, bev.log_sigma2):
         assert torch.isfinite(t).all()
@@ -131,6 +131,101 @@ def test_authors_bev_encoder_variant(seeded):
         check_forward(net, batch=1, num_particles=4)
 
 
+def test_paper_is_the_authors_architecture():
+    """`paper` builds what the authors' code builds: features upsampled ×4 to the 512² depth image, a 3×3-conv
+    weight net with GroupNorm and a temperature, 2 residual + 3 attention blocks with positional encoding,
+    a 3-level BEV UPerNet, fixed-stride pyramid pooling in both UPerNets."""
+    net = empty_model("paper")
+    c = net.config
+    assert c.ground_image_px // c.ground_feature_stride * c.lift_upsample == 512
+    mapper = net.bev_mapper
+    assert mapper.upsample == 4 and not hasattr(mapper, "weight_mlp")
+    conv, norm, _, out = mapper.weight_conv
+    assert conv.kernel_size == (3, 3) and conv.padding == (1, 1) and conv.bias is None
+    assert (conv.in_channels, conv.out_channels) == (129, 64) and isinstance(norm, torch.nn.GroupNorm)
+    assert out.kernel_size == (1, 1) and out.bias is not None and mapper.log_temperature.shape == ()
+    enc = net.bev_encoder
+    assert len(enc.residual) == 2 and len(enc.attention) == 3 and enc.positional_encoding
+    assert len(enc.upernet.lateral) + 1 == 3 and enc.factor == 4  # 224² → 112² → 56²
+    for ppm in (enc.upernet.ppm, net.ground_encoder.head.ppm):
+        assert [type(stage[0]).__name__ for stage in ppm.stages] == ["StridedAvgPool"] * 4
+    block = enc.attention[0]
+    assert block.heads == 8 and block.to_query.bias is None and block.to_key_value.bias is None
+    assert block.norm_query is not block.norm_source and block.out_proj[0].bias is not None
+    assert all(layer.bias is None for layer in block.mlp if isinstance(layer, torch.nn.Linear))
+
+
+def test_paper_fast_keeps_the_cheaper_choices():
+    net = empty_model("paper_fast")
+    c = net.config
+    assert c.model_dump(exclude={"name"}) == ModelConfig().model_dump(exclude={"name"})  # the schema defaults
+    assert net.bev_mapper.upsample == 1 and not hasattr(net.bev_mapper, "weight_conv")
+    assert net.bev_mapper.weight_mlp[0].kernel_size == (1, 1)
+    enc = net.bev_encoder
+    assert len(enc.residual) == 3 and len(enc.attention) == 0 and len(enc.upernet.lateral) + 1 == 4
+    assert all(isinstance(stage[0], torch.nn.AdaptiveAvgPool2d) for stage in enc.upernet.ppm.stages)
+
+
+def test_paper_levels_have_the_published_shapes(seeded):
+    """On a real forward of the paper's mapper and BEV encoder: 512² points feed the 3×3 weight net, attention
+    runs over 56 × 56 = 3136 tokens of 128 channels, UPerNet fuses 224², 112², 56²."""
+    c = model_config("paper")
+    # The paper's mapper and BEV encoder with real weights; timm's small test backbones stand in for ConvNeXt-Tiny.
+    built = build_model(c.model_copy(update={"ground_backbone": "test_convnext", "aerial_backbone": "test_convnext"}))
+    mapper, encoder = built.bev_mapper.eval(), built.bev_encoder.eval()
+    seen: dict[str, object] = {}
+
+    def record(name, shape_of):
+        def hook(module, args, output):  # returns None: the output is left as it is
+            seen[name] = shape_of(args[0])
+
+        return hook
+
+    hooks = [
+        mapper.weight_conv.register_forward_hook(record("weight_net_in", lambda x: tuple(x.shape))),
+        encoder.attention[0].register_forward_hook(record("tokens", lambda x: tuple(x.shape))),
+        encoder.upernet.register_forward_hook(record("levels", lambda xs: tuple(tuple(x.shape[-2:]) for x in xs))),
+    ]
+    inp = frame_inputs(c, 1, torch.Generator().manual_seed(5))
+    features = torch.randn(1, c.ground_hidden_dim, 128, 128, generator=torch.Generator().manual_seed(6))
+    with torch.inference_mode():
+        bev, valid = mapper(features, inp["depth_m"], inp["K"], inp["T_robot_camera"], torch.tensor([RES]), (512, 512))
+        G, C_logits, log_sigma2 = encoder(bev, valid)
+    for hook in hooks:
+        hook.remove()
+    assert seen == {"weight_net_in": (1, 129, 512, 512), "tokens": (1, 56 * 56, 128),
+                    "levels": ((224, 224), (112, 112), (56, 56))}
+    assert G.shape == (1, 32, 224, 224) and C_logits.shape == (1, 1, 224, 224) and torch.isfinite(log_sigma2).all()
+    # Every ground pixel lifted: the flat ground fills 11 % of the cells (3.2 % at feature resolution, `paper_fast`).
+    assert 0.06 < float(valid.float().mean()) < 0.2
+
+
+def test_an_old_paper_checkpoint_does_not_load_into_the_new_paper():
+    """`paper` before it matched the authors' code is `paper_fast`: its weights fail a strict load, naming the
+    modules that differ."""
+    old = empty_model("paper_fast").state_dict()
+    with pytest.raises(RuntimeError) as info:
+        empty_model("paper").load_state_dict(old, strict=True, assign=True)
+    message = str(info.value)
+    for key in ("bev_encoder.attention.0.to_query.weight", "bev_mapper.weight_conv.0.weight",
+                "bev_mapper.log_temperature", "bev_encoder.residual.2.body.2.weight", "bev_mapper.weight_mlp.0.weight"):
+        assert key in message
+
+
+def test_configs_without_the_new_fields_rebuild_todays_choices():
+    """Checkpoints store their config; one saved before `lift_weight_net`, `bev_positional_encoding` and
+    `upernet_pooling` existed validates to what it was built with (the shipped `lite` ones included)."""
+    stored = lite_config().model_dump(mode="json")
+    for key in ("lift_weight_net", "bev_positional_encoding", "upernet_pooling"):
+        stored.pop(key)
+    assert ModelConfig.model_validate(stored) == lite_config()
+
+
+def test_strided_pooling_needs_six_cells_at_the_coarsest_level():
+    with pytest.raises(ValueError, match="needs ≥ 6 cells there; got 2 from ground_image_px, 4 from bev_cells"):
+        tiny_config(upernet_pooling="strided")
+
+
 def test_resolution_can_differ_per_frame(seeded):
     net = build_model(tiny_config()).eval()
     inp = frame_inputs(net.config, 2, torch.Generator().manual_seed(2))
@@ -155,7 +250,7 @@ def test_shipped_yaml_equals_the_registered_config(name):
 
 
 def test_registry_errors_and_copies():
-    with pytest.raises(KeyError, match=r"unknown model 'big'; registered: \['lite', 'paper'\]"):
+    with pytest.raises(KeyError, match=r"unknown model 'big'; registered: \['lite', 'paper', 'paper_fast'\]"):
         model_config("big")
     a = model_config("lite")
     a.feature_dim = 8
