@@ -19,6 +19,34 @@ from bevpf_core.geo.geomap import GeoMap
 from bevpf_core.localization.search_region import GPS_K_SIGMA, GPS_MIN_RADIUS_M, SearchRegion
 
 
+class LocalisationHealthModel(BaseModel):
+    """Trust at a glance (`bevpf_core.localization.health`): the state and why."""
+
+    state: Literal["idle", "tracking", "uncertain", "lost"]
+    reason: str = Field(description='Why, in a few words ("spread 14.2 m", "score dropped 3.4σ").')
+    frame: int | None = Field(None, description="The frame it was judged at.")
+    spread_m: float | None = Field(None, description="The cloud's position std √(σx² + σy²), m.")
+    score_drop_z: float | None = Field(None, description="The best score's drop below its running mean, in stds.")
+    ess_frac: float | None = Field(None, description="ESS / N after the update.")
+    alpha: float | None = Field(None, description="The likelihood attenuation α (null: no observation applied).")
+
+
+class MarkModel(BaseModel):
+    """A timeline mark."""
+
+    frame: int
+    text: str
+    t_s: float | None = Field(None, description="Seconds since the log's first frame.")
+
+
+class MarkRequest(BaseModel):
+    """Mark a frame (default: the current one)."""
+
+    text: str = Field(description="What the operator noticed, e.g. 'lost here' (at most 200 characters).",
+                      max_length=2000)
+    frame: int | None = Field(None, description="The frame; null: the current frame.")
+
+
 class PoseModel(BaseModel):
     """A pose in UTM: easting x and northing y in metres, heading theta in radians counter-clockwise from east."""
 
@@ -100,6 +128,10 @@ class StateModel(BaseModel):
         default_factory=dict, description="frames_skipped, estimate_recoveries, degenerate_updates, depth_cleaned."
     )
     resumed: str | None = Field(None, description="How the session resumed from its journal, if it did.")
+    health: LocalisationHealthModel | None = Field(
+        None, description="The localisation health at the current frame: tracking, uncertain, lost (or idle)."
+    )
+    marks: list[MarkModel] = Field(default_factory=list, description="The operator's timeline marks, by frame.")
 
 
 class GpsModel(BaseModel):
@@ -132,6 +164,7 @@ class TrajectoryModel(BaseModel):
     columns: list[str]
     frames: list[int]
     rows: list[list[float | None]]
+    marks: list[MarkModel] = Field(default_factory=list, description="The operator's timeline marks.")
 
 
 class HistoryModel(BaseModel):
@@ -365,6 +398,8 @@ def state_dict(snapshot: SessionSnapshot, session: ConsoleSession) -> dict[str, 
         "ingest": None if snapshot.ingest is None else dict(snapshot.ingest),
         "faults": dict(snapshot.faults),
         "resumed": snapshot.resumed,
+        "health": snapshot.health.to_dict(),
+        "marks": [m.to_dict() for m in snapshot.marks],
     }
     return clean_json(data)
 

@@ -163,15 +163,35 @@ class ResetLiveSource:
     odometry); the filter is uninitialised, the ingest counters are kept."""
 
 
+@dataclass(frozen=True)
+class AddMark:
+    """Mark a frame on the timeline (`app.console.marks`).
+
+    Attributes:
+        text: what the operator noticed ("lost here"), at most `marks.MAX_MARK_CHARS` characters.
+        frame: the frame (None: the current frame, before initialisation the cursor frame).
+    """
+
+    text: str
+    frame: int | None = None
+
+
+@dataclass(frozen=True)
+class RemoveMarks:
+    """Remove the marks at a frame."""
+
+    frame: int
+
+
 Command = (
     Initialise | InitialiseFromGps | GlobalLocalise | Reset | Play | Pause | StepForward | StepBack | Seek
-    | SetSpeed | SetParams | ResetParams | Rerun | LoadLog | ResetLiveSource
+    | SetSpeed | SetParams | ResetParams | Rerun | LoadLog | ResetLiveSource | AddMark | RemoveMarks
 )
 
 
 COMMANDS: tuple[type, ...] = (
     Initialise, InitialiseFromGps, GlobalLocalise, Reset, Play, Pause, StepForward, StepBack, Seek, SetSpeed,
-    SetParams, ResetParams, Rerun, LoadLog, ResetLiveSource,
+    SetParams, ResetParams, Rerun, LoadLog, ResetLiveSource, AddMark, RemoveMarks,
 )
 
 

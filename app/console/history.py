@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from bevpf_core.data.frame import Frame
+from bevpf_core.localization.health import Health, HealthState
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     FrameResult,
@@ -37,10 +38,12 @@ class ChainStart:
 
 @dataclass(frozen=True)
 class KeptState:
-    """A kept state: the stepper's checkpoint after a frame, and the initialisation it descends from."""
+    """A kept state: the stepper's checkpoint after a frame, the initialisation it descends from, and the
+    localisation health shown there (`bevpf_core.localization.health`)."""
 
     checkpoint: StepperCheckpoint
     init: ChainStart
+    health: tuple[HealthState, Health] | None = None  # the health judged at this frame (None: not judged)
 
 
 class FrameRows:

@@ -67,6 +67,7 @@ from app.console.commands import (
     COMMANDS,
     MAX_SPEED,
     MIN_SPEED,
+    AddMark,
     Command,
     CommandError,
     GlobalLocalise,
@@ -78,6 +79,7 @@ from app.console.commands import (
     NotReady,
     Pause,
     Play,
+    RemoveMarks,
     Rerun,
     Reset,
     ResetLiveSource,
@@ -93,6 +95,7 @@ from app.console.journal import (
     SessionJournal,
     read_journal,
 )
+from app.console.marks import MAX_MARKS, Mark, checked_text, marks_from_journal
 from app.console.params import validate_params
 from app.console.session_chain import FrameChain
 from app.console.session_journal import JournalReplay
@@ -155,8 +158,9 @@ _STOP = object()
 _DEFERRED = object()
 
 # Commands that leave a running seek / playback alone; every other command stops them first.
-_KEEPS_SEEK = (SetParams, ResetParams, SetSpeed)
-_KEEPS_PLAYING = (Initialise, InitialiseFromGps, GlobalLocalise, Rerun, SetParams, ResetParams, SetSpeed, Play)
+_KEEPS_SEEK = (SetParams, ResetParams, SetSpeed, AddMark, RemoveMarks)
+_KEEPS_PLAYING = (Initialise, InitialiseFromGps, GlobalLocalise, Rerun, SetParams, ResetParams, SetSpeed, Play,
+                  AddMark, RemoveMarks)
 
 
 # ------------------------------------------------------------------------------------------- session
@@ -318,6 +322,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         self._work_progress: tuple[int, int] | None = None  # a resume's or a global search's (done, total)
         self._search_published = 0.0
         self._last_search: GlobalInitResult | None = None
+        self._marks: list[Mark] = []
         self._fresh_log_state()
 
         self.journal_dir = None if journal_dir is None else Path(journal_dir)
@@ -326,6 +331,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         if self.journal_dir is not None:
             records = read_journal(self.journal_dir)
             self._check_journal(records)
+            self._marks = marks_from_journal(records)
             self._journal = SessionJournal(self.journal_dir)
             self._pending_resume = [r for r in records if r.get("type") == "op"]
             self._journal_write("session", **self._session_record(resumed=bool(self._pending_resume)))
@@ -532,6 +538,8 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
             Rerun: self._on_rerun,
             LoadLog: self._on_load_log,
             ResetLiveSource: self._on_reset_live_source,
+            AddMark: self._on_add_mark,
+            RemoveMarks: self._on_remove_marks,
         }
 
     # -- command handlers (worker thread) -------------------------------------------------------------
@@ -663,6 +671,33 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         params = validate_params(self._params, command.values)
         return self._apply_params(params, "params")
 
+    def _on_add_mark(self, command: AddMark, future: Future) -> str:
+        text = checked_text(command.text)
+        frame = command.frame
+        if frame is None:
+            frame = self._cursor if self._stepper.index is None else self._stepper.index
+        if isinstance(frame, bool) or not isinstance(frame, int) or not 0 <= frame < len(self._log):
+            raise InvalidCommand(f"mark: frame {frame!r} is not a frame of the log (0 … {len(self._log) - 1})")
+        t_s = float(self._stamps[frame] - self._stamps[0]) if frame < self._stamps.shape[0] else None
+        self._marks = sorted([*self._marks, Mark(frame, text, t_s)], key=lambda m: m.frame)[-MAX_MARKS:]
+        self._journal_marks()
+        self._add_event(f"mark at frame {frame}: {text}")
+        return f"marked frame {frame}"
+
+    def _on_remove_marks(self, command: RemoveMarks, future: Future) -> str:
+        kept = [m for m in self._marks if m.frame != command.frame]
+        if len(kept) == len(self._marks):
+            raise InvalidCommand(f"no mark at frame {command.frame!r}")
+        self._marks = kept
+        self._journal_marks()
+        return f"marks at frame {command.frame} removed"
+
+    def _clear_marks(self) -> None:
+        """Another log (or live stream): the marks' frames are gone."""
+        if self._marks:
+            self._marks = []
+            self._journal_marks()
+
     def _on_reset_params(self, command: ResetParams, future: Future) -> str:
         return self._apply_params(self._config_params.model_copy(deep=True), "params reset to the config")
 
@@ -762,7 +797,8 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
             # States ahead were computed with the old parameters; the current one may have been
             # resampled to a new particle count: keep what the next step starts from.
             self._drop_after(k)
-            self._kept[k] = KeptState(self._stepper.checkpoint(), self._init)
+            self._kept[k] = dataclasses.replace(self._kept[k], checkpoint=self._stepper.checkpoint(), init=self._init) \
+                if k in self._kept else KeptState(self._stepper.checkpoint(), self._init)
         self._journal_op("params", values=params.model_dump(mode="json"))
         text = f"{what}: {', '.join(changes) if changes else 'no change'}"
         if changes:

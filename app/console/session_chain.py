@@ -25,6 +25,7 @@ from app.console.commands import (
     NotReady,
 )
 from app.console.history import ChainStart, KeptState
+from bevpf_core.localization.health import Health, HealthState, update_health
 from bevpf_core.localization.runner import (
     FrameResult,
     StepperCheckpoint,
@@ -105,10 +106,18 @@ class FrameChain:
             if self._view.cleaned(k):
                 self._faults["depth_cleaned"] += 1
             self._journal_row(result)
-        self._keep(k)
+        self._keep(k, self._judge_health(k, result, fresh=init is not None))
         if self._seek is None and self._playing:
             self._play_times.append(time.monotonic())
         return result
+
+    def _judge_health(self, k: int, result: FrameResult | None, *, fresh: bool) -> tuple[HealthState, Health]:
+        """The health at frame k: judged on from frame k − 1's state, or afresh at an initialisation."""
+        before = None if fresh else self._kept.get(k - 1)
+        previous = before.health[0] if before is not None and before.health is not None else HealthState()
+        info = None if result is None else result.step_info
+        n = self._params.num_particles if result is None or result.particles is None else result.particles.num_particles
+        return update_health(self.config.health, self.config.recovery, previous, info, k, n)
 
 
     def _advance(self) -> str | None:
@@ -139,7 +148,8 @@ class FrameChain:
         self._stepper.skip_next()
         self._drop_after(j - 1)
         self._rows.skip(j)
-        self._kept[j] = KeptState(self._stepper.checkpoint(), self._init)
+        before = self._kept.get(j - 1)
+        self._kept[j] = KeptState(self._stepper.checkpoint(), self._init, None if before is None else before.health)
         self._faults["frames_skipped"] += 1
         text = f"frame {j} skipped: {why}"
         self._add_event(text)
@@ -170,11 +180,11 @@ class FrameChain:
         return text
 
 
-    def _keep(self, k: int) -> None:
-        self._kept[k] = KeptState(self._stepper.checkpoint(), self._init)
+    def _keep(self, k: int, health: tuple[HealthState, Health] | None) -> None:
+        self._kept[k] = KeptState(self._stepper.checkpoint(), self._init, health)
         old = self._kept.get(k - self.observation_keep)
         if old is not None:
-            self._kept[k - self.observation_keep] = KeptState(self._lighten(old.checkpoint), old.init)
+            self._kept[k - self.observation_keep] = dataclasses.replace(old, checkpoint=self._lighten(old.checkpoint))
         while len(self._kept) > self.history_limit:
             del self._kept[min(self._kept)]
 

@@ -134,6 +134,10 @@ class JournalReplay:
                             error=None if error is None else printable(f"{type(error).__name__}: {error}"))
 
 
+    def _journal_marks(self) -> None:
+        """The whole list of marks after a change (resume takes the last such record: `marks.marks_from_journal`)."""
+        self._journal_write("marks", marks=[m.to_dict() for m in self._marks])
+
     def _estimate_fields(self) -> dict[str, Any]:
         """The journal's record of the current estimate: its stamp, pose (UTM) and std per axis."""
         last = self._stepper.last

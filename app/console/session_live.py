@@ -118,6 +118,7 @@ class LiveFollowing:
         self.assembler.slot.take(timeout=0)  # a frame of the old stream
         self._fresh_log_state(0)
         self._journal_op("live_reset")
+        self._clear_marks()
         text = "live source reset: the robot's streams and the live frames are forgotten; initialise again"
         self._add_event(text)
         return text

@@ -189,3 +189,4 @@ class LogSwitching:
             self._log.close()
         self._log, self._log_path = log, path
         self._fresh_log_state()
+        self._clear_marks()

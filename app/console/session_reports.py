@@ -91,6 +91,7 @@ class SessionReports:
             lines.append(f"| {key} | {live}{mark} | {conf} |")
         lines += ["", "## Faults", ""]
         lines += [f"- {key.replace('_', ' ')}: {snap.faults.get(key, 0)}" for key in FAULT_KEYS]
+        lines.append(f"- localisation health now: {snap.health.state} ({snap.health.reason})")
         if snap.ingest is not None:
             ingest = snap.ingest
             refused = ", ".join(f"{k} {v}" for k, v in sorted(ingest["rejected"].items())) or "none"
@@ -98,6 +99,9 @@ class SessionReports:
                       f"{ingest['frames_dropped']} dropped (latest wins); refused: {refused}"]
         if self.journal_dir is not None:
             lines.append(f"- journal: `{self.journal_dir}`" + (f" ({snap.resumed})" if snap.resumed else ""))
+        lines += ["", "## Marks", ""]
+        lines += [f"- frame {m.frame}" + (f" ({m.t_s:.1f} s)" if m.t_s is not None else "") + f": {m.text}"
+                  for m in snap.marks] or ["- none"]
         lines += ["", "## Events", ""]
         lines += [f"- {e}" for e in snap.events] or ["- none"]
         if snap.earliest_frame is not None:

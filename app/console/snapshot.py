@@ -17,10 +17,12 @@ from typing import Any, Literal
 import numpy as np
 
 from app.console.history import reachable_nbytes
+from app.console.marks import Mark
 from app.console.user_text import printable
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.data.frame import Frame
 from bevpf_core.filter.dead_reckoning import dead_reckoning_utm
+from bevpf_core.localization.health import IDLE, Health
 from bevpf_core.localization.runner import (
     CSV_COLUMNS,
     FrameResult,
@@ -126,6 +128,9 @@ class SessionSnapshot:
             "degenerate_updates" (observations the filter ignored in part or whole), "depth_cleaned"
             (processed frames whose depth had NaN / inf / negative values, set to 0 = invalid).
         resumed: a short account of the resume from the journal, or None.
+        health: the localisation health at the current frame (`bevpf_core.localization.health`; "idle"
+            before initialisation).
+        marks: the operator's timeline marks, by frame.
     """
 
     version: int
@@ -156,6 +161,8 @@ class SessionSnapshot:
     ingest: Mapping[str, Any] | None = None
     faults: Mapping[str, int] = dataclasses.field(default_factory=lambda: MappingProxyType({}))
     resumed: str | None = None
+    health: Health = IDLE
+    marks: tuple[Mark, ...] = ()
 
 
 FAULT_KEYS = ("frames_skipped", "estimate_recoveries", "degenerate_updates", "depth_cleaned")
@@ -258,8 +265,15 @@ class SnapshotBuilding:
             ingest=ingest,
             faults=MappingProxyType(dict(self._faults)),
             resumed=self._resumed,
+            health=self._current_health(),
+            marks=tuple(self._marks),
         )
 
+
+    def _current_health(self) -> Health:
+        k = self._stepper.index
+        entry = None if k is None else self._kept.get(k)
+        return IDLE if entry is None or entry.health is None else entry.health[1]
 
     def _publish(self, message: str | None, error: bool = False) -> None:
         self._version += 1

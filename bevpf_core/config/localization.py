@@ -1,7 +1,9 @@
-"""Configuration of the localization extras beyond the paper: global initialisation and lost-track recovery.
+"""Configuration of the localization extras beyond the paper: global initialisation, lost-track recovery
+and the localisation health shown to the operator.
 
-Used by `bevpf_core.localization.global_init` and `bevpf_core.localization.recovery`; sections
-`global_init` and `recovery` of `BevpfConfig` (`--set recovery.action=spread`).
+Used by `bevpf_core.localization.global_init`, `bevpf_core.localization.recovery` and
+`bevpf_core.localization.health`; sections `global_init`, `recovery` and `health` of `BevpfConfig`
+(`--set recovery.action=spread`, `--set health.uncertain_spread_m=8`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from pydantic import Field
 
 from bevpf_core.config.base import Schema
 
-__all__ = ["GlobalInitConfig", "RecoveryConfig"]
+__all__ = ["GlobalInitConfig", "HealthConfig", "RecoveryConfig"]
 
 
 class GlobalInitConfig(Schema):
@@ -73,3 +75,27 @@ class RecoveryConfig(Schema):
     search_frames: int = Field(3, ge=1, description="'global': the last frames (with odometry) the search uses.")
     spread_sigma_xy_m: float = Field(30.0, gt=0, description="'spread': position std around the estimate.")
     spread_sigma_yaw_rad: float = Field(math.radians(30.0), ge=0, description="'spread': heading std.")
+
+
+class HealthConfig(Schema):
+    """The localisation health (`health.update_health`): tracking, uncertain or lost, from what the filter
+    knows. "lost" is the lost-track monitor's verdict (`RecoveryConfig`: score drop, spread, ESS over
+    `patience_frames`); the thresholds here say when a frame that is not lost is only "uncertain", and
+    how many healthy frames clear "lost"."""
+
+    uncertain_spread_m: float = Field(
+        5.0, gt=0, allow_inf_nan=False, description="Uncertain: the cloud's position std (√(σ_x² + σ_y²)) above this."
+    )
+    uncertain_score_drop_z: float = Field(
+        2.0, gt=0, allow_inf_nan=False, description="Uncertain: the best score this many running stds below its mean."
+    )
+    uncertain_alpha: float = Field(
+        0.2, ge=0, le=1, allow_inf_nan=False,
+        description="Uncertain: the likelihood attenuation α below this (the network finds the view unreliable).",
+    )
+    uncertain_ess_frac: float = Field(
+        0.0, ge=0, le=1, allow_inf_nan=False, description="Uncertain: ESS below this fraction of N (0: off)."
+    )
+    clear_frames: int = Field(
+        5, ge=1, description="Lost: consecutive frames the monitor finds healthy before the state leaves 'lost'."
+    )

@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import ConfigDict, Field
 
 from bevpf_core.config.base import Schema
-from bevpf_core.config.localization import GlobalInitConfig, RecoveryConfig
+from bevpf_core.config.localization import GlobalInitConfig, HealthConfig, RecoveryConfig
 from bevpf_core.config.model import ModelConfig
 from bevpf_core.config.training import TrainingConfig
 
@@ -137,3 +137,4 @@ class BevpfConfig(Schema):
     training: TrainingConfig = Field(default_factory=TrainingConfig)
     global_init: GlobalInitConfig = Field(default_factory=GlobalInitConfig)
     recovery: RecoveryConfig = Field(default_factory=RecoveryConfig)
+    health: HealthConfig = Field(default_factory=HealthConfig)

@@ -75,6 +75,8 @@ class StepInfo:
         estimate: (3,) float64 CPU weighted-mean pose (map-local), posterior before resampling.
         covariance: (3, 3) float64 CPU covariance around `estimate` (headings wrapped).
         num_invalid: scores that were NaN or +inf (treated as -inf).
+        score_max, score_mean: the best and the mean finite raw score s of the particles this step (NaN
+            without an observation or finite score): what the lost-track monitor and the health judge.
         degenerate: something was wrong with the observation (see `reason`); the filter stayed
             finite by treating invalid scores as -inf or by ignoring the observation.
         reason: a human-readable explanation when `degenerate`, else "".
@@ -94,6 +96,8 @@ class StepInfo:
     estimate: Tensor
     covariance: Tensor
     num_invalid: int = 0
+    score_max: float = math.nan
+    score_mean: float = math.nan
     degenerate: bool = False
     reason: str = ""
 
@@ -262,6 +266,7 @@ class ParticleFilter:
         alpha = sigma2 = None
         updated = False
         num_invalid = 0
+        score_max = score_mean = math.nan
         if observation is not None:
             if self.observation_model is None:
                 raise ValueError("an observation was given but the ParticleFilter has no observation_model")
@@ -284,6 +289,9 @@ class ParticleFilter:
                     alpha = attenuation(new_ema, cfg.tau_alpha, cfg.gamma)
                 result = apply_log_likelihood(log_weights, scores.to(log_weights), alpha / cfg.tau_s)
                 num_invalid = result.num_invalid
+                finite = scores[torch.isfinite(scores)]
+                if finite.numel():
+                    score_max, score_mean = float(finite.max()), float(finite.float().mean())
                 if num_invalid:
                     reasons.append(f"{num_invalid} of {n} log-likelihoods were NaN or +inf; treated as -inf")
                 if result.applied:
@@ -328,6 +336,8 @@ class ParticleFilter:
             estimate=estimate.detach().to("cpu", torch.float64),
             covariance=covariance.detach().to("cpu", torch.float64),
             num_invalid=num_invalid,
+            score_max=score_max,
+            score_mean=score_mean,
             degenerate=bool(reasons),
             reason="; ".join(reasons),
         )

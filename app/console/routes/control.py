@@ -13,6 +13,7 @@ from app.console.api_models import (
     InitRequest,
     LogRequest,
     LogsModel,
+    MarkRequest,
     RegionToolModel,
     RegionToolRequest,
     SeekRequest,
@@ -21,12 +22,14 @@ from app.console.api_models import (
     search_region,
 )
 from app.console.commands import (
+    AddMark,
     GlobalLocalise,
     Initialise,
     InitialiseFromGps,
     LoadLog,
     Pause,
     Play,
+    RemoveMarks,
     Rerun,
     Reset,
     ResetLiveSource,
@@ -96,6 +99,16 @@ def control_router(ctx: ApiContext) -> APIRouter:
             raise HTTPException(503, detail="this console has no map view")
         await asyncio.to_thread(scene.arm_box_tool, True if body is None else body.armed)
         return region_tool_state()
+
+    @router.post("/api/marks", response_model=StateModel, tags=["commands"])
+    async def add_mark(body: MarkRequest) -> Any:
+        """Mark a frame on the timeline ("lost here"); kept in the journal, listed in the report."""
+        return await command(AddMark(body.text, body.frame))
+
+    @router.delete("/api/marks/{frame}", response_model=StateModel, tags=["commands"])
+    async def remove_marks(frame: int) -> Any:
+        """Remove the marks at a frame (400 when there is none)."""
+        return await command(RemoveMarks(frame))
 
     @router.post("/api/reset", response_model=StateModel, tags=["commands"])
     async def reset() -> Any:

@@ -17,11 +17,13 @@ from app.console.api_models import (
     EstimateResponse,
     HealthModel,
     HistoryModel,
+    MarkModel,
     StateModel,
     TrajectoryModel,
     clean_json,
     state_dict,
 )
+from app.console.marks import marks_csv
 from app.console.routes.context import ApiContext
 from bevpf_core.localization.runner import CSV_COLUMNS
 
@@ -96,7 +98,19 @@ def reading_router(ctx: ApiContext) -> APIRouter:
                 headers={"Content-Disposition": f'attachment; filename="{name}_trajectory.csv"'},
             )
         h = snap.history
-        return clean_json({"columns": list(CSV_COLUMNS), "frames": h.frame.tolist(), "rows": h.csv.tolist()})
+        return clean_json({"columns": list(CSV_COLUMNS), "frames": h.frame.tolist(), "rows": h.csv.tolist(),
+                           "marks": [m.to_dict() for m in snap.marks]})
+
+    @router.get("/api/marks", tags=["state"], response_model=list[MarkModel],
+                responses={200: {"content": {"text/csv": {}}, "description": "JSON, or CSV with ?format=csv"}})
+    def marks(format: Literal["json", "csv"] = Query("json", description="json or csv")) -> Any:
+        """The timeline marks (frame, seconds since the log's start, text): JSON, or CSV to go with the trajectory."""
+        snap = session.snapshot()
+        if format == "csv":
+            name = Path(snap.log_name).stem or "log"
+            return PlainTextResponse(marks_csv(snap.marks), media_type="text/csv",
+                                     headers={"Content-Disposition": f'attachment; filename="{name}_marks.csv"'})
+        return [m.to_dict() for m in snap.marks]
 
     @router.get("/api/history", response_model=HistoryModel, tags=["state"])
     def history() -> dict[str, Any]:
