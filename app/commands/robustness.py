@@ -32,6 +32,11 @@ Experiments:
                 direction (--kidnaps per route) and run --within frames more, with recovery on and off;
                 the recovery rate (within 5 m again, for 5 frames, within --within frames) and the time
                 to recover (frames, log seconds, wall seconds)
+  health        how far the localisation health (tracking / uncertain / lost, health.* thresholds) can be
+                trusted: every route tracked from its ground truth (false "lost" per hour of tracked log),
+                the kidnap trials with recovery off ("lost" shown within 5 frames of each kidnap?) and
+                the global-init trials (K = --frames, default 1); the share of frames more than 5 m off
+                that are shown "lost"
 
 --manifest is a dataset (dataset.yaml or its folder, docs/datasets.md); each route is read with its
 own source config and runs on its own map. Each map's aerial features are encoded once (tiles of the
@@ -51,7 +56,7 @@ search_frames, spread_sigma_xy_m, spread_sigma_yaw_rad). --frames sets the K of 
 recovery.search_frames of kidnap (one value).
 
 Writes to OUT: global_init.json/.md/.png or kidnap.json/.md/.png (trials, the table per split, error
-against frame), or search_bench.json/.md, and prints the table.
+against frame), search_bench.json/.md, or health.json/.md, and prints the table.
 
 Examples:
   bevpf robustness global-init --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt \\
@@ -62,9 +67,11 @@ Examples:
       --region-radius 500 --frames 3 --threads 2 --out runs/search_time
   bevpf robustness kidnap --manifest /tmp/demo_world/dataset.yaml --model models/lite_demo.pt \\
       --set recovery.search_radius_m=150 --threads 1 --out runs/kidnap
+  bevpf robustness health --manifest /tmp/demo_world/dataset.yaml --splits train,seen_test,unseen_test \\
+      --kidnaps 5 --starts 3 --threads 1 --out runs/health
 """
 
-EXPERIMENTS = ("global-init", "kidnap")
+EXPERIMENTS = ("global-init", "kidnap", "health")
 SPLITS = ("seen_test", "unseen_test")
 
 
@@ -144,7 +151,10 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--routes", ",".join(args.routes)]
     if args.frames:
         parts += ["--frames", ",".join(str(k) for k in args.frames)]
-    if args.experiment == "global-init":
+    if args.experiment == "health":
+        parts += ["--starts", str(args.starts), "--horizon", str(args.horizon), "--kidnaps", str(args.kidnaps),
+                  "--jump-m", f"{args.jump_m:g}", "--within", str(args.within)]
+    elif args.experiment == "global-init":
         if args.bench_map is not None:
             parts += ["--bench-map", str(args.bench_map), "--bench-places", str(args.bench_places)]
         else:
@@ -188,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--tile-cache-mb must be a finite number ≥ 0, got {args.tile_cache_mb}")
     if args.bench_places < 1:
         raise ValueError(f"--bench-places must be ≥ 1, got {args.bench_places}")
-    if args.experiment == "kidnap" and (args.region_radius is not None or args.bench_map is not None):
+    if args.experiment != "global-init" and (args.region_radius is not None or args.bench_map is not None):
         raise ValueError("--region-radius and --bench-map are options of global-init")
     if args.bench_map is not None and not args.bench_map.is_file():
         raise FileNotFoundError(f"--bench-map {args.bench_map}: no such file")
@@ -232,6 +242,19 @@ def run(args: argparse.Namespace) -> int:
         report = robustness.run_global_init(world, spec, config, search, progress=not args.quiet)
         written = robustness_report.write_global_init_report(report, args.out, command=command, plot=not args.no_plot)
         table = written["global_init.md"]
+    elif args.experiment == "health":
+        from bevpf_core.localization import health_eval
+
+        spec = health_eval.HealthEvalSpec(
+            kidnap=robustness.KidnapSpec(kidnaps_per_route=args.kidnaps, jump_m=args.jump_m,
+                                         recover_within=args.within, seed=args.seed),
+            global_init=robustness.GlobalInitSpec(frame_counts=args.frames or (1,), starts_per_route=args.starts,
+                                                  horizon_frames=args.horizon, seed=args.seed),
+            seed=args.seed,
+        )
+        report = health_eval.run_health_eval(world, spec, config, recovery, search, progress=not args.quiet)
+        written = health_eval.write_health_report(report, args.out, command=command)
+        table = written["health.md"]
     else:
         spec = robustness.KidnapSpec(
             kidnaps_per_route=args.kidnaps, jump_m=args.jump_m, recover_within=args.within, seed=args.seed

@@ -31,7 +31,7 @@ from bevpf_core.config.localization import HealthConfig, RecoveryConfig
 from bevpf_core.filter.particle_filter import StepInfo
 from bevpf_core.localization.recovery import FrameHealth, MonitorState, update_monitor
 
-__all__ = ["HEALTH_STATES", "IDLE", "Health", "HealthState", "step_health", "update_health"]
+__all__ = ["HEALTH_STATES", "IDLE", "Health", "HealthJudge", "HealthState", "step_health", "update_health"]
 
 HealthName = Literal["idle", "tracking", "uncertain", "lost"]
 HEALTH_STATES: tuple[HealthName, ...] = ("idle", "tracking", "uncertain", "lost")
@@ -150,6 +150,32 @@ def update_health(config: HealthConfig, recovery: RecoveryConfig, state: HealthS
     if reasons:
         return state, Health("uncertain", "; ".join(reasons), **shown)
     return state, Health("tracking", f"spread {measured.spread_m:.1f} m", **shown)
+
+
+class HealthJudge:
+    """`update_health` along one run of a `RunStepper`: call it with each frame's `FrameResult` in order.
+
+    Attributes:
+        states: the state shown at each frame judged; times_s: those frames' log stamps; last: the last `Health`.
+    """
+
+    def __init__(self, config: HealthConfig, recovery: RecoveryConfig) -> None:
+        self.config, self.recovery = config, recovery
+        self.state = HealthState()
+        self.states: list[str] = []
+        self.times_s: list[float] = []
+        self.last: Health = IDLE
+
+    def __call__(self, result: Any) -> Health:
+        """Judge the frame of `result` (a `runner.FrameResult`; None: a frame without an estimate)."""
+        info = None if result is None else result.step_info
+        particles = None if result is None else result.particles
+        n = 0 if particles is None else particles.num_particles
+        frame = -1 if result is None else int(result.index)
+        self.state, self.last = update_health(self.config, self.recovery, self.state, info, frame, n)
+        self.states.append(self.last.state)
+        self.times_s.append(math.nan if result is None else float(result.timestamp_s))
+        return self.last
 
 
 def _short(reason: str) -> str:

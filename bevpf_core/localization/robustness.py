@@ -57,6 +57,7 @@ from bevpf_core.localization.global_init import (
     region_features,
     start_global,
 )
+from bevpf_core.localization.health import HealthJudge
 from bevpf_core.localization.recovery import RecoveringLocalizer, RecoveryConfig
 from bevpf_core.localization.runner import FrameResult, RunSpec, RunStepper, build_localizer
 from bevpf_core.localization.search_region import SearchRegion
@@ -298,6 +299,9 @@ class GlobalInitTrial:
         error_after_k_m, heading_error_after_k_deg: the filter's error at ref_frame (after its update).
         error_horizon_m, heading_error_horizon_deg: at frame start + horizon − 1.
         errors_m: the filter's position error at every frame from ref_frame to the horizon.
+        health: the localisation health shown at those frames (`health.update_health`: "tracking",
+            "uncertain" or "lost"), judged afresh from the reference frame.
+        times_s: the log stamps of those frames.
         filter_s: wall time of the filter over those frames, seconds.
         region: the region searched (`SearchRegion.to_dict`, map-local), None for the whole map.
         truth_in_region: the reference frame's true position lies in the region (True for the whole map).
@@ -322,6 +326,8 @@ class GlobalInitTrial:
     filter_s: float
     region: dict[str, Any] | None = None
     truth_in_region: bool = True
+    health: list[str] = field(default_factory=list)
+    times_s: list[float] = field(default_factory=list)
     searched_km2: float = math.nan
     tiles_encoded: int = 0
 
@@ -386,11 +392,14 @@ def _global_init_trial(
     rank = next((i for i, e in enumerate(mode_errors) if e < spec.success_m), None)
     after_k = _errors(result)
     errors = [after_k[0]]
+    judge = HealthJudge(config.health, config.recovery)
+    judge(result)
     t0 = time.perf_counter()
     while stepper.index < start + spec.horizon_frames - 1:
         result = stepper.step()
         assert result is not None
         errors.append(_errors(result)[0])
+        judge(result)
     filter_s += time.perf_counter() - t0
     horizon = _errors(result)
     inside = True if region is None else bool(region.contains(torch.as_tensor(gt_local, dtype=torch.float64)))
@@ -402,6 +411,7 @@ def _global_init_trial(
         errors_m=errors, filter_s=filter_s,
         region=None if region is None else region.to_dict(), truth_in_region=inside,
         searched_km2=found.searched_km2, tiles_encoded=found.tiles_encoded,
+        health=judge.states, times_s=judge.times_s,
     )
 
 
@@ -551,6 +561,9 @@ class KidnapTrial:
         false_alarms: "lost" declared before the kidnap.
         events: the recovery events (`RecoveryEvent.to_dict`).
         wall_s: wall time of the frames after the kidnap, seconds.
+        health: the localisation health shown at every frame run (`health.update_health`, with this
+            arm's monitor thresholds).
+        times_s: the log stamps of the frames run.
     """
 
     route: str
@@ -569,6 +582,8 @@ class KidnapTrial:
     false_alarms: int
     events: list[dict[str, Any]]
     wall_s: float
+    health: list[str] = field(default_factory=list)
+    times_s: list[float] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -645,10 +660,12 @@ def _kidnap_trial(
     jump = np.zeros(2)
     error_before = math.nan
     kidnap_events = 0
+    judge = HealthJudge(arm_config.health, arm)
     for i in range(first, last):
         result = stepper.start(i, np.asarray(log[i].gt_pose_utm, dtype=np.float64)) if i == first else stepper.step()
         assert result is not None
         errors.append(_errors(result)[0])
+        judge(result)
         timestamps.append(result.timestamp_s)
         walls.append(time.perf_counter())
         if i == kidnap:
@@ -672,6 +689,7 @@ def _kidnap_trial(
         false_alarms=kidnap_events,
         events=events,
         wall_s=walls[-1] - walls[at],
+        health=judge.states, times_s=judge.times_s,
     )
 
 

@@ -89,6 +89,39 @@ def test_kidnap_end_to_end(world, checkpoint, tmp_path, capsys):
     assert not (out / "kidnap.png").exists()
 
 
+@pytest.mark.slow
+def test_health_end_to_end(world, checkpoint, tmp_path, capsys):
+    out = tmp_path / "health"
+    rc = cli.main(["robustness", "health", *base_args(world, checkpoint, out), "--kidnaps", "1", "--within", "4",
+                   "--jump-m", "30", "--starts", "1", "--horizon", "4", "--set", "recovery.warmup_frames=2"])
+    assert rc == 0
+    assert "kidnaps with *lost* shown within 5 frames" in capsys.readouterr().out
+    data = json.loads((out / "health.json").read_text())
+    (run,) = data["tracking"]
+    assert len(run["health"]) == len(run["errors_m"]) == len(run["times_s"]) == 34  # the whole route
+    assert set(run["health"]) <= {"tracking", "uncertain", "lost"}
+    (kidnap,) = data["kidnap"]
+    assert kidnap["recovery"] is False and len(kidnap["health"]) == len(kidnap["errors_m"])
+    summary = data["summary"]
+    assert summary["kidnaps"] == 1 and summary["tracking_routes"] == 1 and summary["tracked_hours"] >= 0
+
+
+def test_health_figures_count_entries_into_lost_at_tracked_frames():
+    from bevpf_core.localization.health_eval import HealthEvalReport, TrackingRun, summarize_health
+
+    times = [0.1 * i for i in range(10)]
+    tracking = TrackingRun("r", "train", [1.0] * 10, ["tracking", "lost", "lost", "tracking"] + ["tracking"] * 6, times)
+    kidnap = {"kidnap_frame": 5, "first_frame": 0, "errors_m": [1.0] * 6 + [40.0] * 4,
+              "health": ["tracking"] * 6 + ["uncertain", "uncertain", "lost", "lost"], "times_s": times}
+    report = HealthEvalReport(spec={"lost_m": 5.0, "detect_within": 5}, tracking=[tracking], kidnap=[kidnap],
+                              global_init=[])
+    summary = summarize_health(report)
+    assert summary["false_alarms"] == 1  # one entry into "lost" (two frames) while within 5 m
+    assert summary["kidnaps_lost_within"] == 1 and summary["detection_delay_frames_max"] == 3
+    assert summary["shown_while_beyond_lost_m"]["lost"] == 0.5 and summary["frames_beyond_lost_m"] == 4
+    assert abs(summary["tracked_hours"] * 3600 - (0.9 + 0.5)) < 1e-9
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
