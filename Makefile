@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench fuzz clean
 
 setup: $(STAMP)
 
@@ -26,6 +26,11 @@ test: setup
 
 bench: setup
 	$(BIN)/bevpf world bench
+
+# The long contract fuzzing of the console (≥ 20 000 REST examples, ≥ 20 000 websocket messages; ~10 min on
+# two cores); not part of `make test`, which runs the same tests with small budgets.
+fuzz: setup
+	$(BIN)/python tools/fuzz_console.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

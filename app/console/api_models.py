@@ -83,6 +83,35 @@ class ProgressModel(BaseModel):
     total: int
 
 
+class WhatIfSummaryModel(BaseModel):
+    """The last what-if (`app.console.session_whatif`): what changed, over which frames, who won."""
+
+    changed: dict[str, Any] = Field(description="The parameters the what-if changed, with its values.")
+    first_frame: int
+    last_frame: int
+    ate_m: float | None = Field(description="The what-if's position RMSE over the frames with ground truth.")
+    current_ate_m: float | None = Field(description="The current run's over the same frames.")
+    winner: Literal["whatif", "current"] | None = Field(description="The lower ATE (ties: current); null without "
+                                                         "ground truth.")
+
+
+class WhatIfModel(WhatIfSummaryModel):
+    """The what-if run per frame."""
+
+    params: FilterConfig
+    frames: list[int]
+    est: list[list[float | None]] = Field(description="(M, 3) UTM estimate (x, y, theta).")
+    error_m: list[float | None]
+    ess: list[float | None]
+    current_error_m: list[float | None] = Field(description="The current run's error at the same frames.")
+
+
+class WhatIfRequest(BaseModel):
+    """The parameters to try (keys of the filter config), e.g. {"values": {"tau_s": 0.1}}."""
+
+    values: dict[str, Any] = Field(examples=[{"tau_s": 0.1, "num_particles": 256}])
+
+
 class StateModel(BaseModel):
     """The session's state (also what ``/api/stream`` pushes). Missing values are null."""
 
@@ -132,6 +161,7 @@ class StateModel(BaseModel):
         None, description="The localisation health at the current frame: tracking, uncertain, lost (or idle)."
     )
     marks: list[MarkModel] = Field(default_factory=list, description="The operator's timeline marks, by frame.")
+    whatif: WhatIfSummaryModel | None = Field(None, description="The last what-if run (GET /api/whatif for its frames).")
 
 
 class GpsModel(BaseModel):
@@ -400,6 +430,7 @@ def state_dict(snapshot: SessionSnapshot, session: ConsoleSession) -> dict[str, 
         "resumed": snapshot.resumed,
         "health": snapshot.health.to_dict(),
         "marks": [m.to_dict() for m in snapshot.marks],
+        "whatif": None if snapshot.whatif is None else snapshot.whatif.summary(),
     }
     return clean_json(data)
 

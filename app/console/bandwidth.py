@@ -199,12 +199,13 @@ class LatestWinsSender(Generic[T]):
 
 
 def parse_ack(text: str | None) -> int | None:
-    """The version of a ``{"ack": <version>}`` message from a state-stream client, or None if it is not one."""
+    """The version of a ``{"ack": <version>}`` message from a state-stream client, or None if it is not one
+    (anything else — not JSON, JSON nested too deep for the parser, a huge integer — is not one either)."""
     if not text:
         return None
     try:
         data = json.loads(text)
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
     version = data.get("ack") if isinstance(data, dict) else None
     return version if isinstance(version, int) and not isinstance(version, bool) else None

@@ -183,15 +183,36 @@ class RemoveMarks:
     frame: int
 
 
+@dataclass(frozen=True)
+class WhatIf:
+    """Run a second parameter set over the current chain's frames, from the same start (`session_whatif`).
+
+    Attributes:
+        values: parameter key → value, as `SetParams` (a read-only copy of the mapping given).
+    """
+
+    values: Mapping[str, Any]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "values", MappingProxyType(dict(self.values)))
+
+
+@dataclass(frozen=True)
+class ClearWhatIf:
+    """Drop the what-if run."""
+
+
 Command = (
     Initialise | InitialiseFromGps | GlobalLocalise | Reset | Play | Pause | StepForward | StepBack | Seek
     | SetSpeed | SetParams | ResetParams | Rerun | LoadLog | ResetLiveSource | AddMark | RemoveMarks
+    | WhatIf | ClearWhatIf
 )
 
 
 COMMANDS: tuple[type, ...] = (
     Initialise, InitialiseFromGps, GlobalLocalise, Reset, Play, Pause, StepForward, StepBack, Seek, SetSpeed,
-    SetParams, ResetParams, Rerun, LoadLog, ResetLiveSource, AddMark, RemoveMarks,
+    SetParams, ResetParams, Rerun, LoadLog, ResetLiveSource, AddMark, RemoveMarks, WhatIf,
+    ClearWhatIf,
 )
 
 

@@ -44,6 +44,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "estimate": (255, 79, 216),
     "ground_truth": (60, 220, 90),
     "dead_reckoning": (255, 159, 28),
+    "whatif": (45, 212, 191),
     "gps": (255, 225, 77),
     "crop": (56, 189, 248),
     "tool": (196, 181, 253),
@@ -57,10 +58,12 @@ LAYERS: dict[str, str] = {
     "dead_reckoning": "Dead reckoning",
     "gps": "GPS fixes",
     "estimate_track": "Estimate track",
+    "whatif": "What-if track",
     "crop": "Aerial crop",
 }
 """The layer switches of a browser's view (key → label); all on by default."""
-_TRACK_LAYER = {"estimate": "estimate_track", "ground_truth": "ground_truth", "dead_reckoning": "dead_reckoning"}
+_TRACK_LAYER = {"estimate": "estimate_track", "ground_truth": "ground_truth", "dead_reckoning": "dead_reckoning",
+                "whatif": "whatif"}
 ESTIMATE_ARROW_COLOR = (255, 255, 255)
 
 @dataclass(frozen=True)
@@ -128,12 +131,15 @@ def snapshot_geometry(snapshot: SessionSnapshot | None, origin_utm: np.ndarray, 
     tracks: dict[str, np.ndarray | None] = dict.fromkeys(_TRACK_LAYER)
     gps = None
     if history is not None and len(history.t):
-        tracks = {
+        tracks |= {
             "estimate": np.asarray(history.est_utm)[:, :2] - origin_utm,
             "ground_truth": np.asarray(history.gt_utm)[:, :2] - origin_utm,
             "dead_reckoning": np.asarray(history.odom_utm)[:, :2] - origin_utm,
         }
         gps = np.asarray(history.gps_utm)[:, :2] - origin_utm
+    whatif = None if snapshot is None else snapshot.whatif
+    if whatif is not None:
+        tracks["whatif"] = np.asarray(whatif.est_utm)[:, :2] - origin_utm
     crop = None
     aerial = None if snapshot is None else snapshot.aerial
     if aerial is not None:
@@ -179,7 +185,7 @@ class OverlayNodes:
 
         nodes = self.nodes
         nodes["crop"] = lines("/overlay/crop", COLORS["crop"], 1.5)
-        for key in ("dead_reckoning", "ground_truth", "estimate"):
+        for key in ("dead_reckoning", "ground_truth", "whatif", "estimate"):  # drawn in this order (estimate on top)
             nodes[f"track_{key}"] = scene.add_frame(f"/overlay/tracks/{key}", show_axes=False, visible=False)
         nodes["gps"] = scene.add_frame("/overlay/tracks/gps", show_axes=False, visible=False)
         nodes["particles"] = scene.add_point_cloud(
@@ -320,6 +326,7 @@ def legend_html() -> str:
             swatch(COLORS["estimate"], "estimate track"),
             swatch(COLORS["ground_truth"], "ground truth"),
             swatch(COLORS["dead_reckoning"], "dead reckoning (odometry)"),
+            swatch(COLORS["whatif"], "what-if track (a second parameter set)"),
             swatch(COLORS["gps"], "GPS fixes", shape="dot"),
             swatch(COLORS["crop"], "aerial crop scored on"),
             particles,

@@ -68,6 +68,7 @@ from app.console.commands import (
     MAX_SPEED,
     MIN_SPEED,
     AddMark,
+    ClearWhatIf,
     Command,
     CommandError,
     GlobalLocalise,
@@ -89,6 +90,7 @@ from app.console.commands import (
     SetSpeed,
     StepBack,
     StepForward,
+    WhatIf,
 )
 from app.console.history import ChainStart, FrameRows, KeptState
 from app.console.journal import (
@@ -103,6 +105,7 @@ from app.console.session_live import LIVE_IDLE_S, LIVE_STEP_WAIT_S, LiveFollowin
 from app.console.session_logs import LogSwitching
 from app.console.session_reports import SessionReports
 from app.console.session_search import GlobalSearchCommands
+from app.console.session_whatif import WhatIfRun, WhatIfRuns
 from app.console.snapshot import FAULT_KEYS, SessionSnapshot, SnapshotBuilding
 from app.console.user_text import printable
 from bevpf_core.config.schema import BevpfConfig, FilterConfig, SourceConfig
@@ -167,7 +170,7 @@ _KEEPS_PLAYING = (Initialise, InitialiseFromGps, GlobalLocalise, Rerun, SetParam
 
 
 class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCommands, LiveFollowing, LogSwitching,
-                     SessionReports):
+                     SessionReports, WhatIfRuns):
     """The runtime behind the console: a log (or a live source), the map, the filter, on one worker thread.
 
     Args:
@@ -323,6 +326,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         self._search_published = 0.0
         self._last_search: GlobalInitResult | None = None
         self._marks: list[Mark] = []
+        self._whatif: WhatIfRun | None = None
         self._fresh_log_state()
 
         self.journal_dir = None if journal_dir is None else Path(journal_dir)
@@ -540,6 +544,8 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
             ResetLiveSource: self._on_reset_live_source,
             AddMark: self._on_add_mark,
             RemoveMarks: self._on_remove_marks,
+            WhatIf: self._on_what_if,
+            ClearWhatIf: self._on_clear_what_if,
         }
 
     # -- command handlers (worker thread) -------------------------------------------------------------
@@ -729,6 +735,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         self._kept: dict[int, KeptState] = {}
         self._rows = FrameRows(len(self._log), keep=2 * self.history_limit if self.live else None)
         self._init: ChainStart | None = None
+        self._whatif = None  # its frames were this log's
         self._cursor = int(cursor)
         self._observed = None
         stamps = np.asarray(self._log.timestamps_s, dtype=np.float64)

@@ -18,6 +18,7 @@ import numpy as np
 
 from app.console.history import reachable_nbytes
 from app.console.marks import Mark
+from app.console.session_whatif import WhatIfRun
 from app.console.user_text import printable
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.data.frame import Frame
@@ -131,6 +132,7 @@ class SessionSnapshot:
         health: the localisation health at the current frame (`bevpf_core.localization.health`; "idle"
             before initialisation).
         marks: the operator's timeline marks, by frame.
+        whatif: the last what-if run (`session_whatif.WhatIfRun`), or None.
     """
 
     version: int
@@ -163,6 +165,7 @@ class SessionSnapshot:
     resumed: str | None = None
     health: Health = IDLE
     marks: tuple[Mark, ...] = ()
+    whatif: WhatIfRun | None = None
 
 
 FAULT_KEYS = ("frames_skipped", "estimate_recoveries", "degenerate_updates", "depth_cleaned")
@@ -267,6 +270,7 @@ class SnapshotBuilding:
             resumed=self._resumed,
             health=self._current_health(),
             marks=tuple(self._marks),
+            whatif=self._whatif,
         )
 
 

@@ -1,12 +1,14 @@
-"""Fuzzing real consoles on loopback with hypothesis: random REST requests (paths, methods, JSON bodies with
-huge, NaN, negative and wrongly typed values, broken JSON, traversal paths) and random ingest messages
-(garbage framing, headers with random fields, corrupt images) between valid frames. The server answers
-every request below 500, the worker stays alive, and nothing is lost: the ingest counters add up, every
-processed frame is in the journal and in the trajectory file, and a session restarted on the journal
-reaches the very same state.
+"""Fuzzing a real console on loopback with hand-made hypothesis strategies: random REST requests (paths and
+methods outside the API too, JSON bodies with huge, NaN, negative and wrongly typed values, broken JSON, raw
+and oversized bodies, traversal paths). The server answers every request below 500, the worker stays
+alive, and nothing is lost: every processed frame is in the journal and in the trajectory file, and a
+session restarted on the journal reaches the very same state.
 
-`BEVPF_FUZZ_EXAMPLES` scales the number of examples (default 1: 200 examples each, some 1300 REST
-requests and 1300 ingest messages plus 100 frames, ~30 s; 10 for a long run). Each test prints its counts.
+The contract fuzzing from the OpenAPI document (schemathesis) and the hostile websocket messages are in
+test_contract_fuzz.py, which also uses the strategies and the journal check here.
+
+`BEVPF_FUZZ_EXAMPLES` scales the number of examples (default 1: 200 examples, some 1300 REST requests,
+~20 s; 10 for a long run). The test prints its counts.
 """
 
 from __future__ import annotations
@@ -23,21 +25,18 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.console.journal import read_journal
 from app.console.commands import Pause
+from app.console.journal import read_journal
 from app.console.session import ConsoleSession
-from bevpf_core.data import open_log
 from bevpf_core.evaluation.trajectory import read_csv
-from bevpf_core.live import IngestClient, codec
 
 from .conftest import serve_console, wait_until
 
 SCALE = float(os.environ.get("BEVPF_FUZZ_EXAMPLES", "1"))
 REST_EXAMPLES = max(1, round(200 * SCALE))
-INGEST_EXAMPLES = max(1, round(200 * SCALE))
 TIMEOUT_S = 120.0
-SETTINGS = dict(deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow,
-                HealthCheck.function_scoped_fixture, HealthCheck.data_too_large])
+SETTINGS = {"deadline": None, "derandomize": True, "suppress_health_check": [
+    HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.data_too_large]}
 
 pytestmark = [
     pytest.mark.slow,
@@ -147,9 +146,9 @@ def check_journal_and_trajectory(folder: Path, processed: int | None = None) -> 
         if op["op"] in ("load", "fresh", "live_reset"):
             if segments[-1]:
                 segments.append([])
-        elif op["op"] in ("start", "step") and op.get("estimate") is not None:
-            if not segments[-1] or op["t"] > segments[-1][-1][0]:
-                segments[-1].append([op["t"], *op["estimate"]])
+        elif op["op"] in ("start", "step") and op.get("estimate") is not None and (
+                not segments[-1] or op["t"] > segments[-1][-1][0]):
+            segments[-1].append([op["t"], *op["estimate"]])
     files = sorted(folder.glob("trajectory.*.csv"), key=lambda p: int(p.suffixes[0][1:])) + [folder / "trajectory.csv"]
     written = [segment for segment in segments if segment]
     tables = []
@@ -207,93 +206,3 @@ def test_random_rest_requests_never_break_the_console(console_config, console_wo
         assert "identical" in snap.resumed or snap.frame_index is None, snap.resumed
     finally:
         again.close()
-
-
-# ----------------------------------------------------------------------------------------- ingest
-
-TYPES = ["rgb", "depth", "odometry", "camera_info", "gps", "status_request", "bogus", ""]
-HEADER_FIELDS = ["stamp_ns", "encoding", "x", "y", "yaw", "width", "height", "K", "latitude_deg", "longitude_deg",
-                 "has_fix", "cov_en_m2", "scale_m_per_unit", "T_robot_camera", "seq", "frame_id", "extra"]
-
-
-def junk_message_strategy(payloads) -> st.SearchStrategy:
-    header = st.fixed_dictionaries(
-        {"v": st.one_of(st.just(1), INTS), "type": st.sampled_from(TYPES)},
-        optional={name: st.one_of(JSON, INTS, FLOATS) for name in HEADER_FIELDS},
-    )
-
-    def frame(head: dict, payload: bytes, declared: int | None) -> bytes:
-        raw = json.dumps(head, allow_nan=True).encode()
-        n = len(raw) if declared is None else declared
-        return (n % 2**32).to_bytes(4, "big") + raw + payload
-
-    binary = st.builds(frame, header, payloads, st.one_of(st.none(), st.integers(0, 2**32 + 5)))
-    text = header.map(lambda h: json.dumps(h, allow_nan=True))
-    return st.one_of(binary, text, st.binary(max_size=64), st.text(max_size=64))
-
-
-def test_random_ingest_messages_never_break_the_live_console(make_live_session, console_world, tmp_path):
-    log = open_log(console_world / "bags" / "route_00")
-    frames = [log[i] for i in range(len(log))]
-    jpeg = codec.encode_rgb(frames[0].rgb, "jpeg")
-    png = codec.encode_depth(frames[0].depth_m, "png16")
-    payloads = st.one_of(
-        st.binary(max_size=256), st.just(jpeg), st.just(jpeg[: len(jpeg) // 2]), st.just(png), st.just(png[:40]),
-        st.just(np.full((72, 96), np.nan, np.float32).tobytes()), st.just(b"\x89PNG\r\n\x1a\n" + b"\x00" * 30),
-    )
-    journal = tmp_path / "journal"
-    session = make_live_session(journal_dir=journal)
-    with serve_console(session) as running:
-        url = running.url.replace("http://", "ws://") + "/api/ingest"
-        with IngestClient(url) as client, httpx.Client(base_url=running.url, timeout=TIMEOUT_S) as http:
-            clock = {"frame": 0}
-
-            def valid_frame() -> None:
-                """The next frame of the bag, a little after every stamp sent so far (the stream goes on)."""
-                i = clock["frame"] % len(frames)
-                f = frames[i]
-                lap = clock["frame"] // len(frames)
-                t = round((f.timestamp_s + lap * 100.0) * 1e9)
-                h, w = f.rgb.shape[:2]
-                client.send_camera_info(t, f.K, w, h, T_robot_camera=f.T_robot_camera)
-                client.send_odometry(t, *f.odom_pose)
-                client.send_rgb(t, jpeg if i == 0 else f.rgb)
-                client.send_depth(t, f.depth_m)
-                clock["frame"] += 1
-
-            valid_frame()
-            wait_until(lambda: session.snapshot().num_frames == 1, TIMEOUT_S, "the first live frame")
-            gt = frames[0].gt_pose_utm
-            assert http.post("/api/init", json={"x": gt[0], "y": gt[1], "theta": gt[2]}).status_code == 200
-            sent = {"n": 0, "received": client.status().received}
-
-            @settings(max_examples=INGEST_EXAMPLES, **SETTINGS)
-            @given(st.lists(junk_message_strategy(payloads), min_size=1, max_size=20), st.booleans())
-            def messages_are_refused_or_used(messages, with_frame) -> None:
-                for message in messages:
-                    client.send_raw(message)
-                if with_frame:
-                    valid_frame()
-                status = client.status()
-                sent["n"] += len(messages)
-                # Every message arrived (+ 4 of a frame, + the status request), none closed the connection.
-                assert status.received == sent["received"] + len(messages) + 4 * with_frame + 1
-                sent["received"] = status.received
-                a = status.assembler
-                assert sum(a["received"].values()) == sum(a["accepted"].values()) + sum(a["rejected"].values()) \
-                    + a["pending"]
-                assert session.worker_alive
-
-            messages_are_refused_or_used()
-            stats = http.get("/api/ingest/status").json()
-            wait_until(lambda: session.assembler.stats().frames_taken + session.assembler.stats().frames_dropped
-                       == session.assembler.stats().frames_emitted, TIMEOUT_S, "the last frame taken")
-            snap = session.submit(Pause()).result(TIMEOUT_S)
-        assert running.session.worker_alive
-    rejected = stats["rejected"]
-    print(f"\ningest fuzz: {sent['n']} random messages, {clock['frame']} valid frames; "
-          f"frames emitted {stats['frames_emitted']}, processed {len(snap.history)}, dropped {stats['frames_dropped']}; "
-          f"{sum(rejected.values())} refusals in {len(rejected)} reasons")
-    assert sent["n"] >= 3 * INGEST_EXAMPLES and len(rejected) >= 6
-    assert snap.frame_index is not None and len(snap.history) == snap.num_frames >= 2
-    check_journal_and_trajectory(journal, processed=len(snap.history))

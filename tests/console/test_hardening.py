@@ -161,3 +161,19 @@ def test_the_login_throttle_doubles_the_wait_and_forgets_on_success():
     for address in ("b", "c", "d"):
         throttle.failed(address)
     assert len(throttle._failures) == 3  # bounded: the oldest address is forgotten
+
+
+def test_a_deeply_nested_message_does_not_end_the_state_stream(console):
+    """Found by test_contract_fuzz.py: `[[[…` 2000 deep (within the stream's 4 KiB) exhausted the JSON
+    parser's recursion while reading an acknowledgement, which ended the client's stream."""
+    from websockets.sync.client import connect
+
+    with connect(console.url.replace("http://", "ws://") + "/api/stream?ack=1", open_timeout=TIMEOUT_S) as ws, \
+            httpx.Client(base_url=console.url, timeout=TIMEOUT_S) as http:
+        version = json.loads(ws.recv(timeout=TIMEOUT_S))["version"]
+        for message in ("[" * 2000, '{"ack":' * 580, '{"ack": [' + "[" * 1500 + "]}", b"[" * 4000):
+            ws.send(message)
+        ws.send(json.dumps({"ack": version}))
+        assert http.post("/api/speed", json={"factor": 2.0}).status_code == 200
+        assert json.loads(ws.recv(timeout=TIMEOUT_S))["version"] > version  # the stream goes on
+        assert http.post("/api/speed", json={"factor": 1.0}).status_code == 200

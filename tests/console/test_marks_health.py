@@ -79,3 +79,39 @@ def test_marks_and_health_on_the_api(console_server):
         assert http.delete(f"/api/marks/{frame}").json()["marks"] == state["marks"][:-1]
         assert http.delete(f"/api/marks/{frame}").status_code == 400
         http.post("/api/reset")
+
+
+def test_a_what_if_runs_the_same_frames_from_the_same_start_and_exports_the_winner(console_server):
+    import yaml
+
+    with httpx.Client(base_url=console_server.url, timeout=TIMEOUT_S) as http:
+        http.post("/api/reset")
+        assert http.post("/api/whatif", json={"values": {"tau_s": 0.2}}).status_code == 409  # not initialised
+        state = http.get("/api/state").json()
+        gt = state["gt"]
+        assert http.post("/api/init", json={"x": gt["x"], "y": gt["y"], "theta": gt["theta"]}).status_code == 200
+        for _ in range(5):
+            state = http.post("/api/step").json()
+        tau = state["params"]["tau_s"]
+        assert http.post("/api/whatif", json={"values": {"tau_s": -1}}).status_code == 400
+        # The same parameters: the same engine gives the same track, frame for frame.
+        same = http.post("/api/whatif", json={"values": {}}).json()["whatif"]
+        assert same["first_frame"] == state["init_frame"] and same["last_frame"] == state["frame_index"]
+        run = http.get("/api/whatif").json()
+        assert run["error_m"] == run["current_error_m"] and same["ate_m"] == same["current_ate_m"]
+        assert same["winner"] == "current"
+        # Another τ_s: a second track over the same frames; the winner exports as a filter YAML.
+        other = http.post("/api/whatif", json={"values": {"tau_s": tau * 4}}).json()["whatif"]
+        assert other["changed"] == {"tau_s": tau * 4} and other["winner"] in ("whatif", "current")
+        run = http.get("/api/whatif").json()
+        assert run["frames"] == list(range(state["init_frame"], state["frame_index"] + 1))
+        assert len(run["est"]) == len(run["ess"]) == len(run["frames"])
+        exported = yaml.safe_load(http.get("/api/params/export", params={"which": "whatif"}).text)
+        assert exported["tau_s"] == tau * 4
+        winner = yaml.safe_load(http.get("/api/params/export", params={"which": "winner"}).text)
+        assert winner["tau_s"] == (tau * 4 if other["winner"] == "whatif" else tau)
+        assert http.get("/api/state").json()["frame_index"] == state["frame_index"]  # the current run is untouched
+        assert http.delete("/api/whatif").json()["whatif"] is None
+        assert http.get("/api/whatif").status_code == 404
+        assert http.get("/api/params/export", params={"which": "whatif"}).status_code == 409
+        http.post("/api/reset")

@@ -19,10 +19,14 @@ from app.console.api_models import (
     SeekRequest,
     SpeedRequest,
     StateModel,
+    WhatIfModel,
+    WhatIfRequest,
+    clean_json,
     search_region,
 )
 from app.console.commands import (
     AddMark,
+    ClearWhatIf,
     GlobalLocalise,
     Initialise,
     InitialiseFromGps,
@@ -37,6 +41,7 @@ from app.console.commands import (
     SetSpeed,
     StepBack,
     StepForward,
+    WhatIf,
 )
 from app.console.routes.context import ApiContext
 
@@ -99,6 +104,27 @@ def control_router(ctx: ApiContext) -> APIRouter:
             raise HTTPException(503, detail="this console has no map view")
         await asyncio.to_thread(scene.arm_box_tool, True if body is None else body.armed)
         return region_tool_state()
+
+    @router.post("/api/whatif", response_model=StateModel, tags=["parameters"])
+    async def what_if(body: WhatIfRequest) -> Any:
+        """Run a second parameter set over the current run's frames, from the same start (the same engine);
+        both tracks are drawn on the map, both ATEs in the state's ``whatif``. 400 names a bad parameter."""
+        return await command(WhatIf(body.values))
+
+    @router.get("/api/whatif", response_model=WhatIfModel, tags=["parameters"])
+    def get_what_if() -> Any:
+        """The what-if run per frame (estimate, error, ESS) beside the current run's error (404: none has run)."""
+        run = session.snapshot().whatif
+        if run is None:
+            raise HTTPException(404, detail="no what-if has run: POST /api/whatif with the parameters to try")
+        return clean_json({**run.summary(), "params": run.params.model_dump(mode="json"), "frames": run.frame.tolist(),
+                           "est": run.est_utm.tolist(), "error_m": run.error_m.tolist(), "ess": run.ess.tolist(),
+                           "current_error_m": run.current_error_m.tolist()})
+
+    @router.delete("/api/whatif", response_model=StateModel, tags=["parameters"])
+    async def clear_what_if() -> Any:
+        """Drop the what-if run."""
+        return await command(ClearWhatIf())
 
     @router.post("/api/marks", response_model=StateModel, tags=["commands"])
     async def add_mark(body: MarkRequest) -> Any:

@@ -3,9 +3,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
-from fastapi import APIRouter, Body
+from fastapi import APIRouter, Body, HTTPException, Query
 from fastapi.responses import PlainTextResponse
 
 from app.console.api_models import ParamsModel
@@ -49,10 +49,18 @@ def parameters_router(ctx: ApiContext) -> APIRouter:
 
     @router.get("/api/params/export", response_class=PlainTextResponse, tags=["parameters"],
              responses={200: {"content": {"application/x-yaml": {}}}})
-    def export_params() -> PlainTextResponse:
-        """The live parameters as a filter config YAML (usable as configs/filter/<name>.yaml)."""
+    def export_params(
+        which: Literal["live", "whatif", "winner"] = Query(
+            "live", description="live: the parameters now; whatif: the what-if's; winner: the what-if's when it won "
+            "(lower ATE over its frames), else the live ones"),
+    ) -> PlainTextResponse:
+        """The live (or the what-if's) parameters as a filter config YAML (usable as configs/filter/<name>.yaml)."""
+        run = session.snapshot().whatif
+        if which != "live" and run is None:
+            raise HTTPException(409, detail="no what-if has run: POST /api/whatif with the parameters to try")
+        use_whatif = which == "whatif" or (which == "winner" and run is not None and run.winner == "whatif")
         return PlainTextResponse(
-            session.params_yaml(), media_type="application/x-yaml",
+            session.whatif_params_yaml() if use_whatif else session.params_yaml(), media_type="application/x-yaml",
             headers={"Content-Disposition": 'attachment; filename="filter.yaml"'},
         )
 

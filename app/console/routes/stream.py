@@ -39,8 +39,6 @@ class StateHub:
             sender.offer(snapshot)
 
 
-
-
 def stream_router(ctx: ApiContext) -> APIRouter:
     """The ``/api/stream`` websocket."""
     session, hub = ctx.session, ctx.hub
