@@ -11,6 +11,18 @@
  * than twice its last download time, only when the state changed; the time plots append the readouts
  * of each state and fetch /api/history only after a jump. A lag probe (GET /api/health every
  * PROBE_PERIOD_MS) and the map view's own (posted by its iframe) drive the "link degraded" badge.
+ *
+ * Reconnects: a closed stream, a failed or timed-out probe, or the browser going offline marks the link
+ * down at once (a banner over the map; the health badge goes stale); the stream is retried with
+ * exponential backoff (RETRY_MS, capped, with jitter), at once when the browser is back online or a probe
+ * answers. On return the stream's first message is the current state — one snapshot, nothing replayed —
+ * and the page refetches what a state does not carry (the plots' history, the parameters' changed keys,
+ * the log list); the map view is reloaded if it does not report back by itself. Control actions made
+ * while the link is down are refused with a message, never queued; one whose request was lost on the
+ * way is not resent (the message says to check the state).
+ *
+ * Layouts (style.css): the desktop's three columns; below 1100 px wide the map first, the controls, all
+ * panels and the plots in drawers (the dock's buttons), the camera and the estimate beside the map.
  */
 'use strict';
 
@@ -25,6 +37,12 @@
   const DEGRADED_RTT_MS = 500;      // median round trip above which the link is degraded …
   const RECOVERED_RTT_MS = 250;     // … and below which it is not any more
   const HISTORY_GAP_REFETCH_MS = 5000; // frames skipped by the stream: fill the plots in from /api/history
+  const PROBE_TIMEOUT_MS = 3000;    // a probe unanswered this long: the link is down
+  const RETRY_MS = [250, 500, 1000, 1600]; // stream reconnect backoff (the last repeats), each +0–20 % jitter
+  const OPEN_TIMEOUT_MS = 4000;     // a stream that does not open in this long is retried
+  const POLL_AFTER_FAILURES = 3;    // the stream failing this often while HTTP answers: poll /api/state
+  const MAP_REPORT_WAIT_MS = 4000;  // after a reconnect, a map view silent this long is reloaded
+  const HEALTH_STATES = ['idle', 'tracking', 'uncertain', 'lost'];
 
   const ui = {
     state: null,          // the last state JSON
@@ -41,6 +59,12 @@
   // ------------------------------------------------------------------------------------ REST
 
   async function api(method, path, body) {
+    const control = !['GET', 'HEAD'].includes(method);
+    if (control && stream.down) {
+      const text = `Not sent: the link to the console is down (${path}). Try again once it is back.`;
+      toast(text);
+      throw shown(new Error(text));
+    }
     const options = { method, headers: {} };
     if (body !== undefined) {
       options.headers['Content-Type'] = 'application/json';
@@ -50,21 +74,33 @@
     try {
       response = await fetch(path, options);
     } catch (err) {
-      toast(`${path}: the console does not answer (${err.message})`);
-      throw err;
+      toast(control
+        ? `${path}: no answer, the link dropped — the action may not have reached the console and is not resent: check the state once the link is back`
+        : `${path}: the console does not answer (${err.message})`);
+      if (control) linkLost('a request got no answer');
+      throw shown(err);
     }
     const text = await response.text();
     const data = text ? JSON.parse(text) : null;
     if (!response.ok) {
       const detail = data && data.detail ? (typeof data.detail === 'string' ? data.detail : JSON.stringify(data.detail)) : response.statusText;
       toast(detail);
-      throw new Error(detail);
+      throw shown(new Error(detail));
     }
     return data;
   }
 
-  async function command(path, body) {
-    const state = await api('POST', path, body);
+  // An error the operator has been shown (a toast): a control's handler need not catch it.
+  function shown(error) {
+    error.shownToOperator = true;
+    return error;
+  }
+  window.addEventListener('unhandledrejection', (event) => {
+    if (event.reason && event.reason.shownToOperator) event.preventDefault();
+  });
+
+  async function command(path, body, method = 'POST') {
+    const state = await api(method, path, body);
     if (state && state.version !== undefined) onState(state);
     return state;
   }
@@ -81,34 +117,124 @@
 
   // ------------------------------------------------------------------------------------ state stream
 
-  let socket = null;
+  // The stream's connection: `down` from the moment the link is known lost until the stream is back.
+  const stream = {
+    socket: null,
+    down: false,
+    downSince: null,      // performance.now() when the link was lost
+    failures: 0,          // stream attempts failed in a row
+    retryTimer: null,
+    resync: null,         // {since: ms, downMs} while the first state after a reconnect is awaited
+    httpOkAt: -Infinity,  // when the last probe that answered was sent
+  };
   let pollTimer = null;
 
+  function streamUrl() {
+    return `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/api/stream?ack=1&max_rate_hz=${STATE_MAX_HZ}`;
+  }
+
   function connect() {
-    const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/api/stream?ack=1&max_rate_hz=${STATE_MAX_HZ}`;
-    socket = new WebSocket(url);
-    socket.onopen = () => {
-      $('conn').className = 'conn live';
-      $('conn').title = 'state stream: live';
+    clearTimeout(stream.retryTimer);
+    stream.retryTimer = null;
+    if (stream.socket) return;
+    const ws = new WebSocket(streamUrl());
+    stream.socket = ws;
+    const openTimer = setTimeout(() => { if (ws.readyState === WebSocket.CONNECTING) ws.close(); }, OPEN_TIMEOUT_MS);
+    ws.onopen = () => {
+      clearTimeout(openTimer);
+      stream.failures = 0;
+      setConn('live', 'state stream: live');
       stopPolling();
+      if (stream.down) stream.resync = { since: performance.now(), downMs: performance.now() - stream.downSince };
     };
-    socket.onmessage = (message) => {
+    ws.onmessage = (message) => {
       const s = JSON.parse(message.data);
       link.count('state', message.data.length);
       onState(s);
+      if (stream.resync) resynchronised();
       // Flow control: the next state comes once this one is taken (the newest by then).
-      if (socket.readyState === WebSocket.OPEN) socket.send(JSON.stringify({ ack: s.version }));
+      if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ ack: s.version }));
     };
-    socket.onclose = () => {
-      $('conn').className = 'conn polling';
-      $('conn').title = 'state stream: reconnecting (polling meanwhile)';
-      startPolling();
-      setTimeout(connect, 3000);
+    ws.onclose = () => {
+      clearTimeout(openTimer);
+      if (stream.socket !== ws) return;
+      stream.socket = null;
+      stream.failures += 1;
+      linkLost('the state stream closed');
+      // The stream keeps failing while HTTP answers (websockets blocked on the way): poll meanwhile.
+      if (stream.failures >= POLL_AFTER_FAILURES && stream.httpOkAt > stream.downSince) startPolling();
+      scheduleReconnect();
     };
+  }
+
+  function scheduleReconnect(delayMs) {
+    if (stream.socket) return;
+    const base = RETRY_MS[Math.min(Math.max(stream.failures - 1, 0), RETRY_MS.length - 1)];
+    const wait = delayMs ?? base * (1 + 0.2 * Math.random());
+    clearTimeout(stream.retryTimer);
+    stream.retryTimer = setTimeout(connect, wait);
+    if (stream.down) showBanner(`Link to the console lost — retrying${wait >= 900 ? ` in ${(wait / 1000).toFixed(0)} s` : ''}…`);
+  }
+
+  // The link is lost (the stream closed, a probe failed, the browser went offline): say so at once,
+  // close a stream that may be half dead, and retry.
+  function linkLost(reason) {
+    if (!stream.down) {
+      stream.down = true;
+      stream.downSince = performance.now();
+      stream.resync = null;
+      document.body.classList.add('link-down');
+      $('health').classList.add('stale');
+      setConn('down', `state stream: down (${reason}); reconnecting`);
+      showBanner('Link to the console lost — reconnecting…');
+    }
+    if (stream.socket && stream.socket.readyState !== WebSocket.CLOSED) {
+      const ws = stream.socket;
+      stream.socket = null;
+      ws.onclose = null;
+      ws.close();
+      scheduleReconnect();
+    }
+  }
+
+  // The first state after a reconnect is in: the page shows the present. Refetch what a state does not
+  // carry, and check that the map view came back too.
+  function resynchronised() {
+    const { since, downMs } = stream.resync;
+    stream.resync = null;
+    stream.down = false;
+    document.body.classList.remove('link-down');
+    $('health').classList.remove('stale');
+    scheduleHistory(0);
+    loadLogs();
+    tickPanels();
+    const took = performance.now() - since;
+    showBanner(`Back online after ${(downMs / 1000).toFixed(1)} s — in sync`, 'back', 2500);
+    document.body.dataset.resyncMs = String(Math.round(took));
+    const reportsBefore = link.mapReports;
+    setTimeout(() => {
+      if (link.mapReports === reportsBefore && !stream.down) $('map').src = $('map').src; // viser did not retry
+    }, MAP_REPORT_WAIT_MS);
+  }
+
+  let bannerTimer = null;
+  function showBanner(text, kind = '', hideAfterMs = 0) {
+    const el = $('link-banner');
+    el.textContent = text;
+    el.className = `link-banner ${kind}`;
+    el.hidden = false;
+    clearTimeout(bannerTimer);
+    if (hideAfterMs) bannerTimer = setTimeout(() => { el.hidden = true; }, hideAfterMs);
+  }
+
+  function setConn(kind, title) {
+    $('conn').className = `conn ${kind}`;
+    $('conn').title = title;
   }
 
   function startPolling() {
     if (pollTimer) return;
+    setConn('polling', 'state stream: reconnecting (polling meanwhile)');
     pollTimer = setInterval(async () => {
       try {
         const response = await fetch('/api/state');
@@ -132,9 +258,12 @@
       renderParams();
       refreshChanged();
     }
+    document.body.dataset.stateVersion = String(s.version);
     renderReadouts(s);
+    renderHealth(s);
     renderEstimate(s);
     renderTransport(s);
+    renderMarks(s);
     renderEvents(s);
     if (!previous || previous.version !== s.version) {
       refreshPanels(s.version);
@@ -173,13 +302,31 @@
     pill.title = s.message || '';
   }
 
+  // One localisation-health state (tracking, uncertain, lost; idle before initialisation) with its
+  // reason; "—" while the console does not send one.
+  function renderHealth(s) {
+    const h = s.health;
+    const known = h && HEALTH_STATES.includes(h.state);
+    const el = $('health');
+    el.dataset.state = known ? h.state : 'unknown';
+    $('health-state').textContent = known ? h.state : '—';
+    $('health-reason').textContent = known && h.reason ? h.reason : '';
+    el.title = known ? `localisation ${h.state}${h.reason ? `: ${h.reason}` : ''}` : 'localisation health: not reported';
+  }
+
   function renderEstimate(s) {
     const e = s.estimate;
     $('map-zone').textContent = `UTM ${utmZone(s.map.epsg)} (EPSG:${s.map.epsg})`;
+    $('glance-error').textContent = fmt(s.error_m, 2, ' m');
+    $('glance-error').style.color = $('ro-error').style.color;
     if (!e) {
-      for (const id of ['est-e', 'est-n', 'est-h', 'est-ll', 'est-sd']) $(id).textContent = '–';
+      for (const id of ['est-e', 'est-n', 'est-h', 'est-ll', 'est-sd', 'glance-e', 'glance-n', 'glance-h', 'glance-sd']) $(id).textContent = '–';
       return;
     }
+    $('glance-e').textContent = `${e.x.toFixed(1)} m`;
+    $('glance-n').textContent = `${e.y.toFixed(1)} m`;
+    $('glance-h').textContent = `${(e.theta * DEG).toFixed(1)}°`;
+    $('glance-sd').textContent = `${fmt(Math.sqrt(Math.max(e.cov[0][0] + e.cov[1][1], 0) / 2), 2)} m`;
     $('est-e').textContent = `${e.x.toFixed(2)} m`;
     $('est-n').textContent = `${e.y.toFixed(2)} m`;
     $('est-h').textContent = `${(e.theta * DEG).toFixed(1)}°`;
@@ -265,7 +412,101 @@
       if (event.key === ' ') { event.preventDefault(); $('btn-play').click(); }
       if (event.key === 'ArrowRight' && !$('btn-step').disabled) { event.preventDefault(); $('btn-step').click(); }
       if (event.key === 'ArrowLeft' && !$('btn-step-back').disabled) { event.preventDefault(); $('btn-step-back').click(); }
+      if (event.key === 'm') { event.preventDefault(); $('btn-mark').click(); }
     });
+  }
+
+  // ------------------------------------------------------------------------------------ marks
+
+  // Marks (POST /api/marks, DELETE /api/marks/{frame}): ticks over the seek slider (a tap seeks there)
+  // and the list in the Marks card. A mark is placed at the frame shown when the flag was pressed.
+  function marksOf(s) {
+    return Array.isArray(s.marks) ? s.marks : [];
+  }
+
+  function renderMarks(s) {
+    const marks = marksOf(s);
+    const key = `${s.num_frames}|${JSON.stringify(marks)}`;
+    const ticks = $('seek-marks');
+    if (ticks.dataset.key === key) return;
+    ticks.dataset.key = key;
+    const last = Math.max(s.num_frames - 1, 1);
+    const label = (m) => `frame ${m.frame}${m.t_s === null || m.t_s === undefined ? '' : ` · ${m.t_s.toFixed(1)} s`}: ${m.text}`;
+    const seek = (frame) => () => command('/api/seek', { frame }).catch(() => {});
+    ticks.replaceChildren(...marks.map((m) => {
+      const tick = document.createElement('button');
+      tick.type = 'button';
+      tick.style.left = `${(100 * m.frame) / last}%`;
+      tick.title = label(m);
+      tick.setAttribute('aria-label', `mark: ${label(m)}`);
+      tick.onclick = seek(m.frame);
+      return tick;
+    }));
+    $('marks-count').textContent = marks.length ? String(marks.length) : '';
+    $('marks-list').replaceChildren(...marks.map((m) => {
+      const li = document.createElement('li');
+      const at = document.createElement('button');
+      at.type = 'button';
+      at.className = 'at';
+      at.textContent = m.t_s === null || m.t_s === undefined ? `#${m.frame}` : `#${m.frame} ${m.t_s.toFixed(1)} s`;
+      at.title = 'Go to this frame';
+      at.onclick = seek(m.frame);
+      const text = document.createElement('span');
+      text.className = 'text';
+      text.textContent = m.text;
+      const remove = document.createElement('button');
+      remove.type = 'button';
+      remove.className = 'remove ghost';
+      remove.textContent = '✕';
+      remove.title = `Remove the marks at frame ${m.frame}`;
+      remove.onclick = () => command(`/api/marks/${m.frame}`, undefined, 'DELETE').catch(() => {});
+      li.append(at, text, remove);
+      return li;
+    }));
+  }
+
+  function bindMarks() {
+    const form = $('mark-form');
+    const open = () => {
+      const s = ui.state;
+      if (!s) return;
+      form.dataset.frame = String(s.frame_index !== null ? s.frame_index : s.cursor_frame);
+      $('mark-at').textContent = `frame ${form.dataset.frame}`;
+      form.hidden = false;
+      $('mark-text').focus();
+    };
+    const close = () => { form.hidden = true; $('mark-text').value = ''; };
+    const submit = async (text) => {
+      const body = { text: text.trim() || 'lost here', frame: Number(form.dataset.frame) };
+      try {
+        await command('/api/marks', body);
+        close();
+        toast(`Marked frame ${body.frame}: ${body.text}`, 'info');
+      } catch (_) { /* the toast says why; the form stays for another try */ }
+    };
+    $('btn-mark').onclick = () => (form.hidden ? open() : close());
+    $('btn-mark-card').onclick = open;
+    $('mark-cancel').onclick = close;
+    form.addEventListener('submit', (event) => { event.preventDefault(); submit($('mark-text').value); });
+    for (const preset of form.querySelectorAll('[data-mark-text]')) preset.onclick = () => submit(preset.dataset.markText);
+    form.addEventListener('keydown', (event) => { if (event.key === 'Escape') close(); });
+  }
+
+  // ------------------------------------------------------------------------------------ drawers
+
+  // Below 1100 px (style.css) the controls, all panels and the plots are drawers; one open at a time.
+  function bindDrawers() {
+    const buttons = [...document.querySelectorAll('#dock [data-drawer]')];
+    const show = (name) => {
+      for (const b of buttons) {
+        const on = b.dataset.drawer === name;
+        document.body.classList.toggle(`show-${b.dataset.drawer}`, on);
+        b.setAttribute('aria-expanded', String(on));
+      }
+      requestAnimationFrame(() => { drawPlots(); tickPanels(); });
+    };
+    for (const b of buttons) b.onclick = () => show(b.getAttribute('aria-expanded') === 'true' ? null : b.dataset.drawer);
+    $('scrim').onclick = () => show(null);
   }
 
   // ------------------------------------------------------------------------------------ initialise
@@ -606,6 +847,8 @@
     for (const p of panels) {
       const { img } = p;
       if (img.dataset.loading || !img.dataset.want || img.dataset.want === img.dataset.shown) continue;
+      if (!img.getClientRects().length) continue; // in a closed drawer: nothing to download
+
       if (p.rateHz === 0 && img.dataset.shown) continue; // off: keeps the image it has (or loads a first one)
       const period = Math.max(p.rateHz === Infinity ? 0 : 1000 / p.rateHz, 2 * p.took);
       if (now - p.started < period) continue;
@@ -807,6 +1050,7 @@
     rttMs: null,          // their median
     apiDegraded: false,
     map: null,            // the map view's last report {degraded, rtt_ms, updates_per_s, max_rate_hz, at}
+    mapReports: 0,        // how many it sent
     count(channel, bytes) {
       this.samples.push([performance.now(), channel, bytes]);
     },
@@ -833,12 +1077,20 @@
 
   async function probeApi() {
     const started = performance.now();
+    const abort = new AbortController();
+    const timer = setTimeout(() => abort.abort(), PROBE_TIMEOUT_MS);
     try {
-      const response = await fetch('/api/health', { cache: 'no-store' });
+      const response = await fetch('/api/health', { cache: 'no-store', signal: abort.signal });
       await response.text();
       link.rtts.push(performance.now() - started);
+      stream.httpOkAt = started;
+      if (stream.down && !stream.socket) scheduleReconnect(0); // the console answers again: retry now
     } catch (_) {
       link.rtts.push(performance.now() - started); // no answer: at least this long
+      stopPolling();
+      linkLost('the console does not answer');
+    } finally {
+      clearTimeout(timer);
     }
     link.rtts = link.rtts.slice(-5); // the median of the last five: one slow answer (the page loading) is no trend
     const sorted = link.rtts.slice().sort((a, b) => a - b);
@@ -854,6 +1106,7 @@
     const d = event.data;
     if (!d || d.source !== 'bevpf-map') return;
     link.map = { ...d, at: performance.now() };
+    link.mapReports += 1;
     renderLink();
   }
 
@@ -886,6 +1139,8 @@
     window.addEventListener('message', onMapReport);
     setInterval(probeApi, PROBE_PERIOD_MS); // the first after the page has loaded
     setInterval(renderLink, 1000);
+    window.addEventListener('offline', () => linkLost('the browser is offline'));
+    window.addEventListener('online', () => { if (stream.down && !stream.socket) scheduleReconnect(0); });
   }
 
   // ------------------------------------------------------------------------------------ start
@@ -896,6 +1151,8 @@
   bindTransport();
   bindInit();
   bindParams();
+  bindMarks();
+  bindDrawers();
   loadLogs();
   fetch('/api/state').then((r) => (r.ok ? r.json() : null)).then((s) => {
     if (s) {

@@ -99,6 +99,7 @@ from app.console.journal import (
 )
 from app.console.marks import MAX_MARKS, Mark, checked_text, marks_from_journal
 from app.console.params import validate_params
+from app.console.playback import PlaybackPacer
 from app.console.session_chain import FrameChain
 from app.console.session_journal import JournalReplay
 from app.console.session_live import LIVE_IDLE_S, LIVE_STEP_WAIT_S, LiveFollowing
@@ -187,6 +188,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         dataset: the dataset the log belongs to (`bevpf_core.data.dataset`): then `list_logs` lists its
             recordings on this console's map and `LoadLog` opens each with its own source config.
         sources_dir: the folder of named source configs the dataset refers to.
+        clock: the monotonic clock playback is paced by (`playback.PlaybackPacer`; tests pass their own).
         history_limit: kept states for stepping back (the oldest are dropped first).
         observation_keep: kept frames that also keep their BEV observation (older ones recompute it).
         tile_cache_mb: byte budget of the map tiles global localisation keeps between searches.
@@ -233,6 +235,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         model_path: Path | str | None = None,
         dataset: Dataset | None = None,
         sources_dir: Path | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if method not in ("bevpf", "retrieval"):
             raise ValueError(f"the console runs the particle filter: method must be 'bevpf' or 'retrieval', got {method!r}")
@@ -312,8 +315,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         self._faults = dict.fromkeys(FAULT_KEYS, 0)
         self._speed = 1.0
         self._playing = False
-        self._play_anchor: tuple[float, float] = (0.0, 0.0)  # (wall clock, log stamp)
-        self._play_times: deque[float] = deque(maxlen=20)
+        self._pacer = PlaybackPacer(clock)
         self._seek: _SeekJob | None = None
         self._observed: tuple[int, FrameResult] | None = None
         self._auto_init: ChainStart | None = None  # live resume: initialise at the first frame
@@ -467,7 +469,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
                     self._advance_seek()
                 elif self.live:
                     self._advance_live()
-                elif self._playing:
+                elif self._playing and self._wait_s() == 0:  # the wait may end early (`_MAX_WAIT_S`): only when due
                     self._advance_play()
             except Exception as exc:  # a failure outside a frame (frames are skipped in `_advance`): report it
                 logger.exception("console: a %s step failed", "seek" if self._seek else "playback")
@@ -492,7 +494,8 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
             return 0.0 if self._playing or self._stepper.index is None else LIVE_IDLE_S
         if not self._playing:
             return None
-        return min(_MAX_WAIT_S, max(0.0, self._due_wall() - time.monotonic()))
+        k = self._stepper.index
+        return min(_MAX_WAIT_S, self._pacer.wait_s(self._stamps[k + 1], self._speed))
 
     def _execute(self, command: Any, future: Future) -> None:
         name = type(command).__name__
@@ -814,29 +817,16 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
 
     def _start_following(self) -> None:
         self._playing = True
-        self._play_times.clear()
+        self._pacer.clear()
 
     def _rebase_play(self) -> None:
-        k = self._stepper.index
-        self._play_anchor = (time.monotonic(), float(self._stamps[k]))
-
-    def _due_wall(self) -> float:
-        wall0, stamp0 = self._play_anchor
-        k = self._stepper.index
-        return wall0 + (float(self._stamps[k + 1]) - stamp0) / self._speed
-
-    def _play_rate_hz(self) -> float | None:
-        times = self._play_times
-        if len(times) < 3 or times[-1] <= times[0]:
-            return None
-        return (len(times) - 1) / (times[-1] - times[0])
-
+        self._pacer.rebase(self._stamps[self._stepper.index])
 
     def _stop_playing(self, why: str) -> None:
         """Stop playback; the event records the achieved rate against the log's."""
-        rate = self._play_rate_hz()
+        rate = self._pacer.rate_hz()
         self._playing = False
-        self._play_times.clear()
+        self._pacer.clear()
         text = f"{'following the live stream' if self.live else 'playback'} {why} at frame {self._stepper.index}"
         if rate is not None and self._log_rate_hz:
             text += (f": {rate:.2f} frames/s achieved for {self._log_rate_hz * self._speed:.2f} wanted "
@@ -846,8 +836,7 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
         self._add_event(text)
 
     def _advance_play(self) -> None:
-        if time.monotonic() - self._due_wall() > 0.25:  # slower than the log: run as fast as the filter allows
-            self._play_anchor = (time.monotonic(), float(self._stamps[self._stepper.index + 1]))
+        self._pacer.catch_up(self._stamps[self._stepper.index + 1], self._speed)  # slower than the log: as fast as it can
         message = self._advance()
         if self._stepper.at_end:
             self._stop_playing("reached the end of the log")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -108,7 +107,7 @@ class FrameChain:
             self._journal_row(result)
         self._keep(k, self._judge_health(k, result, fresh=init is not None))
         if self._seek is None and self._playing:
-            self._play_times.append(time.monotonic())
+            self._pacer.processed()
         return result
 
     def _judge_health(self, k: int, result: FrameResult | None, *, fresh: bool) -> tuple[HealthState, Health]:
@@ -155,7 +154,7 @@ class FrameChain:
         self._add_event(text)
         self._journal_op("skip", frame=j, error=why)
         if self._seek is None and self._playing:
-            self._play_times.append(time.monotonic())
+            self._pacer.processed()
         return text
 
 

@@ -222,7 +222,7 @@ class SnapshotBuilding:
             status = "at_end"
         else:
             status = "ready"
-        rate = self._play_rate_hz() if self._playing else None
+        rate = self._pacer.rate_hz() if self._playing else None
         job = self._seek
         cache = getattr(self.model, "cache", None)
         stamp = None

@@ -209,28 +209,38 @@ def test_bad_commands_fail_through_the_future_and_the_worker_keeps_running(make_
 
 
 def test_play_runs_at_the_log_rate_times_speed_and_pause_stops(make_session):
-    session = make_session()
+    """On a fake clock: frames are processed exactly when the log's stamps × speed make them due, no sooner."""
+
+    class FakeClock:
+        now = 1000.0
+
+        def __call__(self) -> float:
+            return self.now
+
+    clock = FakeClock()
+    session = make_session(clock=clock)
     start_at_gt(session)
     log_rate = session.snapshot().log_rate_hz
     speed = 4.0
     run(session, SetSpeed(speed))
-    rates = []
-    session.subscribe(lambda s: rates.append(s.achieved_rate_hz) if s.playing else None)
-    t0 = time.monotonic()
     snap = run(session, Play())
     assert snap.playing and snap.status == "playing"
+    k0 = snap.frame_index
+    time.sleep(1.5)  # longer than the worker ever waits: nothing is due on the frozen clock
+    assert session.snapshot().frame_index == k0
+    for i in range(1, 4):  # one frame interval of the log ÷ speed at a time: one more frame is due each time
+        clock.now += 1.0 / (log_rate * speed)
+        deadline = time.monotonic() + TIMEOUT_S
+        while session.snapshot().frame_index < k0 + i and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert session.snapshot().frame_index == k0 + i
     time.sleep(1.5)
+    assert session.snapshot().frame_index == k0 + 3  # and the fourth is not due yet
     snap = run(session, Pause())
-    elapsed = time.monotonic() - t0
     assert not snap.playing and snap.status == "ready" and "paused" in snap.message
-    # Paced by the log's stamps (not as fast as possible), and moving.
-    assert 2 <= snap.frame_index <= log_rate * speed * elapsed + 2
-    measured = [r for r in rates if r is not None]
-    assert measured and measured[-1] <= log_rate * speed * 1.5
-    assert "frames/s achieved" in snap.events[-1]
-    stopped = snap.frame_index
-    time.sleep(0.3)
-    assert session.snapshot().frame_index == stopped
+    clock.now += 10.0
+    time.sleep(1.2)
+    assert session.snapshot().frame_index == k0 + 3  # paused: nothing more, however late it is
 
 
 def test_playing_to_the_end_and_a_seek_interrupted_by_another_command(make_session):
