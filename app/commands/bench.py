@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_per_module(args: argparse.Namespace, device, progress) -> int:
-    from bevpf_core.localization.bench import format_module_markdown, run_module_bench, write_module_bench
+    from bevpf_core.localization.module_bench import format_module_markdown, run_module_bench, write_module_bench
 
     specs = [spec.strip() for spec in args.model.split(",") if spec.strip()]
     if not specs:

@@ -8,7 +8,7 @@ import math
 import yaml
 
 from app import cli
-from bevpf_core.localization.bench import MODULE_STAGES
+from bevpf_core.localization.module_bench import MODULE_STAGES
 
 
 def test_per_module_bench_compares_two_architectures(tmp_path, tiny_model_config):
