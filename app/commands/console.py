@@ -30,8 +30,9 @@ settings (its learned tau_s) unless --filter names a config.
 One URL for everything: the page at /, the REST API under /api (OpenAPI docs at /docs), the map view
 (viser, listening on 127.0.0.1 only) proxied under /viser/.
 
-Live (--live, no --log): a robot streams to ws://HOST:PORT/api/ingest (app/ros2_bridge.py, or any log
-with `bevpf replay`); the filter follows the stream once initialised. Without --map it uses the demo
+Live (--live, no --log): a robot streams to ws://HOST:PORT/api/ingest (app/ros2_bridge.py, python -m
+app.dds_bridge without ROS, or any log with `bevpf replay`); the filter follows the stream once
+initialised. Without --map it uses the demo
 world's map and the shipped checkpoint. See docs/live.md.
 
 Security (docs/console_security.md): the console binds 127.0.0.1 by default; there, without a token,
@@ -39,6 +40,10 @@ anyone on this machine may control it. Any other --host needs an operator token:
 $BEVPF_TOKEN, else one is generated and printed once. Control (POST/PUT, the ingest websocket) needs
 it (Authorization: Bearer TOKEN; the browser: open /login?token=TOKEN once); everyone else watches.
 --private: nothing without the token.
+
+Resource bounds (docs/console_security.md): at most --max-map-views map views (32) and
+--max-stream-clients state streams (64) at once (or --set server.max_map_views=N); the next is closed
+with 1013 "try again later".
 
 Journal (--journal DIR; the demo's default: $BEVPF_CACHE/journal/demo): the trajectory CSV and a
 JSON-lines journal of commands, events and filter operations, flushed per line; a console started
@@ -101,6 +106,12 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="write the journal and trajectory there and resume from a journal found there "
                              "(default with the demo: $BEVPF_CACHE/journal/demo[-live])")
     parser.add_argument("--no-journal", action="store_true", help="write no journal (also for the demo)")
+    parser.add_argument("--max-map-views", type=int, default=None, metavar="N",
+                        help="map views served at once; the next is closed with 1013 until one leaves "
+                             "(default: server.max_map_views, 32)")
+    parser.add_argument("--max-stream-clients", type=int, default=None, metavar="N",
+                        help="state streams (/api/stream) served at once; the next is closed with 1013 "
+                             "(default: server.max_stream_clients, 64)")
     parser.set_defaults(func=run)
 
 
@@ -225,6 +236,12 @@ def run(args: argparse.Namespace) -> int:
         if not data_root.is_dir():
             raise FileNotFoundError(f"--data-root {data_root}: no such folder")
     config = resolve_config(log, map_path, source, args.filter, overrides, args.model)
+    max_map_views = config.server.max_map_views if args.max_map_views is None else args.max_map_views
+    max_stream_clients = config.server.max_stream_clients if args.max_stream_clients is None \
+        else args.max_stream_clients
+    for flag, value in (("--max-map-views", max_map_views), ("--max-stream-clients", max_stream_clients)):
+        if value < 1:
+            raise ValueError(f"{flag} must be ≥ 1, got {value}")
 
     from app.console.auth import AccessPolicy
     from app.console.server import serve
@@ -262,5 +279,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"bevpf console: control needs the token ({'from ' + token_source if token_source != 'generated' else 'above'}); "
               f"in a browser open http://{shown}:{args.port}/login?token=<token> once"
               + ("; private: watchers need it too" if args.private else ""), flush=True)
-    serve(session, host=args.host, port=args.port, policy=policy)
+    serve(session, host=args.host, port=args.port, policy=policy, max_map_views=max_map_views,
+          max_stream_clients=max_stream_clients)
     return 0
