@@ -24,6 +24,41 @@ from bevpf_core.networks.model import seeded_model
 
 NUM_PARTICLES = 32
 
+CHROMIUM = Path("/usr/bin/chromium")
+"""Debian's Chromium, which the browser tests drive with Playwright (no `playwright install`)."""
+SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+BROWSER_TESTS = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)"),
+]
+"""The marks of a browser test module (``pytestmark = BROWSER_TESTS``)."""
+
+
+def poll(probe: Callable[[], object], what: str, timeout_s: float = 60.0, interval_s: float = 0.05) -> object:
+    """Poll `probe` until it returns something other than None or False (0 counts); that value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = probe()
+        if value is not None and value is not False:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(interval_s)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Headless Chromium (module scope). No GPU here: WebGL runs on SwiftShader, which recent Chromium
+    only enables when asked to."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        launched = playwright.chromium.launch(
+            executable_path=str(CHROMIUM), args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+        )
+        yield launched
+        launched.close()
+
 
 def wait_until(predicate: Callable[[], object], timeout_s: float = 60.0, what: str = "the condition") -> object:
     """Poll `predicate` every 20 ms until it returns something true; that value (AssertionError on timeout)."""

@@ -12,9 +12,7 @@ import json
 import math
 import re
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -29,29 +27,12 @@ from app.console.scene import ground_to_screen, meters_per_pixel, screen_to_grou
 from bevpf_core.geo import GeoMap
 from bevpf_core.geo.bench_map import write_bench_map
 
-CHROMIUM = Path("/usr/bin/chromium")
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+
 VIEWPORT = {"width": 1600, "height": 1000}
 TIMEOUT_S = 60.0
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)"),
-]
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        # Headless Chromium has no GPU here: WebGL runs on SwiftShader, which recent Chromium only
-        # enables when asked to.
-        browser = playwright.chromium.launch(
-            executable_path=str(CHROMIUM), args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-        )
-        yield browser
-        browser.close()
+pytestmark = BROWSER_TESTS
 
 
 @dataclass
@@ -102,25 +83,14 @@ def ui(browser, console, request):
     before = set(console.viser_server.get_clients())
     page.goto(console.running.url + "/")
     page.frame_locator("#map").locator("canvas").first.wait_for(timeout=TIMEOUT_S * 1000)
-    client = _wait(lambda: _new_client(console, before), "the map view to connect")
-    _wait(lambda: _camera_ready(client), "the map view's camera")
+    client = poll(lambda: _new_client(console, before), "the map view to connect")
+    poll(lambda: _camera_ready(client), "the map view's camera")
     dismiss_software_rendering_notice(page)
     yield Ui(page, client)
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(SCREENSHOTS / f"{request.node.name}.png"))
     context.close()
     assert not errors, f"errors in the page: {errors}"
-
-
-def _wait(probe: Callable[[], object], what: str, timeout_s: float = TIMEOUT_S, interval_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = probe()
-        if value is not None and value is not False:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(interval_s)
 
 
 def _new_client(console, before: set[int]):
@@ -154,7 +124,7 @@ def fit_and_settle(console, client) -> None:
         still = all(np.allclose(a, b, atol=1e-6) for a, b in zip(first, second))
         return still and np.allclose(second[1], 0.0, atol=1e-3) and abs(second[0][0]) < 1e-3
 
-    _wait(settled, "the top-down view", timeout_s=20.0)
+    poll(settled, "the top-down view", timeout_s=20.0)
 
 
 def state(console) -> dict:
@@ -177,14 +147,14 @@ def to_page(ui: Ui, xy_local: np.ndarray) -> tuple[float, float]:
 def test_the_page_loads_and_the_map_renders_the_orthophoto_north_up(ui, console):
     fit_and_settle(console, ui.client)
     assert ui.page.locator("#ro-log").inner_text() == "route_00"
-    _wait(lambda: ui.page.locator("#status-pill").inner_text().lower() == "idle", "the state stream")
+    poll(lambda: ui.page.locator("#status-pill").inner_text().lower() == "idle", "the state stream")
 
     def view_if_textured():
         png = ui.page.frame_locator("#map").locator("canvas").first.screenshot()
         shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
         return shot if shot.reshape(-1, 3).std(axis=0).min() > 8 else None  # not one flat colour
 
-    shot = _wait(view_if_textured, "the orthophoto in the map view", timeout_s=30.0, interval_s=0.5)
+    shot = poll(view_if_textured, "the orthophoto in the map view", timeout_s=30.0, interval_s=0.5)
 
     # Where each screen pixel of the view looks at on the ground, read the orthophoto; compare it with
     # what the browser drew there, on the right part of the view (the map panel covers the top left).
@@ -220,7 +190,7 @@ def test_click_and_drag_on_the_map_initialise_the_pose_like_rviz(ui, console):
         params = console.http.get("/api/params").json()["params"]
         return params["init_sigma_xy_m"] == 0.05 and math.isclose(params["init_sigma_yaw_rad"], math.radians(0.5))
 
-    _wait(spread, "the spread set in the page")
+    poll(spread, "the spread set in the page")
 
     geomap = console.session.geomap
     gt = state(console)["gt"]
@@ -231,7 +201,7 @@ def test_click_and_drag_on_the_map_initialise_the_pose_like_rviz(ui, console):
     x1, y1 = to_page(ui, tip)
 
     ui.page.frame_locator("#map").get_by_role("button", name="2D Pose Estimate").click()
-    _wait(lambda: console.scene.pose_tool_armed, "the pose tool to arm")
+    poll(lambda: console.scene.pose_tool_armed, "the pose tool to arm")
     # The browser has the tool's drag bindings once it shows the armed label (sent after them).
     ui.page.frame_locator("#map").get_by_role("button", name="Drag on the map…").wait_for(timeout=10_000)
     ui.page.mouse.move(x0, y0)
@@ -239,12 +209,12 @@ def test_click_and_drag_on_the_map_initialise_the_pose_like_rviz(ui, console):
     for i in range(1, 13):
         ui.page.mouse.move(x0 + (x1 - x0) * i / 12, y0 + (y1 - y0) * i / 12)
         time.sleep(0.04)
-    _wait(lambda: console.scene._preview.visible, "the preview arrow", timeout_s=10.0)
+    poll(lambda: console.scene._preview.visible, "the preview arrow", timeout_s=10.0)
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     ui.page.screenshot(path=str(SCREENSHOTS / "test_click_and_drag_preview.png"))
     ui.page.mouse.up()
 
-    s = _wait(lambda: (lambda s: s if s["estimate"] else None)(state(console)), "the initialisation")
+    s = poll(lambda: (lambda s: s if s["estimate"] else None)(state(console)), "the initialisation")
     assert not console.scene.pose_tool_armed  # one gesture, like RViz
     camera = ui.client.camera
     m_px = meters_per_pixel(float(np.linalg.norm(camera.look_at - camera.position)), camera.fov, camera.image_height)
@@ -258,10 +228,10 @@ def test_click_and_drag_on_the_map_initialise_the_pose_like_rviz(ui, console):
     # A plain click shows its UTM and lat/lon in the map panel.
     previous = console.scene.last_click
     ui.page.mouse.click(x1, y1)
-    click = _wait(lambda: console.scene.last_click is not previous and console.scene.last_click, "the click")
+    click = poll(lambda: console.scene.last_click is not previous and console.scene.last_click, "the click")
     assert np.linalg.norm(click.xy_utm - geomap.local_to_utm(tip)) < tolerance_m
     readout = ui.page.frame_locator("#map").get_by_text("Last click").locator("xpath=..")
-    _wait(lambda: f"E {click.xy_utm[0]:.2f} m" in readout.inner_text(), "the click in the map panel", timeout_s=10.0)
+    poll(lambda: f"E {click.xy_utm[0]:.2f} m" in readout.inner_text(), "the click in the map panel", timeout_s=10.0)
     assert f"{abs(click.lat_deg):.6f}°" in readout.inner_text()
 
 
@@ -271,30 +241,30 @@ def test_global_localise_in_a_radius_typed_in_the_page(ui, console):
     box = page.frame_locator("#map").locator("canvas").first.bounding_box()
     before = console.scene.last_click  # an earlier test's click, if any
     page.mouse.click(box["x"] + 0.7 * box["width"], box["y"] + 0.6 * box["height"])  # clear of the map panel
-    click = _wait(lambda: (lambda c: c if c is not None and c is not before else None)(console.scene.last_click),
+    click = poll(lambda: (lambda c: c if c is not None and c is not before else None)(console.scene.last_click),
                   "a click on the map")
     page.select_option("#global-region", "disc")
     assert page.locator("#global-disc").is_visible() and not page.locator("#global-box-hint").is_visible()
     centre = f"{click.xy_utm[0]:.2f}, {click.xy_utm[1]:.2f}"  # the last click prefills the centre
-    _wait(lambda: page.locator("#global-centre").input_value() == centre, "the centre from the click", timeout_s=5.0)
+    poll(lambda: page.locator("#global-centre").input_value() == centre, "the centre from the click", timeout_s=5.0)
     page.fill("#global-centre", "12, 34, 56")  # not a position: the page says so, nothing is sent
     page.click("#btn-global")
-    _wait(lambda: "enter the centre" in page.locator("#toast").inner_text(), "the page's complaint", timeout_s=5.0)
+    poll(lambda: "enter the centre" in page.locator("#toast").inner_text(), "the page's complaint", timeout_s=5.0)
     page.fill("#global-centre", f"{gt['x'] + 5:.2f}, {gt['y']:.2f}")
     page.fill("#global-radius", "20")
     page.click("#btn-global")
-    s = _wait(lambda: (lambda s: s if s["estimate"] else None)(state(console)), "the global search")
+    s = poll(lambda: (lambda s: s if s["estimate"] else None)(state(console)), "the global search")
     assert f"disc of 20 m around ({gt['x'] + 5:.1f}, {gt['y']:.1f})" in s["message"]
     assert np.hypot(s["estimate"]["x"] - gt["x"] - 5, s["estimate"]["y"] - gt["y"]) <= 20.0 + 5.0
-    _wait(lambda: "disc of 20 m" in page.locator("#events").inner_text(), "the search in the page's events",
+    poll(lambda: "disc of 20 m" in page.locator("#events").inner_text(), "the search in the page's events",
           timeout_s=10.0)
     page.fill("#global-radius", "-3")  # the API's 400 shows in the toast
     page.click("#btn-global")
-    _wait(lambda: "radius" in page.locator("#toast").inner_text(), "the API's error in the toast", timeout_s=10.0)
+    poll(lambda: "radius" in page.locator("#toast").inner_text(), "the API's error in the toast", timeout_s=10.0)
 
     page.select_option("#global-region", "box")  # Global arms the map view's Search box tool
     page.click("#btn-global")
-    _wait(lambda: console.scene.box_tool_armed, "the box tool to arm", timeout_s=10.0)
+    poll(lambda: console.scene.box_tool_armed, "the box tool to arm", timeout_s=10.0)
     page.frame_locator("#map").get_by_role("button", name="Drag a box on the map…").wait_for(timeout=10_000)
     fit_and_settle(console, ui.client)
     centre = console.session.geomap.utm_to_local(np.array([gt["x"], gt["y"]]))
@@ -305,7 +275,7 @@ def test_global_localise_in_a_radius_typed_in_the_page(ui, console):
         page.mouse.move(x0 + (x1 - x0) * i / 8, y0 + (y1 - y0) * i / 8)
         time.sleep(0.04)
     page.mouse.up()
-    s = _wait(lambda: (lambda s: s if " box x " in (s["message"] or "") else None)(state(console)),
+    s = poll(lambda: (lambda s: s if " box x " in (s["message"] or "") else None)(state(console)),
               "the search on the box")
     assert not console.scene.box_tool_armed
     assert np.hypot(s["estimate"]["x"] - gt["x"], s["estimate"]["y"] - gt["y"]) < 25.0
@@ -314,28 +284,28 @@ def test_global_localise_in_a_radius_typed_in_the_page(ui, console):
 def test_step_and_seek_change_the_frame(ui, console):
     ui.page.click("#init-from-estimate")  # before initialisation: the ground truth of the cursor frame
     ui.page.click("#btn-init")
-    _wait(lambda: state(console)["frame_index"] == 0, "the typed initialisation")
+    poll(lambda: state(console)["frame_index"] == 0, "the typed initialisation")
     gt = state(console)["gt"]
     assert np.hypot(state(console)["estimate"]["x"] - gt["x"], state(console)["estimate"]["y"] - gt["y"]) < 10.0
 
     ui.page.click("#btn-step")
-    _wait(lambda: state(console)["frame_index"] == 1, "a step")
-    _wait(lambda: ui.page.locator("#ro-frame").inner_text().startswith("1 /"), "the frame readout")
+    poll(lambda: state(console)["frame_index"] == 1, "a step")
+    poll(lambda: ui.page.locator("#ro-frame").inner_text().startswith("1 /"), "the frame readout")
     ui.page.click("#btn-step-back")
-    _wait(lambda: state(console)["frame_index"] == 0, "a step back")
+    poll(lambda: state(console)["frame_index"] == 0, "a step back")
 
     ui.page.fill("#seek-frame", "6")
     ui.page.press("#seek-frame", "Enter")
-    _wait(lambda: state(console)["frame_index"] == 6, "a seek by frame")
+    poll(lambda: state(console)["frame_index"] == 6, "a seek by frame")
     snapshot = console.session.snapshot()
     t3 = float(snapshot.history.t[list(snapshot.history.frame).index(3)] - snapshot.log_start_s)
     ui.page.fill("#seek-time", f"{t3:.3f}")
     ui.page.press("#seek-time", "Enter")
-    _wait(lambda: state(console)["frame_index"] == 3, "a seek by time")
-    _wait(lambda: ui.page.locator("#seek-slider").input_value() == "3", "the page to show frame 3")
+    poll(lambda: state(console)["frame_index"] == 3, "a seek by time")
+    poll(lambda: ui.page.locator("#seek-slider").input_value() == "3", "the page to show frame 3")
     ui.page.focus("#seek-slider")
     ui.page.keyboard.press("ArrowRight")
-    _wait(lambda: state(console)["frame_index"] == 4, "a seek with the slider")
+    poll(lambda: state(console)["frame_index"] == 4, "a seek with the slider")
     assert ui.page.locator("#seek-slider").input_value() == "4"
 
 
@@ -347,15 +317,15 @@ def test_a_slider_changes_tau_s_inside_the_filter(ui, console):
         ui.page.keyboard.press("ArrowRight")
     shown = float(ui.page.locator("#value-tau_s").input_value())
     assert shown > before
-    _wait(lambda: console.http.get("/api/params").json()["params"]["tau_s"] == shown, "the new τ_s")
+    poll(lambda: console.http.get("/api/params").json()["params"]["tau_s"] == shown, "the new τ_s")
     assert session.snapshot().params.tau_s == shown
     assert session._localizer.pf.config.tau_s == shown  # the filter that steps uses it
     assert "tau_s" in console.http.get("/api/params").json()["changed"]
-    _wait(lambda: ui.page.locator("#params-changed").is_visible(), "the 'changed' badge")
+    poll(lambda: ui.page.locator("#params-changed").is_visible(), "the 'changed' badge")
 
     ui.page.fill("#value-num_particles", "48")
     ui.page.press("#value-num_particles", "Enter")
-    _wait(lambda: session._localizer.pf.config.num_particles == 48, "the particle count")
+    poll(lambda: session._localizer.pf.config.num_particles == 48, "the particle count")
 
 
 def test_the_panels_show_images_of_the_current_frame(ui, console):
@@ -370,7 +340,7 @@ def test_the_panels_show_images_of_the_current_frame(ui, console):
             version,
         )
 
-    _wait(loaded, "the panels of the current frame")
+    poll(loaded, "the panels of the current frame")
     stats = ui.page.evaluate(
         """() => [...document.querySelectorAll('img[data-panel]')].map((img) => {
                const canvas = document.createElement('canvas');
@@ -398,32 +368,32 @@ def test_panel_rates_plots_from_the_stream_and_the_link_card(ui, console):
     assert page.locator("#panels figure.panel.paused").count() == 1
     gt = state(console)["gt"]
     console.http.post("/api/init", json={"x": gt["x"], "y": gt["y"], "theta": gt["theta"]}).raise_for_status()
-    _wait(lambda: page.locator("#ro-frame").inner_text().startswith("0 /"), "the initialisation in the page")
+    poll(lambda: page.locator("#ro-frame").inner_text().startswith("0 /"), "the initialisation in the page")
     time.sleep(1.0)  # the plots' first fetch of /api/history (a new initialisation)
     rgb_shown = page.evaluate("document.querySelector('#panel-rgb').dataset.shown")
     fetches = len(history_fetches)
     for k in range(1, 4):
         s = console.http.post("/api/step").json()
-        _wait(lambda k=k: page.locator("#ro-frame").inner_text().startswith(f"{k} /"), f"frame {k} in the page")
+        poll(lambda k=k: page.locator("#ro-frame").inner_text().startswith(f"{k} /"), f"frame {k} in the page")
     # The plots grew from the stream: no /api/history fetch for frames that follow each other.
-    _wait(lambda: page.locator("#plot-ess-value").inner_text() == f"{s['ess']:.0f}", "the ESS plot's readout")
+    poll(lambda: page.locator("#plot-ess-value").inner_text() == f"{s['ess']:.0f}", "the ESS plot's readout")
     assert len(history_fetches) == fetches, history_fetches
 
     def panel_version(name: str) -> int:
         return int(page.evaluate(f"document.querySelector('#panel-{name}').dataset.shown || -1"))
 
-    _wait(lambda: panel_version("depth") >= s["version"], "the depth panel (0.5/s) to show the last frame")
+    poll(lambda: panel_version("depth") >= s["version"], "the depth panel (0.5/s) to show the last frame")
     assert page.evaluate("document.querySelector('#panel-rgb').dataset.shown") == rgb_shown  # off: not reloaded
 
     # The link card: bytes received, the API's round trip, and the map view's link (posted by its iframe).
-    _wait(lambda: re.fullmatch(r"\d+ ms", page.locator("#link-rtt").inner_text()), "the API round trip")
-    _wait(lambda: page.locator("#link-map").inner_text().startswith("lag "), "the map view's report")
+    poll(lambda: re.fullmatch(r"\d+ ms", page.locator("#link-rtt").inner_text()), "the API round trip")
+    poll(lambda: page.locator("#link-map").inner_text().startswith("lag "), "the map view's report")
     assert float(page.locator("#link-received").inner_text().split()[0]) > 0
 
 
 def test_a_slow_link_shows_link_degraded(ui, console):
     page = ui.page
-    _wait(lambda: page.locator("#link-rtt").inner_text() != "–", "the first round trip")
+    poll(lambda: page.locator("#link-rtt").inner_text() != "–", "the first round trip")
     # The map view's link, degraded as its own probe measures it, reaches the page's badge (postMessage).
     view = console.scene.view(ui.client.client_id)
     thresholds = view.link.degraded_rtt_s, view.link.recovered_rtt_s
@@ -431,7 +401,7 @@ def test_a_slow_link_shows_link_degraded(ui, console):
     try:
         for frame in (1, 0):  # changes to draw (and probe)
             console.http.post("/api/seek", json={"frame": frame}).raise_for_status()
-        _wait(lambda: page.locator("#link-map").inner_text().endswith("degraded"), "the map view's report", 20.0)
+        poll(lambda: page.locator("#link-map").inner_text().endswith("degraded"), "the map view's report", 20.0)
         assert page.locator("#link-badge").is_visible()
         assert "link degraded" in view.gui["status"].content
     finally:
@@ -441,7 +411,7 @@ def test_a_slow_link_shows_link_degraded(ui, console):
     cdp.send("Network.enable")
     cdp.send("Network.emulateNetworkConditions",
              {"offline": False, "latency": 800, "downloadThroughput": 100_000, "uploadThroughput": 100_000})
-    _wait(lambda: int(page.locator("#link-rtt").inner_text().split()[0]) > 500, "the API probe to see the latency",
+    poll(lambda: int(page.locator("#link-rtt").inner_text().split()[0]) > 500, "the API probe to see the latency",
           timeout_s=30.0)
     assert page.locator("#link-badge").is_visible()
     page.locator("#link-card-badge").scroll_into_view_if_needed()
@@ -476,8 +446,8 @@ def test_zooming_in_brings_finer_tiles_that_show_the_orthophoto_sharply(browser,
         page.goto(f"http://127.0.0.1:{server.get_port()}/")
         canvas = page.locator("canvas").first
         canvas.wait_for(timeout=TIMEOUT_S * 1000)
-        client = _wait(lambda: next(iter(server.get_clients().values()), None), "the browser to connect")
-        _wait(lambda: _camera_ready(client), "the browser's camera")
+        client = poll(lambda: next(iter(server.get_clients().values()), None), "the browser to connect")
+        poll(lambda: _camera_ready(client), "the browser's camera")
         notice = page.locator("#webgl-software-rendering button")
         if notice.count():
             notice.first.click()
@@ -486,11 +456,11 @@ def test_zooming_in_brings_finer_tiles_that_show_the_orthophoto_sharply(browser,
         position, look_at = top_down_camera(target, 60.0)
         client.camera.up_direction = (0.0, 0.0, 1.0)
         client.camera.position, client.camera.look_at = position, look_at
-        _wait(lambda: np.allclose(client.camera.look_at, look_at, atol=1e-3) and np.allclose(
+        poll(lambda: np.allclose(client.camera.look_at, look_at, atol=1e-3) and np.allclose(
             client.camera.position, position, atol=1e-2), "the zoomed-in view")
         wanted = layer.wanted(CameraView.of(client.camera))
         assert wanted and {key.level for key in wanted} == {0}
-        _wait(lambda: set(wanted) <= set(layer.tiles(client.client_id)), "the tiles of the view")
+        poll(lambda: set(wanted) <= set(layer.tiles(client.client_id)), "the tiles of the view")
         client.local_storage.get_item(LINK_PROBE_KEY, timeout=TIMEOUT_S)  # answered once it has them
         camera = client.camera
         screen = [(u, v) for v in np.linspace(0.15, 0.85, 20) for u in np.linspace(0.1, 0.6, 20)]

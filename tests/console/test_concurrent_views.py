@@ -11,46 +11,17 @@ two threads at once lost a browser its whole view). Eight map views are opened a
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from pathlib import Path
-
-import pytest
 
 from app.console.commands import Initialise, StepForward
 
-CHROMIUM = Path("/usr/bin/chromium")
+from .conftest import BROWSER_TESTS, poll
+
 TIMEOUT_S = 90.0
 VIEWS = 8
 ROUNDS = 5
 VIEWPORT = {"width": 480, "height": 360}  # small: eight pages share two cores' software WebGL
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)"),
-]
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(
-            executable_path=str(CHROMIUM), args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-        )
-        yield browser
-        browser.close()
-
-
-def _wait(probe: Callable[[], object], what: str, timeout_s: float = TIMEOUT_S, interval_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = probe()
-        if value is not None and value is not False:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
-        time.sleep(interval_s)
+pytestmark = BROWSER_TESTS
 
 
 def _open_together(browser, url: str, count: int) -> list:
@@ -80,11 +51,11 @@ def test_map_views_that_connect_at_the_same_instant_each_get_their_view_and_its_
         before = set(viser_server.get_clients())
         contexts = _open_together(browser, console_server.url + "/viser/", VIEWS)
         try:
-            _wait(lambda before=before: len(set(viser_server.get_clients()) - before) >= VIEWS,
-                  f"round {round_index}: {VIEWS} map views to connect")
+            poll(lambda before=before: len(set(viser_server.get_clients()) - before) >= VIEWS,
+                  f"round {round_index}: {VIEWS} map views to connect", timeout_s=TIMEOUT_S)
             new = set(viser_server.get_clients()) - before
             # Every browser gets its view; a connect handler that failed never lists one.
-            _wait(lambda new=new: new <= set(scene.views), f"round {round_index}: a view for each of {sorted(new)} "
+            poll(lambda new=new: new <= set(scene.views), f"round {round_index}: a view for each of {sorted(new)} "
                   f"(have {sorted(set(scene.views) & new)})", timeout_s=30.0)
             views = [scene.view(client_id) for client_id in sorted(new)]
             assert all(view is not None and view.gui for view in views), f"round {round_index}: a view without widgets"
@@ -95,12 +66,12 @@ def test_map_views_that_connect_at_the_same_instant_each_get_their_view_and_its_
 
             snapshot = session.submit(StepForward()).result(TIMEOUT_S)  # the overlays change …
             for i, (page, view) in enumerate(zip(pages, views)):  # … and every view shows the change
-                _wait(lambda view=view, v=snapshot.version: view.drawn_version is not None and view.drawn_version >= v,
-                      f"round {round_index}, view {i}: version {snapshot.version} drawn")
-                _wait(lambda page=page, v=snapshot.version: (_status_version(page) or -1) >= v,
-                      f"round {round_index}, view {i}: version {snapshot.version} in the browser")
+                poll(lambda view=view, v=snapshot.version: view.drawn_version is not None and view.drawn_version >= v,
+                      f"round {round_index}, view {i}: version {snapshot.version} drawn", timeout_s=TIMEOUT_S)
+                poll(lambda page=page, v=snapshot.version: (_status_version(page) or -1) >= v,
+                      f"round {round_index}, view {i}: version {snapshot.version} in the browser", timeout_s=TIMEOUT_S)
                 assert view.link.probes >= 1, f"round {round_index}, view {i}: no lag probe answered"
         finally:
             for context in contexts:
                 context.close()
-        _wait(lambda new=new: not (set(scene.views) & new), f"round {round_index}: the views to go")
+        poll(lambda new=new: not (set(scene.views) & new), f"round {round_index}: the views to go", timeout_s=TIMEOUT_S)

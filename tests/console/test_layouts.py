@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -22,8 +20,8 @@ import pytest
 
 from app.console.scene import ground_to_screen, meters_per_pixel
 
-CHROMIUM = Path("/usr/bin/chromium")
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+
 TIMEOUT_S = 60.0
 
 LAYOUTS = {
@@ -33,23 +31,7 @@ LAYOUTS = {
     "phone": ({"width": 390, "height": 844}, True, 0.55),
 }
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)"),
-]
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        # No GPU here: WebGL on SwiftShader, which recent Chromium only enables when asked to.
-        browser = playwright.chromium.launch(
-            executable_path=str(CHROMIUM), args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-        )
-        yield browser
-        browser.close()
+pytestmark = BROWSER_TESTS
 
 
 @pytest.fixture
@@ -60,17 +42,6 @@ def http(console_server):
                            ("/api/seek", {"frame": 0})):
             client.post(path, json=body).raise_for_status()
         yield client
-
-
-def _wait(probe: Callable[[], object], what: str, timeout_s: float = TIMEOUT_S, interval_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = probe()
-        if value is not None and value is not False:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(interval_s)
 
 
 def open_page(browser, console_server, layout: str):
@@ -89,8 +60,8 @@ def open_page(browser, console_server, layout: str):
         fresh = [c for i, c in console_server.viser_server.get_clients().items() if i not in before]
         return fresh[-1] if fresh else None
 
-    client = _wait(new_client, "the map view to connect")
-    _wait(lambda: _camera_ready(client), "the map view's camera")
+    client = poll(new_client, "the map view to connect")
+    poll(lambda: _camera_ready(client), "the map view's camera")
     notice = page.frame_locator("#map").locator("#webgl-software-rendering button")  # viser's software-WebGL notice
     if notice.count():
         notice.first.click()
@@ -114,7 +85,7 @@ def fit_and_settle(console_server, client) -> None:
         second = np.array(client.camera.position)
         return np.allclose(first, second, atol=1e-6) and np.allclose(client.camera.look_at, 0.0, atol=1e-3)
 
-    _wait(settled, "the top-down view", timeout_s=20.0)
+    poll(settled, "the top-down view", timeout_s=20.0)
 
 
 GEOMETRY_JS = """() => {
@@ -165,8 +136,8 @@ def test_the_layout_is_map_first_and_fits_the_screen(browser, console_server, ht
     context, page, client = open_page(browser, console_server, layout)
     try:
         fit_and_settle(console_server, client)
-        _wait(lambda: int(page.evaluate("document.body.dataset.stateVersion || -1")) >= version, "the state")
-        _wait(lambda: page.evaluate("document.querySelector('#panel-rgb').naturalWidth > 0"), "the camera panel")
+        poll(lambda: int(page.evaluate("document.body.dataset.stateVersion || -1")) >= version, "the state")
+        poll(lambda: page.evaluate("document.querySelector('#panel-rgb').naturalWidth > 0"), "the camera panel")
         time.sleep(1.0)  # the map drawn
         SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(SCREENSHOTS / f"layout_{layout}.png"))
@@ -197,24 +168,24 @@ def test_the_layout_is_map_first_and_fits_the_screen(browser, console_server, ht
         # The drawers: each opens over the map (and closes again) with its content usable.
         page.locator('#dock [data-drawer="controls"]').tap()
         page.locator("#btn-init").wait_for(state="visible")
-        _wait(lambda: inside(list(_box(page, "#btn-init")), width, height), "the controls drawer", timeout_s=5.0)
+        poll(lambda: inside(list(_box(page, "#btn-init")), width, height), "the controls drawer", timeout_s=5.0)
         page.screenshot(path=str(SCREENSHOTS / f"layout_{layout}_controls.png"))
         page.locator('#dock [data-drawer="plots"]').tap()
-        _wait(lambda: not page.locator("#btn-init").is_visible() or _box(page, "#sidebar")[2] <= 0,
+        poll(lambda: not page.locator("#btn-init").is_visible() or _box(page, "#sidebar")[2] <= 0,
               "the controls drawer to close", timeout_s=5.0)
         for plot in ("plot-ess", "plot-error"):
             x0, y0, x1, y1 = _box(page, f"#{plot}")
             assert x1 - x0 >= 150 and y1 - y0 >= 100 and inside([x0, y0, x1, y1], width, height), (plot, x0, y0, x1, y1)
-        _wait(lambda: page.locator("#plot-ess-value").inner_text() != "–", "the ESS plot's readout", timeout_s=10.0)
+        poll(lambda: page.locator("#plot-ess-value").inner_text() != "–", "the ESS plot's readout", timeout_s=10.0)
         page.screenshot(path=str(SCREENSHOTS / f"layout_{layout}_plots.png"))
         page.locator('#dock [data-drawer="panels"]').tap()
-        _wait(lambda: page.evaluate("[...document.querySelectorAll('img[data-panel]')].every((img) => "
+        poll(lambda: page.evaluate("[...document.querySelectorAll('img[data-panel]')].every((img) => "
                                     "img.getClientRects().length && img.naturalWidth > 0)"), "all panels in the drawer")
         assert not page.evaluate("[...document.querySelectorAll('#plots canvas')].some((c) => c.getClientRects().length)")
         assert page.evaluate(GEOMETRY_JS)["scrollW"] <= width
         page.screenshot(path=str(SCREENSHOTS / f"layout_{layout}_panels.png"))
         page.locator('#dock [data-drawer="panels"]').tap()
-        _wait(lambda: not page.locator("#panel-depth").is_visible(), "the panels drawer to close", timeout_s=5.0)
+        poll(lambda: not page.locator("#panel-depth").is_visible(), "the panels drawer to close", timeout_s=5.0)
         assert not page.errors, f"errors in the page: {page.errors}"
     finally:
         context.close()
@@ -250,11 +221,11 @@ def test_a_touch_drag_initialises_the_pose_and_a_pinch_zooms_on_a_phone(browser,
             return box["x"] + uv[0] * box["width"], box["y"] + uv[1] * box["height"]
 
         page.frame_locator("#map").get_by_role("button", name="2D Pose Estimate").tap()
-        _wait(lambda: console_server.scene.pose_tool_armed, "the pose tool to arm")
+        poll(lambda: console_server.scene.pose_tool_armed, "the pose tool to arm")
         page.frame_locator("#map").get_by_role("button", name="Drag on the map…").wait_for(timeout=10_000)
         # On a phone viser's panel is a bottom sheet over the map: a tap on its handle folds it away.
         page.frame_locator("#map").get_by_text("Connected").tap()
-        _wait(lambda: not page.frame_locator("#map").get_by_role("button", name="Drag on the map…").is_visible(),
+        poll(lambda: not page.frame_locator("#map").get_by_role("button", name="Drag on the map…").is_visible(),
               "viser's panel to fold", timeout_s=5.0)
         (x0, y0), (x1, y1) = to_page(target), to_page(tip)
         cdp = context.new_cdp_session(page)
@@ -262,10 +233,10 @@ def test_a_touch_drag_initialises_the_pose_and_a_pinch_zooms_on_a_phone(browser,
         for i in range(1, 13):
             touch(cdp, "touchMove", (x0 + (x1 - x0) * i / 12, y0 + (y1 - y0) * i / 12))
             time.sleep(0.04)
-        _wait(lambda: console_server.scene._preview.visible, "the preview arrow", timeout_s=10.0)
+        poll(lambda: console_server.scene._preview.visible, "the preview arrow", timeout_s=10.0)
         page.screenshot(path=str(SCREENSHOTS / "layout_phone_touch_pose.png"))
         touch(cdp, "touchEnd")
-        _wait(lambda: http.get("/api/state").json()["estimate"], "the initialisation")
+        poll(lambda: http.get("/api/state").json()["estimate"], "the initialisation")
         s = http.get("/api/state").json()
         assert not console_server.scene.pose_tool_armed
         camera = client.camera
@@ -285,7 +256,7 @@ def test_a_touch_drag_initialises_the_pose_and_a_pinch_zooms_on_a_phone(browser,
             touch(cdp, "touchMove", (cx - 20 - 8 * i, cy), (cx + 20 + 8 * i, cy))
             time.sleep(0.04)
         touch(cdp, "touchEnd")
-        _wait(lambda: float(np.linalg.norm(client.camera.look_at - client.camera.position)) < 0.9 * distance,
+        poll(lambda: float(np.linalg.norm(client.camera.look_at - client.camera.position)) < 0.9 * distance,
               "the pinch to zoom in", timeout_s=10.0)
         assert not page.errors, f"errors in the page: {page.errors}"
     finally:
@@ -301,15 +272,15 @@ def test_a_mark_from_the_transport_bar_shows_on_the_seek_bar_and_in_the_list(bro
         http.delete(f"/api/marks/{mark['frame']}").raise_for_status()
     context, page, _ = open_page(browser, console_server, "tablet")
     try:
-        _wait(lambda: page.locator("#ro-frame").inner_text().startswith("2 /"), "frame 2 in the page")
+        poll(lambda: page.locator("#ro-frame").inner_text().startswith("2 /"), "frame 2 in the page")
         page.locator("#btn-mark").tap()
         assert page.locator("#mark-at").inner_text() == "frame 2"
         page.fill("#mark-text", "lost here, by the trees")
         page.locator('#mark-form button[type="submit"]').tap()
-        marks = _wait(lambda: http.get("/api/state").json()["marks"] or None, "the mark in the console")
+        marks = poll(lambda: http.get("/api/state").json()["marks"] or None, "the mark in the console")
         assert [(m["frame"], m["text"]) for m in marks] == [(2, "lost here, by the trees")]
         tick = page.locator("#seek-marks button")
-        _wait(lambda: tick.count() == 1, "the mark on the seek bar", timeout_s=5.0)
+        poll(lambda: tick.count() == 1, "the mark on the seek bar", timeout_s=5.0)
         assert "lost here, by the trees" in tick.get_attribute("title")
         slider, mark_box = page.locator("#seek-slider").bounding_box(), tick.bounding_box()
         frames = http.get("/api/state").json()["num_frames"]
@@ -317,15 +288,15 @@ def test_a_mark_from_the_transport_bar_shows_on_the_seek_bar_and_in_the_list(bro
         assert abs(mark_box["x"] + mark_box["width"] / 2 - expected_x) < 3.0
         page.screenshot(path=str(SCREENSHOTS / "layout_tablet_mark.png"))
         http.post("/api/seek", json={"frame": 5}).raise_for_status()
-        _wait(lambda: page.locator("#ro-frame").inner_text().startswith("5 /"), "frame 5 in the page")
+        poll(lambda: page.locator("#ro-frame").inner_text().startswith("5 /"), "frame 5 in the page")
         tick.tap()  # a tap on the mark seeks to its frame
-        _wait(lambda: http.get("/api/state").json()["frame_index"] == 2, "the seek to the mark")
+        poll(lambda: http.get("/api/state").json()["frame_index"] == 2, "the seek to the mark")
         page.locator('#dock [data-drawer="controls"]').tap()
         page.locator("#marks-list li").first.scroll_into_view_if_needed()
         assert "lost here, by the trees" in page.locator("#marks-list").inner_text()
         page.locator("#marks-list button.remove").tap()
-        _wait(lambda: not http.get("/api/state").json()["marks"], "the mark removed")
-        _wait(lambda: tick.count() == 0, "the tick removed", timeout_s=5.0)
+        poll(lambda: not http.get("/api/state").json()["marks"], "the mark removed")
+        poll(lambda: tick.count() == 0, "the tick removed", timeout_s=5.0)
         assert not page.errors, f"errors in the page: {page.errors}"
     finally:
         context.close()

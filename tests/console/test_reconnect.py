@@ -13,23 +13,17 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Callable
-from pathlib import Path
 from urllib.parse import urlsplit
 
 import httpx
-import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+
 TIMEOUT_S = 60.0
 CUT_S = 10.0
 RESYNC_TARGET_S = 3.0
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)"),
-]
+pytestmark = BROWSER_TESTS
 
 
 class LinkProxy:
@@ -101,30 +95,6 @@ def _close(sock: socket.socket) -> None:
     sock.close()
 
 
-def _wait(probe: Callable[[], object], what: str, timeout_s: float = TIMEOUT_S, interval_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = probe()
-        if value is not None and value is not False:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(interval_s)
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        # No GPU here: WebGL on SwiftShader, which recent Chromium only enables when asked to.
-        browser = playwright.chromium.launch(
-            executable_path=str(CHROMIUM), args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-        )
-        yield browser
-        browser.close()
-
-
 def test_after_a_link_cut_the_page_resyncs_from_one_snapshot(browser, console_server):
     http = httpx.Client(base_url=console_server.url, timeout=TIMEOUT_S)  # the test's own way in: never cut
     for path, body in (("/api/pause", None), ("/api/reset", None), ("/api/params/reset", None),
@@ -153,16 +123,16 @@ def test_after_a_link_cut_the_page_resyncs_from_one_snapshot(browser, console_se
         viser = console_server.viser_server
         before = set(viser.get_clients())
         page.goto(f"http://127.0.0.1:{proxy.port}/")
-        _wait(lambda: set(viser.get_clients()) - before, "the map view to connect")
+        poll(lambda: set(viser.get_clients()) - before, "the map view to connect")
         version = http.get("/api/state").json()["version"]
-        _wait(lambda: int(page.evaluate("document.body.dataset.stateVersion || -1")) >= version, "the first state")
+        poll(lambda: int(page.evaluate("document.body.dataset.stateVersion || -1")) >= version, "the first state")
         assert page.locator("#conn").get_attribute("class") == "conn live"
         map_clients = set(viser.get_clients())
 
         proxy.cut()
         cut_at = time.monotonic()
         cut_done.set()
-        _wait(lambda: page.locator("#link-banner").is_visible(), "the page to say the link is down", timeout_s=3.0)
+        poll(lambda: page.locator("#link-banner").is_visible(), "the page to say the link is down", timeout_s=3.0)
         assert time.monotonic() - cut_at < 3.0
         assert "lost" in page.locator("#link-banner").inner_text()
         assert "stale" in page.locator("#health").get_attribute("class")
@@ -170,7 +140,7 @@ def test_after_a_link_cut_the_page_resyncs_from_one_snapshot(browser, console_se
         page.screenshot(path=str(SCREENSHOTS / "reconnect_down.png"))
         # A control action while the link is down is refused with a message, and never sent later.
         page.click("#btn-step")
-        _wait(lambda: "Not sent" in page.locator("#toast").inner_text(), "the refusal", timeout_s=5.0)
+        poll(lambda: "Not sent" in page.locator("#toast").inner_text(), "the refusal", timeout_s=5.0)
         # Meanwhile the session moves on (from the robot's side of the link).
         for _ in range(3):
             http.post("/api/step").raise_for_status()
@@ -188,21 +158,21 @@ def test_after_a_link_cut_the_page_resyncs_from_one_snapshot(browser, console_se
                     and page.locator("#value-tau_s").input_value() == "0.5"
                     and not page.evaluate("document.body.classList.contains('link-down')"))
 
-        _wait(in_sync, "the page to resynchronise", timeout_s=10.0, interval_s=0.02)
+        poll(in_sync, "the page to resynchronise", timeout_s=10.0, interval_s=0.02)
         took = time.monotonic() - back_at
         page.screenshot(path=str(SCREENSHOTS / "reconnect_back.png"))
         assert took <= RESYNC_TARGET_S, f"back in sync {took:.2f} s after the link returned"
         assert "Back online" in page.locator("#link-banner").inner_text()
         assert page.locator("#conn").get_attribute("class") == "conn live"
         # The plots and the changed-parameter marks come back too (fetched once, not replayed per frame).
-        _wait(lambda: page.locator("#plot-ess-value").inner_text() == f"{now['ess']:.0f}", "the plots", timeout_s=5.0)
-        _wait(lambda: page.locator("#params-changed").is_visible(), "the 'changed' badge", timeout_s=5.0)
+        poll(lambda: page.locator("#plot-ess-value").inner_text() == f"{now['ess']:.0f}", "the plots", timeout_s=5.0)
+        poll(lambda: page.locator("#params-changed").is_visible(), "the 'changed' badge", timeout_s=5.0)
         time.sleep(1.0)  # anything else that would arrive
         states = [r for r in received if r.startswith(("stream", "GET /api/state"))]
         assert len(states) == 1, f"states the page received after the cut: {states}"
         assert http.get("/api/state").json()["frame_index"] == 3  # the refused step was never sent
         # The map view reconnects (by itself, or reloaded by the page) and is drawn by the console again.
-        _wait(lambda: set(viser.get_clients()) - map_clients, "the map view to reconnect", timeout_s=20.0)
+        poll(lambda: set(viser.get_clients()) - map_clients, "the map view to reconnect", timeout_s=20.0)
         assert not errors, f"errors in the page: {errors}"
     finally:
         context.close()
