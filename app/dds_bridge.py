@@ -37,7 +37,6 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -304,11 +303,15 @@ def reader_qos(role: str, *, odometry_best_effort: bool = False):
 # ------------------------------------------------------------------------------ tf and discovery
 
 class StaticTransforms:
-    """The static transforms of `tf2_msgs/TFMessage`s (`/tf_static`), looked up through the tree."""
+    """The static transforms of `tf2_msgs/TFMessage`s (`/tf_static`), looked up through the tree.
+
+    A `bevpf_core.geometry.tf_tree.TransformTree` (thread-safe) holds them; frame ids lose their leading slashes.
+    """
 
     def __init__(self) -> None:
-        self._edges: dict[tuple[str, str], np.ndarray] = {}
-        self._lock = threading.Lock()
+        from bevpf_core.geometry.tf_tree import TransformTree
+
+        self._tree = TransformTree()
 
     def add(self, msg: Any) -> None:
         """Keep every transform of a `TFMessage` (a bad one is logged and skipped)."""
@@ -321,27 +324,11 @@ class StaticTransforms:
             except ValueError as exc:
                 _log.warning("tf %s -> %s skipped: %s", parent, child, exc)
                 continue
-            with self._lock:
-                self._edges[(parent, child)] = T
+            self._tree.add(parent, child, T)
 
     def lookup(self, target: str, source: str) -> np.ndarray | None:
         """`T_target_source` (4×4: coordinates in `source` → `target`) through the tree, None when unconnected."""
-        with self._lock:
-            adjacency: dict[str, list[tuple[str, np.ndarray]]] = {}
-            for (parent, child), T in self._edges.items():
-                adjacency.setdefault(parent, []).append((child, T))
-                adjacency.setdefault(child, []).append((parent, np.linalg.inv(T)))
-        target, source = target.lstrip("/"), source.lstrip("/")
-        found, queue = {target: np.eye(4)}, deque([target])
-        while queue:
-            frame = queue.popleft()
-            if frame == source:
-                return found[frame]
-            for neighbour, T in adjacency.get(frame, []):
-                if neighbour not in found:
-                    found[neighbour] = found[frame] @ T
-                    queue.append(neighbour)
-        return None
+        return self._tree.lookup(target.lstrip("/"), source.lstrip("/"))
 
 
 def advertised_types(participant: Any, topics: Iterable[str], *, timeout_s: float = DISCOVERY_TIMEOUT_S) -> dict[str, str]:

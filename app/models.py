@@ -20,7 +20,7 @@ _GENERATOR = "bevpf world generate"  # `bevpf_core.data.world.generate.GENERATOR
 
 
 def _synthetic_log(log: Path) -> bool:
-    from bevpf_core.data.rosbag_reader import BagError, read_sidecar
+    from bevpf_core.data.bag_files import BagError, read_sidecar
 
     try:
         sidecar = read_sidecar(log) if log.exists() else None

@@ -87,14 +87,9 @@ def run_init(args: argparse.Namespace) -> int:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from bevpf_core.data.dataset_check import (
-        check_dataset,
-        draw_contact_sheet,
-        draw_tracks,
-        format_report,
-        load_dataset_for_check,
-        report_to_dict,
-    )
+    from bevpf_core.data.dataset_check import check_dataset, load_dataset_for_check
+    from bevpf_core.data.dataset_plots import draw_contact_sheet, draw_tracks
+    from bevpf_core.data.dataset_report import format_report, report_to_dict
 
     if args.samples < 1:
         raise ValueError(f"--samples must be at least 1, got {args.samples}")

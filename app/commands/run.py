@@ -113,7 +113,7 @@ def parse_device(text: str) -> str:
 
 
 def default_map(log: Path) -> Path:
-    from bevpf_core.data.rosbag_reader import read_sidecar, sidecar_path
+    from bevpf_core.data.bag_files import read_sidecar, sidecar_path
 
     sidecar = read_sidecar(log) if log.exists() else None
     if not sidecar or not sidecar.get("map_path"):

@@ -30,7 +30,7 @@ class LogSwitching:
             return self._dataset_logs(max_entries)
         if self.data_root is None or not self.data_root.is_dir():
             return []
-        from bevpf_core.data.rosbag_reader import BagError, read_sidecar
+        from bevpf_core.data.bag_files import BagError, read_sidecar
 
         kind = self.config.source.kind
         entries: list[dict[str, Any]] = []
@@ -144,8 +144,8 @@ class LogSwitching:
 
 
     def _open_log(self, path: Path) -> Log:
+        from bevpf_core.data.bag_files import read_sidecar, sidecar_path
         from bevpf_core.data.loginfo import open_log
-        from bevpf_core.data.rosbag_reader import read_sidecar, sidecar_path
 
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such log")

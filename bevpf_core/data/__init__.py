@@ -8,10 +8,11 @@ Usage::
     write_bag(FrameList(frames, {"map_path": "ortho.tif"}), "out/run2")  # mcap + out/run2.yaml
 """
 
+from bevpf_core.data.bag_files import BagError, BagWarning, read_sidecar, sidecar_path
 from bevpf_core.data.frame import Frame, FrameList, GpsFix, Log
 from bevpf_core.data.loginfo import LogInfo, format_log_info, log_info, open_log, path_length_m
 from bevpf_core.data.messages import DepthUnitError, UnsupportedEncodingError, read_depth_png
-from bevpf_core.data.rosbag_reader import BagError, BagLog, BagWarning, read_sidecar, sidecar_path
+from bevpf_core.data.rosbag_reader import BagLog
 from bevpf_core.data.rosbag_writer import write_bag
 from bevpf_core.data.tartandrive import (
     TartanDriveError,

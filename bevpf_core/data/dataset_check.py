@@ -6,15 +6,15 @@ share of ground-truth poses on valid pixels of its map, the camera intrinsics an
 share of valid depth on a few sampled frames, the time span and the path length. Every recording is
 checked, whatever happened to the others: a recording that does not open, lacks ground truth or lies
 off its map is *unusable* and its problems name the manifest, the recording and the field or topic
-at fault; what is merely odd is a warning. `draw_tracks` and `draw_contact_sheet` draw the report
-(matplotlib is imported inside them, through its Agg canvas, never at module level).
+at fault; what is merely odd is a warning. The report's types and its text are `dataset_report`
+(`format_report`); `dataset_plots` draws it (`draw_tracks`, `draw_contact_sheet`).
 
 Usage::
 
     dataset, static = load_dataset_for_check("my_farm/dataset.yaml")   # or load_dataset(...)
     report = check_dataset(dataset, sources_dir, static_problems=static)
-    print(format_report(report))
-    draw_tracks(report, "check/tracks.png")
+    print(format_report(report))                                        # dataset_report
+    draw_tracks(report, "check/tracks.png")                             # dataset_plots
     draw_contact_sheet(report, "check/contact_sheet.png")
     sys.exit(0 if report.usable else 1)
 
@@ -31,9 +31,7 @@ import math
 import os
 import warnings
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -46,26 +44,19 @@ from bevpf_core.data.dataset import (
     load_dataset,
     problems,
 )
+from bevpf_core.data.dataset_report import CameraSummary, DatasetReport, MapReport, RecordingReport, SampleFrame
 from bevpf_core.data.frame import Log
 from bevpf_core.data.loginfo import log_info, path_length_m
 from bevpf_core.geo.geomap import GeoMap
-from bevpf_core.geo.utm import is_utm_epsg, utm_zone_name
+from bevpf_core.geo.utm import utm_zone_name
 
 __all__ = [
-    "CameraSummary",
-    "DatasetReport",
+    "DEPTH_VALID_WARN",
     "GT_COVERAGE_WARN",
     "INSIDE_MAP_WARN",
-    "MapReport",
-    "RecordingReport",
     "SAMPLE_FRAMES",
-    "SampleFrame",
     "check_dataset",
-    "draw_contact_sheet",
-    "draw_tracks",
-    "format_report",
     "load_dataset_for_check",
-    "report_to_dict",
 ]
 
 SAMPLE_FRAMES = 3
@@ -78,234 +69,8 @@ DEPTH_VALID_WARN = 0.1
 """Below this mean share of valid depth pixels on the sampled frames, a recording gets a warning."""
 _TRACK_MAX_POINTS = 2000
 _THUMB_MAX_PX = 240
-_MAP_MAX_PX = 1600
+_VALID_SHARE_MAX_PX = 1600  # a map's valid share is measured on its overview of this size
 _READ_ERRORS = (ValueError, OSError, KeyError, IndexError)
-
-
-# ---------------------------------------------------------------------------------------- reports
-
-
-@dataclass(frozen=True)
-class CameraSummary:
-    """The intrinsics of a recording's first frame in range.
-
-    Attributes:
-        fx_px, fy_px, cx_px, cy_px: focal lengths and principal point, pixels.
-        varies: K differs between frames of the range (e.g. several camera_info messages).
-        image_hw: (height, width) of the RGB images in pixels, from the sampled frames; None when no
-            frame was decoded.
-    """
-
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    varies: bool
-    image_hw: tuple[int, int] | None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "fx_px": self.fx_px,
-            "fy_px": self.fy_px,
-            "cx_px": self.cx_px,
-            "cy_px": self.cy_px,
-            "varies": self.varies,
-            "image_hw": list(self.image_hw) if self.image_hw else None,
-        }
-
-
-@dataclass(frozen=True)
-class SampleFrame:
-    """A decoded sample frame, shrunk for the contact sheet (not written to JSON).
-
-    Attributes:
-        index: the frame's index in its log.
-        rgb: (h, w, 3) uint8 thumbnail, longest side ≤ 240 px.
-        depth_m: (h, w) float32 thumbnail in metres, 0 = invalid (nearest-neighbour shrunk).
-        depth_valid: share of valid pixels in the full-size depth image.
-        image_hw: (height, width) of the full-size RGB image, pixels.
-        K: (3, 3) float64 intrinsics of the frame.
-    """
-
-    index: int
-    rgb: np.ndarray
-    depth_m: np.ndarray
-    depth_valid: float
-    image_hw: tuple[int, int]
-    K: np.ndarray
-
-
-@dataclass
-class RecordingReport:
-    """What checking one recording found. Fields that could not be measured are None.
-
-    Attributes:
-        name, split, map, path: from the manifest (`path` resolved).
-        source: the source config as the manifest names it ("inline" for an inline config).
-        kind: the recording's format ("ros2-mcap", "ros1", "tartandrive_scene", …).
-        problems: what makes it unusable (each message names the manifest, the recording and the
-            field or topic); empty when usable.
-        warnings: what is odd but does not stop training or evaluation.
-        frames: frames of the opened log (RGB paired with depth and odometry).
-        frame_range: [start, stop) selected by `frames` / `time_range_s`.
-        frames_used: `stop − start`.
-        counts: the reader's pairing counts (RGB images, frames dropped without depth / odometry, …).
-        gt_coverage: share of the frames in range with a ground-truth pose.
-        inside_map: share of those ground-truth poses on valid pixels of the map.
-        camera: intrinsics and image size.
-        depth_valid: mean share of valid depth pixels on the sampled frames.
-        start_time_s, duration_s: the first frame's stamp in range and the span to the last, seconds
-            (for a recording that did not open: the bag's, from `log_info`).
-        path_length_m: planar path length, metres, of `path_from` ("ground_truth" or "odometry").
-        samples: the decoded sample frames (for `draw_contact_sheet`; not in JSON).
-        track_utm: (M, 2) float64 ground-truth positions in range, thinned to ≤ 2000 (for
-            `draw_tracks`; not in JSON); None without ground truth.
-    """
-
-    name: str
-    split: str
-    map: str
-    path: str
-    source: str
-    kind: str | None = None
-    problems: list[str] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-    frames: int | None = None
-    frame_range: tuple[int, int] | None = None
-    frames_used: int | None = None
-    counts: dict[str, int] = field(default_factory=dict)
-    gt_coverage: float | None = None
-    inside_map: float | None = None
-    camera: CameraSummary | None = None
-    depth_valid: float | None = None
-    start_time_s: float | None = None
-    duration_s: float | None = None
-    path_length_m: float | None = None
-    path_from: str | None = None
-    samples: list[SampleFrame] = field(default_factory=list, repr=False)
-    track_utm: np.ndarray | None = field(default=None, repr=False)
-
-    @property
-    def usable(self) -> bool:
-        """No problem was found."""
-        return not self.problems
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready data (without the sample images and the track)."""
-        return {
-            "name": self.name,
-            "split": self.split,
-            "map": self.map,
-            "path": self.path,
-            "source": self.source,
-            "kind": self.kind,
-            "usable": self.usable,
-            "problems": list(self.problems),
-            "warnings": list(self.warnings),
-            "frames": self.frames,
-            "frame_range": list(self.frame_range) if self.frame_range else None,
-            "frames_used": self.frames_used,
-            "counts": {k: int(v) for k, v in self.counts.items()},
-            "gt_coverage": self.gt_coverage,
-            "inside_map": self.inside_map,
-            "camera": self.camera.to_dict() if self.camera else None,
-            "depth_valid": self.depth_valid,
-            "start_time_s": self.start_time_s,
-            "duration_s": self.duration_s,
-            "path_length_m": self.path_length_m,
-            "path_from": self.path_from,
-            "sample_frames": [s.index for s in self.samples],
-        }
-
-
-@dataclass
-class MapReport:
-    """One map of the manifest.
-
-    Attributes:
-        key, path: from the manifest (`path` resolved).
-        epsg: the UTM zone it was reprojected to; None when it did not open.
-        shape_hw: (height, width) pixels of the UTM raster.
-        res_m_per_px: pixel side, metres.
-        bounds_utm: (west, south, east, north) metres.
-        valid_share: share of valid pixels.
-        error: why it did not open, or None.
-    """
-
-    key: str
-    path: str
-    epsg: int | None = None
-    shape_hw: tuple[int, int] | None = None
-    res_m_per_px: float | None = None
-    bounds_utm: tuple[float, float, float, float] | None = None
-    valid_share: float | None = None
-    error: str | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "key": self.key,
-            "path": self.path,
-            "epsg": self.epsg,
-            "zone": utm_zone_name(self.epsg) if is_utm_epsg(self.epsg) else None,
-            "shape_hw": list(self.shape_hw) if self.shape_hw else None,
-            "res_m_per_px": self.res_m_per_px,
-            "bounds_utm": list(self.bounds_utm) if self.bounds_utm else None,
-            "valid_share": self.valid_share,
-            "error": self.error,
-        }
-
-
-@dataclass
-class DatasetReport:
-    """What checking a dataset found.
-
-    Attributes:
-        manifest: the manifest file.
-        name: the dataset's name.
-        maps: every map of the manifest.
-        recordings: every checked recording, in manifest order.
-        problems: dataset-level problems (maps that do not open, maps in different UTM zones,
-            manifest problems that concern no single recording).
-        warnings: dataset-level warnings (e.g. a conventional split without recordings).
-    """
-
-    manifest: str
-    name: str
-    maps: list[MapReport] = field(default_factory=list)
-    recordings: list[RecordingReport] = field(default_factory=list)
-    problems: list[str] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-
-    @property
-    def usable(self) -> bool:
-        """No dataset-level problem and every recording usable."""
-        return not self.problems and all(r.usable for r in self.recordings)
-
-    def unusable(self) -> list[RecordingReport]:
-        """The recordings with problems."""
-        return [r for r in self.recordings if not r.usable]
-
-    def splits(self) -> list[str]:
-        """The splits of the checked recordings, in first-appearance order."""
-        return list(dict.fromkeys(r.split for r in self.recordings))
-
-
-def report_to_dict(report: DatasetReport) -> dict[str, Any]:
-    """The report as plain JSON-ready data (what `check.json` holds)."""
-    return {
-        "manifest": report.manifest,
-        "name": report.name,
-        "usable": report.usable,
-        "problems": list(report.problems),
-        "warnings": list(report.warnings),
-        "maps": [m.to_dict() for m in report.maps],
-        "recordings": [r.to_dict() for r in report.recordings],
-        "summary": {
-            "recordings": len(report.recordings),
-            "usable": sum(r.usable for r in report.recordings),
-            "unusable": [r.name for r in report.unusable()],
-        },
-    }
 
 
 # ----------------------------------------------------------------------------------------- loading
@@ -402,7 +167,7 @@ def _check_maps(dataset: Dataset, report: DatasetReport) -> dict[str, GeoMap]:
         entry.shape_hw = (int(geomap.shape[0]), int(geomap.shape[1]))
         entry.res_m_per_px = float(geomap.res_m_per_px)
         entry.bounds_utm = tuple(float(v) for v in geomap.bounds_utm)
-        entry.valid_share = float(geomap.overview(_MAP_MAX_PX)[1].mean())
+        entry.valid_share = float(geomap.overview(_VALID_SHARE_MAX_PX)[1].mean())
     used = {r.map for r in dataset.spec.recordings}
     zones = {key: int(m.epsg) for key, m in opened.items() if key in used}
     if len(set(zones.values())) > 1:
@@ -675,295 +440,3 @@ def _judge_depth(report: RecordingReport, dataset: Dataset, rec: RecordingSpec, 
             f"{dataset.where(rec)}: only {100 * share:.0f} % of depth pixels are valid on the sampled frames "
             f"(topic {topic!r})"
         )
-
-
-# ------------------------------------------------------------------------------------------ the text
-
-
-def _pct(value: float | None) -> str:
-    return "–" if value is None else f"{100 * value:.0f}%"
-
-
-def _num(value: float | int | None, fmt: str) -> str:
-    return "–" if value is None else format(value, fmt)
-
-
-def _recording_row(r: RecordingReport) -> list[str]:
-    cam = r.camera
-    k = f"{cam.fx_px:.1f} {cam.fy_px:.1f} {cam.cx_px:.1f} {cam.cy_px:.1f}{'*' if cam.varies else ''}" if cam else "–"
-    size = f"{cam.image_hw[1]}×{cam.image_hw[0]}" if cam and cam.image_hw else "–"
-    status = "ok" if r.usable else "UNUSABLE"
-    if r.usable and r.warnings:
-        status = "ok (warn)"
-    return [
-        r.name,
-        r.split,
-        r.map,
-        status,
-        _num(r.frames, "d"),
-        _num(r.frames_used, "d"),
-        _pct(r.gt_coverage),
-        _pct(r.inside_map),
-        k,
-        size,
-        _pct(r.depth_valid),
-        _num(r.duration_s, ".1f") + (" s" if r.duration_s is not None else ""),
-        _num(r.path_length_m, ".1f") + (" m" if r.path_length_m is not None else ""),
-    ]
-
-
-_HEADER = ["recording", "split", "map", "status", "frames", "used", "GT", "on map", "K (fx fy cx cy)", "image",
-           "depth", "span", "length"]
-_RIGHT = {4, 5, 6, 7, 10, 11, 12}
-
-
-def _table(rows: list[list[str]]) -> list[str]:
-    widths = [max(len(row[c]) for row in rows) for c in range(len(rows[0]))]
-    lines = []
-    for row in rows:
-        cells = [cell.rjust(w) if c in _RIGHT else cell.ljust(w) for c, (cell, w) in enumerate(zip(row, widths))]
-        lines.append("  " + "  ".join(cells).rstrip())
-    return lines
-
-
-def _map_line(m: MapReport) -> str:
-    if m.epsg is None:
-        return f"  {m.key}: DID NOT OPEN ({m.error})  {m.path}"
-    h, w = m.shape_hw or (0, 0)
-    return (
-        f"  {m.key}: EPSG:{m.epsg} (UTM {utm_zone_name(m.epsg)}), {w}×{h} px at {m.res_m_per_px:.2f} m/px, "
-        f"{_pct(m.valid_share)} valid  {m.path}"
-    )
-
-
-def _indent(message: str) -> str:
-    return message.replace("\n", "\n      ")
-
-
-def format_report(report: DatasetReport) -> str:
-    """The report as text: the maps, one table row per recording, then every problem and warning.
-
-    GT is the share of frames with ground truth, "on map" the share of those on valid map pixels,
-    depth the mean valid share on the sampled frames; a `*` after K marks intrinsics that vary.
-    """
-    lines = [f"dataset '{report.name}'  ({report.manifest})", "maps:"]
-    lines += [_map_line(m) for m in report.maps] or ["  (none)"]
-    lines.append("recordings:")
-    if report.recordings:
-        lines += _table([_HEADER] + [_recording_row(r) for r in report.recordings])
-    else:
-        lines.append("  (none)")
-    problems = report.problems + [p for r in report.recordings for p in r.problems]
-    warns = report.warnings + [w for r in report.recordings for w in r.warnings]
-    if problems:
-        lines.append("problems:")
-        lines += [f"  ✗ {_indent(p)}" for p in problems]
-    if warns:
-        lines.append("warnings:")
-        lines += [f"  ! {_indent(w)}" for w in warns]
-    bad = report.unusable()
-    n = len(report.recordings)
-    summary = f"summary: {n - len(bad)} of {n} recordings usable"
-    if bad:
-        summary += f"; unusable: {', '.join(r.name for r in bad)}"
-    if report.problems:
-        summary += f"; {len(report.problems)} dataset problem(s)"
-    lines.append(summary + (" — the dataset is usable" if report.usable else " — the dataset is NOT usable"))
-    return "\n".join(lines)
-
-
-# ------------------------------------------------------------------------------------------ drawing
-
-
-def _split_colours(splits: Sequence[str]) -> dict[str, str]:
-    """The world contact sheet's colours for the conventional splits, tab10 for the others."""
-    from matplotlib import colormaps
-
-    conventional = {"train": "#1f77b4", "seen_test": "#ff7f0e", "unseen_test": "#d62728"}
-    others = [c for c in colormaps["tab10"].colors[3:]]
-    colours: dict[str, str] = {}
-    k = 0
-    for split in splits:
-        if split in conventional:
-            colours[split] = conventional[split]
-        else:
-            r, g, b = others[k % len(others)]
-            colours[split] = f"#{int(255 * r):02x}{int(255 * g):02x}{int(255 * b):02x}"
-            k += 1
-    return colours
-
-
-def _map_backdrop(geomap: GeoMap) -> np.ndarray:
-    """The map's image, shrunk to ≤ 1600 px (read from its overviews), invalid pixels light grey."""
-    image, valid, _ = geomap.overview(2 * _MAP_MAX_PX)
-    image[~valid] = (220, 220, 220)
-    scale = min(1.0, _MAP_MAX_PX / max(image.shape[:2]))
-    return cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else image
-
-
-def draw_tracks(report: DatasetReport, out_png: Path | str, *, maps: dict[str, GeoMap] | None = None) -> Path:
-    """Draw every ground-truth track on its map, coloured by split (one subplot per map), as one PNG.
-
-    Tracks are drawn in metres from each map's south-west corner; unusable recordings are dashed,
-    a circle marks each start. Maps are reopened from `report.maps` (reprojections are cached)
-    unless given.
-
-    Args:
-        report: a `check_dataset` report.
-        out_png: the PNG to write (its folder is created).
-        maps: already opened maps by key.
-
-    Returns:
-        The path written.
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    keys = [m.key for m in report.maps if any(r.map == m.key for r in report.recordings)] or [
-        m.key for m in report.maps
-    ]
-    entries = {m.key: m for m in report.maps}
-    colours = _split_colours(report.splits())
-    cols = min(len(keys), 3) or 1
-    rows = max(1, math.ceil(len(keys) / cols))
-    fig = Figure(figsize=(7.5 * cols, 7.0 * rows), dpi=100)
-    FigureCanvasAgg(fig)
-    for k, key in enumerate(keys or [None]):
-        ax = fig.add_subplot(rows, cols, k + 1)
-        if key is None:
-            ax.text(0.5, 0.5, "the manifest names no map", ha="center", va="center", transform=ax.transAxes)
-            continue
-        geomap = (maps or {}).get(key) or _reopen(entries[key])
-        _draw_map_tracks(ax, key, geomap, entries[key], [r for r in report.recordings if r.map == key], colours)
-    fig.suptitle(f"dataset '{report.name}': ground-truth tracks by split", fontsize=12)
-    fig.tight_layout()
-    path = Path(out_png)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    return path
-
-
-def _reopen(entry: MapReport) -> GeoMap | None:
-    if entry.epsg is None:
-        return None
-    try:
-        return GeoMap.open(entry.path)
-    except (ValueError, OSError):
-        return None
-
-
-def _draw_map_tracks(
-    ax: Any, key: str, geomap: GeoMap | None, entry: MapReport, recs: list[RecordingReport], colours: dict[str, str]
-) -> None:
-    if geomap is None:
-        ax.text(0.5, 0.5, f"map {key!r} did not open:\n{entry.error}", ha="center", va="center", wrap=True,
-                transform=ax.transAxes, fontsize=9)
-        ax.set_title(f"map '{key}'")
-        return
-    west, south, east, north = geomap.bounds_utm
-    ax.imshow(_map_backdrop(geomap), extent=(0, east - west, 0, north - south), origin="upper",
-              interpolation="bilinear")
-    off = []
-    for r in recs:
-        if r.track_utm is None or len(r.track_utm) == 0:
-            off.append(f"{r.name} (no ground truth)")
-            continue
-        xy = r.track_utm - (west, south)
-        style = "-" if r.usable else "--"
-        ax.plot(xy[:, 0], xy[:, 1], style, color=colours[r.split], lw=2.0, alpha=0.95)
-        ax.plot(*xy[0], "o", color=colours[r.split], ms=6, mec="white")
-        ax.annotate(r.name, xy[0], color="white", fontsize=8, xytext=(4, 4), textcoords="offset points")
-        if not r.inside_map:
-            off.append(f"{r.name} (off the map)")
-    for split, colour in colours.items():
-        n = sum(r.split == split for r in recs)
-        if n:
-            ax.plot([], [], color=colour, lw=3, label=f"{split} ({n})")
-    if any(not r.usable and r.track_utm is not None for r in recs):
-        ax.plot([], [], "--", color="grey", lw=2, label="unusable")
-    if recs:
-        ax.legend(loc="lower left", fontsize=9, framealpha=0.85)
-    ax.set_xlim(0, east - west)
-    ax.set_ylim(0, north - south)
-    ax.set_xlabel(f"east of {west:.0f} E [m]")
-    ax.set_ylabel(f"north of {south:.0f} N [m]")
-    title = f"map '{key}' — EPSG:{geomap.epsg} (UTM {utm_zone_name(geomap.epsg)}), {geomap.res_m_per_px:.2f} m/px"
-    if off:
-        title += "\nnot drawn on it: " + ", ".join(off)
-    ax.set_title(title, fontsize=10)
-
-
-def draw_contact_sheet(report: DatasetReport, out_png: Path | str) -> Path:
-    """Draw the sample frames of every recording, RGB above depth, one row per recording, as one PNG.
-
-    Recordings without frames to show (they did not open) are listed under the rows with the start
-    of their first problem.
-
-    Args:
-        report: a `check_dataset` report (its recordings' `samples`).
-        out_png: the PNG to write (its folder is created).
-
-    Returns:
-        The path written.
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    shown = [r for r in report.recordings if r.samples]
-    missing = [r for r in report.recordings if not r.samples]
-    cols = max([len(r.samples) for r in shown] + [1])
-    aspect = max([s.rgb.shape[0] / s.rgb.shape[1] for r in shown for s in r.samples] + [0.75])
-    panel_w = 2.6
-    row_h = 2 * panel_w * aspect + 0.7
-    lines = [f"{r.name} ({r.split}): no frames — {_first_problem(r)}" for r in missing]
-    if not report.recordings:
-        lines = ["the dataset has no recordings"]
-    footer_h = 0.2 * len(lines) + (0.3 if lines else 0.0)
-    width = panel_w * cols + 1.2
-    height = 0.6 + (row_h * len(shown) if shown else 0.8) + footer_h
-    fig = Figure(figsize=(width, height), dpi=100, layout="constrained")
-    FigureCanvasAgg(fig)
-    depth_max = max([float(s.depth_m.max()) for r in shown for s in r.samples] + [1.0])
-    if shown:
-        grid = fig.add_gridspec(2 * len(shown), cols)
-        depth_axes, image = [], None
-        for row, r in enumerate(shown):
-            for c, s in enumerate(r.samples):
-                a_rgb = fig.add_subplot(grid[2 * row, c])
-                a_rgb.imshow(s.rgb)
-                a_rgb.set_title(f"{r.name} ({r.split}) frame {s.index}", fontsize=8)
-                a_dep = fig.add_subplot(grid[2 * row + 1, c])
-                image = a_dep.imshow(np.where(s.depth_m > 0, s.depth_m, np.nan), cmap="turbo", vmin=0.0,
-                                     vmax=depth_max)
-                a_dep.set_title(f"depth, {100 * s.depth_valid:.0f}% valid", fontsize=8)
-                depth_axes.append(a_dep)
-                for a in (a_rgb, a_dep):
-                    a.set_xticks([])
-                    a.set_yticks([])
-        fig.colorbar(image, ax=depth_axes, shrink=0.6, label="depth [m] (white: invalid)")
-    if lines:
-        fig.get_layout_engine().set(rect=(0, footer_h / height, 1, 1 - footer_h / height))
-        fig.text(0.01, 0.01, _shorten_lines(lines, int(14 * width)), fontsize=8, va="bottom", ha="left")
-    fig.suptitle(f"dataset '{report.name}': sample frames", fontsize=11)
-    path = Path(out_png)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    return path
-
-
-def _first_problem(r: RecordingReport) -> str:
-    """The first line of the first problem, without its manifest / recording prefix."""
-    if not r.problems:
-        return "no frames"
-    text = r.problems[0].split("\n", 1)[0]
-    marker = f"recording {r.name!r}"
-    text = text.split(marker, 1)[-1] if marker in text else text
-    for noise in (f" ({r.path})", f"{r.path}: "):
-        text = text.replace(noise, "")
-    return text.lstrip(" ,:")
-
-
-def _shorten_lines(lines: list[str], width: int) -> str:
-    import textwrap
-
-    return "\n".join(textwrap.shorten(line, width, placeholder=" …") for line in lines)

@@ -26,6 +26,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from bevpf_core.config.schema import SourceConfig
+from bevpf_core.data.bag_files import read_sidecar
 from bevpf_core.data.dataset import (
     DATASET_NAME,
     Dataset,
@@ -35,7 +36,6 @@ from bevpf_core.data.dataset import (
     RecordingSpec,
     problems,
 )
-from bevpf_core.data.rosbag_reader import read_sidecar
 
 __all__ = ["BAG_SUFFIXES", "find_recordings", "init_dataset", "recording_name"]
 

@@ -21,15 +21,10 @@ from typing import Any
 import numpy as np
 
 from bevpf_core.config.schema import SourceConfig
+from bevpf_core.data.bag_files import open_bag_reader, read_sidecar
+from bevpf_core.data.bag_index import index_bag, pair_frames, project_gps
 from bevpf_core.data.frame import Log
-from bevpf_core.data.rosbag_reader import (
-    BagLog,
-    index_bag,
-    open_bag_reader,
-    pair_frames,
-    project_gps,
-    read_sidecar,
-)
+from bevpf_core.data.rosbag_reader import BagLog
 from bevpf_core.data.tartandrive import TartanDriveKittiLog, TartanDriveSceneLog
 from bevpf_core.geo.utm import utm_zone_name
 

@@ -40,8 +40,8 @@ from tqdm import tqdm
 
 from bevpf_core.config.schema import TopicsConfig
 from bevpf_core.data import messages as rosmsg
+from bevpf_core.data.bag_files import SIDECAR_VERSION, BagWarning, sidecar_path
 from bevpf_core.data.frame import Frame, Log
-from bevpf_core.data.rosbag_reader import SIDECAR_VERSION, BagWarning, sidecar_path
 from bevpf_core.geo.utm import utm_to_latlon
 
 __all__ = ["READER_METADATA_KEYS", "RosMessageFactory", "write_bag"]

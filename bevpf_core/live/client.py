@@ -398,7 +398,8 @@ def read_bag_streams(path: Path | str, source: SourceConfig | None = None) -> Re
     Raises:
         BagError, FileNotFoundError: as `bevpf_core.data.BagLog.open`.
     """
-    from bevpf_core.data.rosbag_reader import index_bag, open_bag_reader
+    from bevpf_core.data.bag_files import open_bag_reader
+    from bevpf_core.data.bag_index import index_bag
 
     path = Path(path)
     source = source or SourceConfig()

@@ -15,14 +15,9 @@ import pytest
 import yaml
 
 from bevpf_core.data.dataset import DatasetError, load_dataset
-from bevpf_core.data.dataset_check import (
-    check_dataset,
-    draw_contact_sheet,
-    draw_tracks,
-    format_report,
-    load_dataset_for_check,
-    report_to_dict,
-)
+from bevpf_core.data.dataset_check import check_dataset, load_dataset_for_check
+from bevpf_core.data.dataset_plots import draw_contact_sheet, draw_tracks
+from bevpf_core.data.dataset_report import format_report, report_to_dict
 from tests.datasets import (
     DT_S,
     PIX4D,

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from bevpf_core.data.bag_files import sidecar_path
 from bevpf_core.data.dataset import load_dataset
 from bevpf_core.data.dataset_init import find_recordings, init_dataset, recording_name
-from bevpf_core.data.rosbag_reader import sidecar_path
 from tests.datasets import PIX4D, copy_map, write_recording
 
 SOURCES = Path(__file__).resolve().parents[2] / "configs" / "sources"

@@ -23,8 +23,8 @@ from bevpf_core.config.loader import load_section
 from bevpf_core.config.schema import SourceConfig
 from bevpf_core.data import BagError, BagLog, log_info, read_depth_png
 from bevpf_core.data import messages as rosmsg
+from bevpf_core.data.bag_files import open_bag_reader
 from bevpf_core.data.messages import DepthUnitError
-from bevpf_core.data.rosbag_reader import open_bag_reader
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "sources"
 

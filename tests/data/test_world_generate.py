@@ -8,8 +8,9 @@ import pytest
 import yaml
 
 from app import cli
+from bevpf_core.data.bag_files import read_sidecar
 from bevpf_core.data.frame import Log
-from bevpf_core.data.rosbag_reader import BagLog, read_sidecar
+from bevpf_core.data.rosbag_reader import BagLog
 from bevpf_core.data.world.assets import build_assets
 from bevpf_core.data.world.generate import (
     WORLD_RECORD_NAME,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bevpf_core.data.rosbag_reader import read_sidecar
+from bevpf_core.data.bag_files import read_sidecar
 from bevpf_core.data.dataset import DATASET_NAME, load_dataset
 from bevpf_core.data.world.generate import WORLD_RECORD_NAME, generate_world, load_world_record
 from bevpf_core.data.world.presets import WorldConfig, preset
