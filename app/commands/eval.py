@@ -23,7 +23,10 @@ skipped, so an interrupted evaluation resumes where it stopped.
 
 Config: the checkpoint's filter settings (its learned tau_s) over configs/filter/default.yaml, or
 configs/filter/<--filter>.yaml when given; configs/map/default.yaml with each recording's map and its
-source config from the dataset; then --set overrides (as `bevpf run`).
+source config from the dataset; then --set overrides (as `bevpf run`). Then each method's own
+settings, for its runs only: configs/methods/default.yaml (or --method-config), e.g. the retrieval
+filter's own tau_s (its cosine scores are on another scale than the network's learned scores), then
+--method-set METHOD:KEY=VALUE (filter.*, global_init.*, recovery.* and the model's inference keys).
 
 Writes to OUT: results.csv (one row per run with every metric), table_routes.md/.csv (per route and
 method: ATE RMSE, median, max, heading RMSE, mean ± std over seeds), table_splits.md/.csv (per split,
@@ -44,12 +47,15 @@ Examples:
       --out runs/eval_demo
   bevpf eval --manifest my_farm/dataset.yaml --model runs/my_farm/weights.pt --splits unseen_test --out runs/farm
   bevpf eval --manifest world/dataset.yaml --methods dead_reckoning,gps --splits unseen_test --out runs/dr
+  bevpf eval --manifest world/dataset.yaml --method-set retrieval:filter.tau_s=0.3 --splits train --out runs/tau
   bevpf eval --manifest world/dataset.yaml --seeds 3 --workers 8 --out runs/eval
   bevpf eval --manifest world/dataset.yaml --seeds 3 --shard ${SLURM_ARRAY_TASK_ID}/8 --out /shared/eval
   bevpf eval --merge /shared/eval
 """
 
 DEFAULT_METHODS = ("bevpf", "retrieval", "dead_reckoning", "gps")
+METHOD_CONFIG = "default"
+"""The per-method settings file read without --method-config: configs/methods/default.yaml."""
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -79,6 +85,10 @@ def register(parser: argparse.ArgumentParser) -> None:
         add("--filter", default=None, metavar="CFG",
             help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
                  "defaults with the checkpoint's own settings)"),
+        add("--method-config", default=METHOD_CONFIG, metavar="CFG",
+            help="per-method settings: a name in configs/methods/ or a YAML file (default: %(default)s)"),
+        add("--method-set", dest="method_sets", action="append", default=[], metavar="METHOD:KEY=VALUE",
+            help="one method's own setting over --method-config's, e.g. retrieval:filter.tau_s=0.3 (repeatable)"),
         add("--threads", type=int, default=None, metavar="N",
             help="torch CPU threads of a one-process run (default: torch's choice; each of --workers K uses one)"),
         add("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)"),
@@ -112,6 +122,10 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--set", item]
     if args.filter is not None:
         parts += ["--filter", args.filter]
+    if args.method_config != METHOD_CONFIG:
+        parts += ["--method-config", args.method_config]
+    for item in args.method_sets:
+        parts += ["--method-set", item]
     parts += ["--seeds", str(args.seeds), "--methods", ",".join(args.methods)]
     if args.splits is not None:
         parts += ["--splits", ",".join(args.splits)]
@@ -156,12 +170,47 @@ def reject_source_overrides(overrides: list[str]) -> None:
             )
 
 
+def resolve_method_overrides(args: argparse.Namespace) -> dict[str, tuple[str, ...]]:
+    """Each evaluated method's own settings: --method-config's file (its methods that are evaluated),
+    then --method-set items, which replace the file's value of the same key.
+
+    Raises:
+        ConfigError: no such file, a file that does not validate (`MethodSettings`), an item not
+            METHOD:KEY=VALUE or of a method that is not evaluated, or a setting the config refuses.
+    """
+    from app.paths import config_dir, config_file
+    from bevpf_core.config import ConfigError
+    from bevpf_core.config.loader import load_section
+    from bevpf_core.localization.evaluate import MethodSettings, check_method_overrides
+
+    path = config_file("methods", args.method_config)
+    if not path.is_file():
+        known = sorted(p.stem for p in (config_dir() / "methods").glob("*.yaml"))
+        raise ConfigError(f"--method-config {args.method_config!r}: not found ({path}); known: "
+                          f"{', '.join(known) or 'none'}")
+    settings = {method: {item.partition("=")[0].strip(): item for item in items}
+                for method, items in load_section(path, MethodSettings).overrides().items() if method in args.methods}
+    for given in args.method_sets:
+        method, sep, item = given.partition(":")
+        method = method.strip()
+        if not sep or "=" not in item:
+            raise ConfigError(f"--method-set {given!r}: expected METHOD:KEY=VALUE, e.g. retrieval:filter.tau_s=0.3")
+        if method not in args.methods:
+            raise ConfigError(f"--method-set {given!r}: {method!r} is not one of the methods evaluated "
+                              f"(--methods {','.join(args.methods)})")
+        check_method_overrides(method, [item])
+        settings.setdefault(method, {})[item.partition("=")[0].strip()] = item.strip()
+    return {method: tuple(items.values()) for method, items in settings.items()}
+
+
 def run(args: argparse.Namespace) -> int:
     from app.commands.run import parse_device, parse_frame_range
     from app.paths import config_dir
     from bevpf_core.data.dataset import load_dataset
     from bevpf_core.localization.eval_report import write_report
-    from bevpf_core.localization.evaluate import EvalSpec, Shard, Targets, run_evaluation
+    from bevpf_core.localization.eval_shards import Shard
+    from bevpf_core.localization.eval_statistics import Targets
+    from bevpf_core.localization.evaluate import EvalSpec, run_evaluation
 
     if args.merge is not None:
         return merge(args)
@@ -202,6 +251,7 @@ def run(args: argparse.Namespace) -> int:
         stop=stop,
         recovery=args.recovery,
         sources_dir=config_dir() / "sources",
+        method_overrides=resolve_method_overrides(args),
     )
     if args.threads is not None:
         if args.threads < 1:

@@ -30,16 +30,16 @@ import numpy as np
 
 from bevpf_core.evaluation.metrics import cumulative_error_distribution
 from bevpf_core.evaluation.trajectory import Trajectory, read_csv
-from bevpf_core.localization.evaluate import (
+from bevpf_core.localization.eval_statistics import (
     ROUTE_METRICS,
     SPLIT_METRICS,
-    EvalResult,
     MeanStd,
     RouteStats,
     RunRecord,
     SplitStats,
     TargetCheck,
 )
+from bevpf_core.localization.evaluate import EvalResult
 
 __all__ = [
     "METHOD_LABELS",
@@ -189,6 +189,10 @@ def _header_lines(result: EvalResult, title: str, command: str | None) -> list[s
         sha = f", SHA-256 {result.model_sha256[:12]}…" if result.model_sha256 else ""
         lines.append(f"Model `{spec.model_path}`{sha}; filter τ_s = {result.config.filter.tau_s:g}, "
                      f"N = {result.config.filter.num_particles}; device {spec.device}.")
+    if spec.method_overrides:
+        own = "; ".join(f"{METHOD_LABELS.get(method, method)}: " + ", ".join(f"`{item}`" for item in items)
+                        for method, items in spec.method_overrides.items())
+        lines.append(f"Per-method settings (over the config above, for that method's runs only): {own}.")
     if command:
         lines.append(f"Command: `{command}`")
     lines.append("")

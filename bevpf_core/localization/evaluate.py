@@ -8,29 +8,27 @@ methods (dead reckoning, GPS) once, as seed 0 — and runs each through `runner.
 ``summary.json``, holding the fingerprint of what made it (the `RunSpec`, the config, the checkpoint's
 SHA-256); a later evaluation with the same fingerprint skips it, so an interrupted evaluation resumes.
 
+Each method's runs take the evaluation's config with that method's own settings over it
+(`EvalSpec.method_overrides`, e.g. the retrieval filter's own τ_s: ``configs/methods/default.yaml``
+and ``bevpf eval --method-set``); a run's fingerprint holds the config it ran with, so a changed
+per-method setting reruns that method's runs only.
+
 Every run's errors are computed from its ``trajectory.csv`` against the bag's ground truth
-(`evaluation.ate`, no alignment). The aggregation is plain functions over `RunRecord`s:
-
-* per route and method (`aggregate_routes`): ATE RMSE, median and max position error and the heading
-  RMSE, each as mean ± sample std over the seeds;
-* per split and method (`aggregate_splits`): for each seed the mean over the split's routes of those
-  per-route values, the pooled RMSE over every pose of the split and the worst route's max error; then
-  mean ± std over the seeds; with the ratios of the dead-reckoning and retrieval ATEs to the method's;
-* the targets (`evaluate_targets`): unseen-test ATE, the ratios vs dead reckoning and retrieval on
-  every split, and the largest error of any route, each PASS or MISS with its margin.
-
-`bevpf_core.localization.eval_report` writes the tables and figures.
+(`evaluation.ate`, no alignment) into a `RunRecord`; `bevpf_core.localization.eval_statistics`
+aggregates them per route and split and checks the targets, and `eval_report` writes the tables and
+figures.
 
 Across processes and machines (docs/evaluation.md):
 
 * ``run_evaluation(..., workers=K)`` runs the plan on K spawned processes of one torch thread each;
   every run is seeded from its own `RunSpec`, so the results are those of a one-process run on one
   thread, whatever the order the runs finish in;
-* ``run_evaluation(..., shard=Shard(i, n))`` runs only the shard's part of the plan (`shard_numbers`)
-  and leaves a marker ``shards/shard-<i>-of-<n>.json`` with what the merge needs (a shard's own
-  aggregates are partial: it writes no tables); `merge_evaluation` gathers every shard's runs (from
-  one shared folder or several), checks that each planned run is there exactly once with its
-  fingerprint and aggregates them as a one-process run would.
+* ``run_evaluation(..., shard=Shard(i, n))`` runs only the shard's part of the plan
+  (`eval_shards.shard_numbers`) and leaves a marker ``shards/shard-<i>-of-<n>.json`` with what the
+  merge needs (a shard's own aggregates are partial: it writes no tables); `merge_evaluation` gathers
+  every shard's runs (from one shared folder or several), checks that each planned run is there
+  exactly once with its fingerprint and aggregates them as a one-process run would. The
+  fingerprints, shards and markers are `bevpf_core.localization.eval_shards`'.
 
 Convention:
     Errors are in the map frame (UTM metres, headings in radians, reported in degrees where the name
@@ -39,66 +37,75 @@ Convention:
 
 from __future__ import annotations
 
-import hashlib
 import json
-import math
 import re
 import shutil
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import Field, model_validator
 
+from bevpf_core.config.base import Schema
+from bevpf_core.config.loader import ConfigError, apply_overrides
 from bevpf_core.config.schema import BevpfConfig
 from bevpf_core.data.dataset import Dataset, DatasetError, RecordingSpec, load_dataset
-from bevpf_core.evaluation.metrics import AteResult, ate
+from bevpf_core.evaluation.metrics import ate
 from bevpf_core.evaluation.trajectory import Trajectory, read_csv
+from bevpf_core.localization.eval_shards import (
+    EVAL_RUN_NAME,
+    INFERENCE_MODEL_KEYS,
+    SHARDS_DIR_NAME,
+    MergeError,
+    Shard,
+    check_markers,
+    file_sha256,
+    fingerprint_of,
+    finished_record,
+    read_marker,
+    shard_numbers,
+)
+from bevpf_core.localization.eval_statistics import (
+    RouteStats,
+    RunRecord,
+    SplitStats,
+    TargetCheck,
+    Targets,
+    aggregate_routes,
+    aggregate_splits,
+    evaluate_targets,
+)
 from bevpf_core.localization.runner import METHODS, RunSpec
 
 __all__ = [
     "DETERMINISTIC_METHODS",
+    "METHOD_SECTIONS",
     "NETWORK_METHODS",
-    "ROUTE_METRICS",
-    "SPLIT_METRICS",
     "EvalResult",
     "EvalRunError",
     "EvalSpec",
-    "MeanStd",
-    "MergeError",
+    "MethodSettings",
     "PlannedRun",
-    "RouteStats",
-    "RunRecord",
-    "Shard",
-    "SplitStats",
-    "TargetCheck",
-    "Targets",
-    "aggregate_routes",
-    "aggregate_splits",
-    "evaluate_targets",
-    "file_sha256",
+    "check_method_overrides",
     "ground_truth_trajectory",
     "merge_evaluation",
     "plan_runs",
     "run_evaluation",
     "select_routes",
-    "shard_numbers",
 ]
 
 DETERMINISTIC_METHODS: tuple[str, ...] = ("dead_reckoning", "gps")
 """Methods without randomness: run once (as seed 0), whatever the number of seeds."""
 NETWORK_METHODS: tuple[str, ...] = ("bevpf", "retrieval")
 """Methods that need the network checkpoint."""
-ROUTE_METRICS: tuple[str, ...] = ("ate_rmse_m", "ate_median_m", "ate_max_m", "heading_rmse_deg")
-"""Per-run values aggregated per route and per split (position RMSE = ATE, median, max; heading RMSE)."""
-SPLIT_METRICS: tuple[str, ...] = (*ROUTE_METRICS, "pooled_rmse_m", "worst_max_m")
-"""Per split: the route metrics averaged over routes, the RMSE over every pose, the worst route's max."""
-EVAL_RUN_NAME = "eval_run.json"
-SHARDS_DIR_NAME = "shards"
+METHOD_SECTIONS: tuple[str, ...] = ("filter", "global_init", "recovery")
+"""The config sections a per-method setting may set (and of `model` the inference settings): the map
+and the source config are the dataset's, the architecture the checkpoint's."""
 
 
 # ------------------------------------------------------------------------------------------------ spec
@@ -122,6 +129,8 @@ class EvalSpec:
             recording's own range in the dataset (`frames` / `time_range_s`) and kept inside it.
         recovery: run bevpf with lost-track detection and recovery (`RunSpec.recovery`).
         sources_dir: the folder of named source configs the dataset refers to (`configs/sources/`).
+        method_overrides: method (of `methods`) → its own ``KEY=VALUE`` config overrides (as `--set`,
+            `check_method_overrides`), applied over the evaluation's config to that method's runs only.
     """
 
     manifest_path: Path
@@ -136,6 +145,7 @@ class EvalSpec:
     stop: int | None = None
     recovery: bool = False
     sources_dir: Path | None = None
+    method_overrides: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         unknown = [name for name in self.methods if name not in METHODS]
@@ -152,6 +162,11 @@ class EvalSpec:
         needs_model = [m for m in self.methods if m in NETWORK_METHODS]
         if self.model_path is None and needs_model:
             raise ValueError(f"--model is required for the methods {', '.join(needs_model)}")
+        for method, items in self.method_overrides.items():
+            if method not in self.methods:
+                raise ValueError(f"--method-set {method}:…: {method!r} is not one of the methods evaluated "
+                                 f"({', '.join(self.methods)})")
+            check_method_overrides(method, items)
 
     def seeds_of(self, method: str) -> range:
         """The seeds a method runs with: 0 … seeds − 1, or only 0 for the deterministic methods."""
@@ -170,11 +185,13 @@ class EvalSpec:
             "start": self.start,
             "stop": self.stop,
             "recovery": self.recovery,
+            "method_overrides": {method: list(items) for method, items in self.method_overrides.items()},
         }
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, sources_dir: Path | None = None) -> EvalSpec:
-        """The spec `to_dict` wrote; `sources_dir`, a property of the installation, is not in it."""
+        """The spec `to_dict` wrote; `sources_dir`, a property of the installation, is not in it (nor
+        `method_overrides` in a spec written before it existed: none)."""
 
         def names(key: str) -> tuple[str, ...] | None:
             return None if data[key] is None else tuple(data[key])
@@ -192,7 +209,53 @@ class EvalSpec:
             stop=None if data["stop"] is None else int(data["stop"]),
             recovery=bool(data["recovery"]),
             sources_dir=sources_dir,
+            method_overrides={method: tuple(items) for method, items in data.get("method_overrides", {}).items()},
         )
+
+
+def check_method_overrides(method: str, items: Sequence[str]) -> None:
+    """Check one method's own config overrides: ``KEY=VALUE`` items of `METHOD_SECTIONS` (or the model's
+    inference settings) whose keys and values the config accepts.
+
+    Raises:
+        ConfigError: an item not KEY=VALUE, a key outside those sections, an unknown key or a bad value
+            (the method and the item named).
+    """
+    allowed = [f"{section}.*" for section in METHOD_SECTIONS] + [f"model.{key}" for key in INFERENCE_MODEL_KEYS]
+    for item in items:
+        key = item.partition("=")[0].strip()
+        if key.partition(".")[0] not in METHOD_SECTIONS and key.removeprefix("model.") not in INFERENCE_MODEL_KEYS:
+            raise ConfigError(f"{method}: {item!r}: a method's own setting is one of {', '.join(allowed)}")
+        try:
+            apply_overrides(BevpfConfig(), [item])
+        except ConfigError as exc:  # its message starts with "--set …: ", which this item was not
+            raise ConfigError(f"{method}: {item!r}: {re.sub(r'^--set( .*?)?: ', '', str(exc), count=1)}") from None
+
+
+class MethodSettings(Schema):
+    """A file of per-method settings (``configs/methods/*.yaml``): for each method, config keys (dotted,
+    as `--set`) and their values, applied over the evaluation's config to that method's runs only.
+
+    E.g. ``retrieval: {filter.tau_s: 3.0}`` (the shipped default): the retrieval filter's cosine scores need
+    their own τ_s.
+    """
+
+    bevpf: dict[str, Any] = Field(default_factory=dict)
+    retrieval: dict[str, Any] = Field(default_factory=dict)
+    dead_reckoning: dict[str, Any] = Field(default_factory=dict)
+    gps: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _check(self) -> MethodSettings:
+        for method, items in self.overrides().items():
+            check_method_overrides(method, items)
+        return self
+
+    def overrides(self) -> dict[str, tuple[str, ...]]:
+        """Method → its ``KEY=VALUE`` items (values as JSON, which `--set` reads as YAML), in `runner.METHODS`
+        order; methods without settings left out."""
+        return {method: tuple(f"{key}={json.dumps(value)}" for key, value in getattr(self, method).items())
+                for method in METHODS if getattr(self, method)}
 
 
 def select_routes(dataset: Dataset, splits: Sequence[str] | None, routes: Sequence[str] | None) -> list[RecordingSpec]:
@@ -214,7 +277,8 @@ class PlannedRun:
         method: the method.
         seed: the filter's seed (0 for the deterministic methods).
         run_spec: what `localize` is given.
-        config: the run's config (the evaluation's, with the recording's map and source config).
+        config: the run's config (the evaluation's with the method's own settings, and the recording's
+            map and source config).
         out_dir: the run folder, ``<eval>/runs/<route>/<method>/seed<k>``.
     """
 
@@ -226,7 +290,8 @@ class PlannedRun:
     out_dir: Path
 
 
-def recording_config(dataset: Dataset, rec: RecordingSpec, config: BevpfConfig, sources_dir: Path | None) -> BevpfConfig:
+def recording_config(dataset: Dataset, rec: RecordingSpec, config: BevpfConfig,
+                     sources_dir: Path | None) -> BevpfConfig:
     """`config` with the recording's map (`map.path`) and source config (`source`) from the dataset."""
     return config.model_copy(update={
         "map": config.map.model_copy(update={"path": dataset.map_path(rec.map)}),
@@ -249,13 +314,16 @@ def plan_runs(
         spec: the evaluation.
         dataset: the dataset.
         routes: the selected recordings (`select_routes`).
-        config: the evaluation's config (each run gets its recording's map and source config).
+        config: the evaluation's config (each run gets its method's own settings,
+            `EvalSpec.method_overrides`, and its recording's map and source config).
         out_dir: the evaluation folder.
         ranges: recording name → its [start, stop) frames in the dataset (`Dataset.frame_range`);
             None: every frame. `spec.start` / `spec.stop` narrow it further.
     """
     plan = []
-    configs = {r.name: recording_config(dataset, r, config, spec.sources_dir) for r in routes}
+    method_configs = {m: apply_overrides(config, list(spec.method_overrides.get(m, ()))) for m in spec.methods}
+    configs = {(r.name, m): recording_config(dataset, r, method_configs[m], spec.sources_dir)
+               for r in routes for m in spec.methods}
     for seed in range(spec.seeds):
         for route in routes:
             first, last = (ranges or {}).get(route.name, (0, None))
@@ -276,185 +344,17 @@ def plan_runs(
                     recovery=spec.recovery and method == "bevpf",  # the runner's recovery is bevpf's only
                 )
                 run_dir = out_dir / "runs" / route.name / method / f"seed{seed}"
-                plan.append(PlannedRun(route, method, seed, run_spec, configs[route.name], run_dir))
+                plan.append(PlannedRun(route, method, seed, run_spec, configs[(route.name, method)], run_dir))
     return plan
 
 
-def shard_numbers(plan: Sequence[PlannedRun], count: int) -> list[int]:
-    """The shard (1 … `count`) of each run of `plan`, dealt out in turn method by method.
-
-    The runs are taken method by method (in the order the methods first appear in the plan, i.e.
-    `EvalSpec.methods`), each method's in plan order, and dealt to shards 1, 2, …, count, 1, 2, …; so
-    every shard gets its share of each method (the particle filters cost far more than dead
-    reckoning or GPS), and the assignment depends only on the plan.
-    """
-    methods = list(dict.fromkeys(run.method for run in plan))
-    order = sorted(range(len(plan)), key=lambda i: methods.index(plan[i].method))  # stable: plan order within
-    numbers = [0] * len(plan)
-    for position, i in enumerate(order):
-        numbers[i] = position % count + 1
-    return numbers
-
-
-@dataclass(frozen=True)
-class Shard:
-    """Shard `index` of `count`: one part of an evaluation's plan (`shard_numbers`), for one process
-    or machine of a cluster job; `merge_evaluation` puts the parts together.
-
-    Attributes:
-        index: which part, 1 … count (1-based, as Slurm's ``--array=1-N``; a Kubernetes Indexed
-            Job's ``JOB_COMPLETION_INDEX`` counts from 0: give it + 1).
-        count: number of parts, ≥ 1.
-    """
-
-    index: int
-    count: int
-
-    def __post_init__(self) -> None:
-        if self.count < 1:
-            raise ValueError(f"--shard {self}: N must be ≥ 1")
-        if not 1 <= self.index <= self.count:
-            raise ValueError(f"--shard {self}: I must be in 1..N (shards are numbered from 1)")
-
-    @classmethod
-    def parse(cls, text: str) -> Shard:
-        """``"I/N"`` (e.g. ``"3/8"``) as a `Shard`.
-
-        Raises:
-            ValueError: not two whole numbers with a slash, N < 1, or I outside 1 … N.
-        """
-        match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
-        if match is None:
-            raise ValueError(f"--shard {text!r}: expected I/N, e.g. 3/8 (shard I of N, I from 1)")
-        return cls(int(match[1]), int(match[2]))
-
-    def __str__(self) -> str:
-        return f"{self.index}/{self.count}"
-
-    @property
-    def marker_name(self) -> str:
-        """The file a finished shard leaves in ``<out>/shards/``, e.g. ``shard-3-of-8.json``."""
-        return f"shard-{self.index}-of-{self.count}.json"
-
-    def select(self, plan: Sequence[PlannedRun]) -> list[PlannedRun]:
-        """This shard's runs of `plan`, in plan order."""
-        return [run for run, number in zip(plan, shard_numbers(plan, self.count)) if number == self.index]
-
-
-def file_sha256(path: Path | str) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-FINGERPRINT_SECTIONS = ("filter", "map", "source", "model", "global_init", "recovery")
-"""The config sections a run's output depends on (of `model` only the inference settings)."""
-INFERENCE_MODEL_KEYS = ("score_normalization", "score_memory_budget_mib")
-
-
-def _fingerprint_of(run_spec: RunSpec, config: BevpfConfig, model_sha256: str | None) -> dict[str, Any]:
-    data = config.model_dump(mode="json")
-    data["model"] = {k: data["model"][k] for k in INFERENCE_MODEL_KEYS}
-    return json.loads(json.dumps({  # through JSON: tuples become lists, as in the stored record
-        "run": run_spec.to_dict(),
-        "config": {k: data[k] for k in FINGERPRINT_SECTIONS},
-        "model_sha256": model_sha256,
-    }))
-
-
 def _fingerprint(run: PlannedRun, model_sha256: str | None) -> dict[str, Any]:
-    """What determines a run's output: its spec, the config sections it reads (of the model section
-    only the inference settings: the architecture is the checkpoint's) and the checkpoint's content."""
-    return _fingerprint_of(run.run_spec, run.config, model_sha256 if run.method in NETWORK_METHODS else None)
-
-
-def _same(stored: Any, current: Any, default: Any) -> bool:
-    """`stored` (an earlier run's fingerprint) describes the same run as `current`.
-
-    A key that `current` has and `stored` lacks (a field added to `RunSpec` or the config since) is
-    the same when its current value is that field's default, which is what the earlier code did;
-    keys the current one lacks (a field removed since) make it another run.
-    """
-    if not (isinstance(stored, dict) and isinstance(current, dict)):
-        return stored == current
-    if not set(stored) <= set(current):
-        return False
-    default = default if isinstance(default, dict) else {}
-    for key, value in current.items():
-        if key in stored:
-            if not _same(stored[key], value, default.get(key)):
-                return False
-        elif key not in default or value != default[key]:
-            return False
-    return True
-
-
-def _finished(run: PlannedRun, fingerprint: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The run's ``eval_run.json`` when it finished with the same fingerprint (`_same`), else None.
-
-    Of the stored record's config only the fingerprint's sections are compared (records may hold more).
-    """
-    record_path = run.out_dir / EVAL_RUN_NAME
-    if not (run.out_dir / "summary.json").is_file() or not record_path.is_file():
-        return None
-    try:
-        record = json.loads(record_path.read_text())
-        stored = record["fingerprint"]
-        stored = {"run": stored["run"],
-                  "config": {k: v for k, v in stored["config"].items() if k in FINGERPRINT_SECTIONS},
-                  "model_sha256": stored["model_sha256"]}
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    defaults = _fingerprint_of(RunSpec(log_path=run.run_spec.log_path), BevpfConfig(), None)
-    return record if _same(stored, fingerprint, defaults) else None
+    """The run's fingerprint (`eval_shards.fingerprint_of`: its spec, its own config, per-method settings
+    included, and the checkpoint's SHA-256 for the network methods)."""
+    return fingerprint_of(run.run_spec, run.config, model_sha256 if run.method in NETWORK_METHODS else None)
 
 
 # --------------------------------------------------------------------------------------------- records
-
-
-@dataclass(frozen=True, eq=False)
-class RunRecord:
-    """The errors of one finished run.
-
-    Attributes:
-        route, split, method, seed: which run.
-        run_dir: its folder (trajectory.csv, summary.json, trajectory.png, …).
-        ate: errors of its trajectory against the route's ground truth.
-        frames: frames processed; rows: poses estimated (GPS skips frames without a fix).
-        wall_s: seconds the run took when it ran (also for a skipped, earlier run).
-        ms_per_frame: median milliseconds per frame (`summary.json` "timings_median_ms.total").
-        skipped: this evaluation found it finished and did not run it again.
-    """
-
-    route: str
-    split: str
-    method: str
-    seed: int
-    run_dir: Path
-    ate: AteResult
-    frames: int
-    rows: int
-    wall_s: float
-    ms_per_frame: float
-    skipped: bool
-
-    def metrics(self) -> dict[str, float]:
-        """ATE RMSE, mean, median, max, std and final position error (m); heading RMSE, median, max (°)."""
-        a = self.ate
-        return {
-            "ate_rmse_m": a.rmse_m,
-            "ate_mean_m": a.mean_m,
-            "ate_median_m": a.median_m,
-            "ate_max_m": a.max_m,
-            "ate_std_m": a.std_m,
-            "final_error_m": float(a.position_errors_m[-1]),
-            "heading_rmse_deg": a.heading_rmse_deg,
-            "heading_median_deg": a.heading_median_deg,
-            "heading_max_deg": a.heading_max_deg,
-        }
 
 
 def ground_truth_trajectory(log: Any) -> Trajectory:
@@ -491,268 +391,6 @@ def _record(run: PlannedRun, gt: Trajectory, wall_s: float, skipped: bool) -> Ru
         ms_per_frame=float(summary["timings_median_ms"]["total"]),
         skipped=skipped,
     )
-
-
-# ------------------------------------------------------------------------------------------ aggregation
-
-
-@dataclass(frozen=True)
-class MeanStd:
-    """Mean and sample standard deviation (ddof = 1; NaN for one value) of `n` values."""
-
-    mean: float
-    std: float
-    n: int
-
-    @classmethod
-    def of(cls, values: Iterable[float]) -> MeanStd:
-        v = np.asarray(list(values), dtype=np.float64)
-        if v.size == 0:
-            raise ValueError("MeanStd.of needs at least one value")
-        return cls(float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size))
-
-
-@dataclass(frozen=True)
-class RouteStats:
-    """One method on one route, over its seeds.
-
-    Attributes:
-        route, split, method: which.
-        seeds: the seeds aggregated.
-        poses: poses evaluated per run (of the first seed).
-        metrics: `ROUTE_METRICS` name → mean ± std over the seeds.
-    """
-
-    route: str
-    split: str
-    method: str
-    seeds: tuple[int, ...]
-    poses: int
-    metrics: Mapping[str, MeanStd]
-
-
-@dataclass(frozen=True)
-class SplitStats:
-    """One method on one split, over its seeds.
-
-    Attributes:
-        split, method: which.
-        routes: the split's routes aggregated.
-        seeds: the seeds aggregated (those every route of the split has).
-        poses: poses evaluated per seed, over the split's routes.
-        metrics: `SPLIT_METRICS` name → mean ± std over the seeds of the per-seed value (route metrics:
-            mean over the routes; ``pooled_rmse_m``: RMSE over every pose of the split;
-            ``worst_max_m``: the largest route max).
-        worst_route: the route (and seed) with the largest error of all, e.g. "route_06 seed 2".
-        ratio_vs_dead_reckoning: dead reckoning's ATE over this method's (mean ATE over routes, mean
-            over seeds), None when dead reckoning was not evaluated; > 1 means more accurate.
-        ratio_vs_retrieval: the same against retrieval.
-    """
-
-    split: str
-    method: str
-    routes: tuple[str, ...]
-    seeds: tuple[int, ...]
-    poses: int
-    metrics: Mapping[str, MeanStd]
-    worst_route: str
-    ratio_vs_dead_reckoning: float | None = None
-    ratio_vs_retrieval: float | None = None
-
-
-def _by_key(records: Iterable[RunRecord], key: Callable[[RunRecord], Any]) -> dict[Any, list[RunRecord]]:
-    groups: dict[Any, list[RunRecord]] = {}
-    for r in records:
-        groups.setdefault(key(r), []).append(r)
-    return groups
-
-
-def aggregate_routes(records: Sequence[RunRecord]) -> list[RouteStats]:
-    """Per (route, method): `ROUTE_METRICS` as mean ± std over the seeds, in the records' order."""
-    stats = []
-    for (route, method), group in _by_key(records, lambda r: (r.route, r.method)).items():
-        group = sorted(group, key=lambda r: r.seed)
-        values = [r.metrics() for r in group]
-        stats.append(
-            RouteStats(
-                route=route,
-                split=group[0].split,
-                method=method,
-                seeds=tuple(r.seed for r in group),
-                poses=group[0].ate.n,
-                metrics={m: MeanStd.of(v[m] for v in values) for m in ROUTE_METRICS},
-            )
-        )
-    return stats
-
-
-def aggregate_splits(records: Sequence[RunRecord]) -> list[SplitStats]:
-    """Per (split, method): `SPLIT_METRICS` over the split's routes, mean ± std over the seeds, and
-    the ratios to dead reckoning and retrieval; in the order splits and methods first appear.
-
-    A seed enters a split's value only when every route of the split has it (a partial evaluation
-    does not mix routes into one seed's average); its routes are those of the records.
-    """
-    stats = []
-    for (split, method), group in _by_key(records, lambda r: (r.split, r.method)).items():
-        routes = tuple(dict.fromkeys(r.route for r in group))
-        by_seed = _by_key(group, lambda r: r.seed)
-        seeds = tuple(sorted(s for s, rs in by_seed.items() if {r.route for r in rs} == set(routes)))
-        if not seeds:
-            continue
-        per_seed: dict[str, list[float]] = {m: [] for m in SPLIT_METRICS}
-        worst = (-math.inf, "")
-        for seed in seeds:
-            runs = by_seed[seed]
-            for m in ROUTE_METRICS:
-                per_seed[m].append(float(np.mean([r.metrics()[m] for r in runs])))
-            errors = np.concatenate([r.ate.position_errors_m for r in runs])
-            per_seed["pooled_rmse_m"].append(math.sqrt(float(np.mean(errors * errors))))
-            per_seed["worst_max_m"].append(max(r.ate.max_m for r in runs))
-            top = max(runs, key=lambda r: r.ate.max_m)
-            if top.ate.max_m > worst[0]:
-                worst = (top.ate.max_m, f"{top.route} seed {top.seed}")
-        stats.append(
-            SplitStats(
-                split=split,
-                method=method,
-                routes=routes,
-                seeds=seeds,
-                poses=sum(r.ate.n for r in by_seed[seeds[0]]),
-                metrics={m: MeanStd.of(per_seed[m]) for m in SPLIT_METRICS},
-                worst_route=worst[1],
-            )
-        )
-    ates = {(s.split, s.method): s.metrics["ate_rmse_m"].mean for s in stats}
-
-    def ratio(split: str, reference: str, value: float) -> float | None:
-        if (split, reference) not in ates:
-            return None
-        return ates[(split, reference)] / value if value > 0 else math.inf
-
-    return [
-        replace(
-            s,
-            ratio_vs_dead_reckoning=ratio(s.split, "dead_reckoning", s.metrics["ate_rmse_m"].mean),
-            ratio_vs_retrieval=ratio(s.split, "retrieval", s.metrics["ate_rmse_m"].mean),
-        )
-        for s in stats
-    ]
-
-
-# --------------------------------------------------------------------------------------------- targets
-
-
-@dataclass(frozen=True)
-class Targets:
-    """The accuracy targets of BEV-Patch-PF's evaluation (issue 5).
-
-    Attributes:
-        unseen_ate_m: largest ATE (mean over the unseen-test routes and the seeds), metres.
-        ratio_vs_dead_reckoning: least factor by which the ATE is below dead reckoning's, every split.
-        ratio_vs_retrieval: the same against the retrieval particle filter.
-        max_error_m: largest position error of any route, any seed, metres.
-        method: the method the targets are for.
-    """
-
-    unseen_ate_m: float = 2.0
-    ratio_vs_dead_reckoning: float = 5.0
-    ratio_vs_retrieval: float = 3.0
-    max_error_m: float = 10.0
-    method: str = "bevpf"
-
-
-@dataclass(frozen=True)
-class TargetCheck:
-    """One target, computed.
-
-    Attributes:
-        name: short name, e.g. "unseen_test ATE".
-        requirement: the target in words, e.g. "bevpf ATE ≤ 2.00 m".
-        value: the measured value (None when it could not be computed).
-        threshold: the target's bound.
-        unit: "m" or "×".
-        passed: True (PASS), False (MISS) or None (not evaluated: see `detail`).
-        margin: headroom in `unit` (positive: met by that much; negative: missed by that much).
-        detail: where the value comes from, or why it was not evaluated.
-    """
-
-    name: str
-    requirement: str
-    value: float | None
-    threshold: float
-    unit: str
-    passed: bool | None
-    margin: float | None
-    detail: str
-
-    @property
-    def verdict(self) -> str:
-        return "n/a" if self.passed is None else ("PASS" if self.passed else "MISS")
-
-
-def _at_most(name: str, requirement: str, value: float, threshold: float, detail: str) -> TargetCheck:
-    return TargetCheck(name, requirement, value, threshold, "m", value <= threshold, threshold - value, detail)
-
-
-def _at_least(name: str, requirement: str, value: float, threshold: float, detail: str) -> TargetCheck:
-    return TargetCheck(name, requirement, value, threshold, "×", value >= threshold, value - threshold, detail)
-
-
-def evaluate_targets(
-    split_stats: Sequence[SplitStats], records: Sequence[RunRecord], targets: Targets = Targets()
-) -> list[TargetCheck]:
-    """The `Targets` checked against an evaluation's split statistics and runs.
-
-    Checks, in order: the unseen-test ATE; per split (in `split_stats` order) the ratio to dead
-    reckoning, then per split the ratio to retrieval; the largest error of any route. A check whose
-    inputs were not evaluated (no unseen-test route, no dead-reckoning run, …) is listed as "n/a".
-    """
-    method = targets.method
-    mine = {s.split: s for s in split_stats if s.method == method}
-    checks = []
-    name = "unseen_test ATE"
-    requirement = f"{method} ATE ≤ {targets.unseen_ate_m:.2f} m"
-    if "unseen_test" in mine:
-        s = mine["unseen_test"]
-        ms = s.metrics["ate_rmse_m"]
-        checks.append(_at_most(name, requirement, ms.mean, targets.unseen_ate_m,
-                               f"mean over {len(s.routes)} route(s) and {len(s.seeds)} seed(s)"))
-    else:
-        checks.append(TargetCheck(name, requirement, None, targets.unseen_ate_m, "m", None, None,
-                                  f"no unseen_test routes evaluated with {method}"))
-    for reference, bound, attr in (
-        ("dead_reckoning", targets.ratio_vs_dead_reckoning, "ratio_vs_dead_reckoning"),
-        ("retrieval", targets.ratio_vs_retrieval, "ratio_vs_retrieval"),
-    ):
-        for split in dict.fromkeys(s.split for s in split_stats):
-            name = f"{split} vs {reference}"
-            requirement = f"{method} ATE ≥ {bound:g}× lower than {reference}"
-            s = mine.get(split)
-            ratio = None if s is None else getattr(s, attr)
-            if ratio is None:
-                missing = method if s is None else reference
-                checks.append(TargetCheck(name, requirement, None, bound, "×", None, None,
-                                          f"{missing} not evaluated on {split}"))
-                continue
-            reference_ate = next(r.metrics["ate_rmse_m"].mean for r in split_stats
-                                 if r.split == split and r.method == reference)
-            detail = f"{reference} {reference_ate:.2f} m / {method} {s.metrics['ate_rmse_m'].mean:.2f} m"
-            checks.append(_at_least(name, requirement, ratio, bound, detail))
-    name = "max error"
-    requirement = f"no {method} route with an error over {targets.max_error_m:g} m"
-    runs = [r for r in records if r.method == method]
-    if runs:
-        top = max(runs, key=lambda r: r.ate.max_m)
-        over = sorted({r.route for r in runs if r.ate.max_m > targets.max_error_m})
-        detail = f"largest on {top.route} seed {top.seed}"
-        if over:
-            detail += f"; over the bound: {', '.join(over)}"
-        checks.append(_at_most(name, requirement, top.ate.max_m, targets.max_error_m, detail))
-    else:
-        checks.append(TargetCheck(name, requirement, None, targets.max_error_m, "m", None, None,
-                                  f"{method} not evaluated"))
-    return checks
 
 
 # ------------------------------------------------------------------------------------------------- run
@@ -808,12 +446,6 @@ class EvalRunError(ValueError):
         lines = [f"  {_run_name(run)}: {type(exc).__name__}: {exc}" for run, exc in self.failures]
         super().__init__(f"{len(lines)} run(s) failed (the other runs' results are kept: the same evaluation "
                          "run again runs only these):\n" + "\n".join(lines))
-
-
-class MergeError(ValueError):
-    """A sharded evaluation that cannot be merged: no shard markers, markers of different evaluations,
-    shards that did not finish, planned runs that no shard or more than one made (each named with the
-    shard that should have made it)."""
 
 
 def _run_name(run: PlannedRun) -> str:
@@ -948,7 +580,7 @@ def _run_plan(
     try:
         pending = []
         for i, (run, fingerprint) in enumerate(zip(runs, fingerprints)):
-            done = _finished(run, fingerprint)
+            done = finished_record(run.out_dir, run.run_spec.log_path, fingerprint)
             if done is None:
                 pending.append(i)
             else:
@@ -1063,30 +695,15 @@ def run_evaluation(
 
 # ----------------------------------------------------------------------------------------------- merge
 
-IDENTITY_KEYS = ("spec", "config", "targets", "model_sha256")
-"""What a shard marker records of its evaluation; the markers of one evaluation agree on all of it."""
-
 
 def _identity(spec: EvalSpec, config: BevpfConfig, targets: Targets, model_sha256: str | None) -> dict[str, Any]:
+    """What a shard marker records of its evaluation (`eval_shards.IDENTITY_KEYS`)."""
     return json.loads(json.dumps({  # through JSON, as read back from a marker
         "spec": spec.to_dict(),
         "config": config.model_dump(mode="json"),
         "targets": asdict(targets),
         "model_sha256": model_sha256,
     }))
-
-
-def _read_marker(path: Path) -> tuple[Shard, dict[str, Any]]:
-    what = "not a shard marker of `bevpf eval --shard`"
-    try:
-        marker = json.loads(path.read_text())
-        shard = Shard(int(marker["shard"]["index"]), int(marker["shard"]["count"]))
-        absent = [key for key in (*IDENTITY_KEYS, "runs") if key not in marker]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise MergeError(f"{path}: {what} ({type(exc).__name__}: {exc})") from None
-    if absent:
-        raise MergeError(f"{path}: {what} (no {', '.join(absent)})")
-    return shard, marker
 
 
 def merge_evaluation(
@@ -1124,26 +741,12 @@ def merge_evaluation(
     out_dir = Path(out_dir)
     folders = list({Path(s).resolve(): Path(s) for s in sources}.values()) or [out_dir]
     where = ", ".join(map(str, folders))
-    markers = {path: _read_marker(path) for folder in folders
+    markers = {path: read_marker(path) for folder in folders
                for path in sorted((folder / SHARDS_DIR_NAME).glob("shard-*-of-*.json"))}
     if not markers:
         raise MergeError(f"no shard markers ({SHARDS_DIR_NAME}/shard-I-of-N.json) in {where}: run "
                          "`bevpf eval --shard I/N` first, or name the shards' folders with --from")
-    (first_path, (first_shard, first)), *others = markers.items()
-    count = first_shard.count
-    seen = {first_shard.index: first_path}
-    for path, (shard, marker) in others:
-        if shard.count != count:
-            raise MergeError(f"{path} is shard {shard}, {first_path} shard {first_shard}: the shards of one "
-                             "evaluation have one N")
-        if shard.index in seen:
-            raise MergeError(f"shard {shard} left a marker in both {seen[shard.index]} and {path}: name each "
-                             "shard's folder once")
-        seen[shard.index] = path
-        differing = [key for key in IDENTITY_KEYS if marker[key] != first[key]]
-        if differing:
-            raise MergeError(f"{path} and {first_path} are shards of different evaluations "
-                             f"(they differ in {', '.join(differing)})")
+    count, first = check_markers(markers, where)
     spec = EvalSpec.from_dict(first["spec"], sources_dir=sources_dir)
     config = BevpfConfig.model_validate(first["config"])
     plan = _prepare(spec, config, out_dir)
@@ -1158,7 +761,7 @@ def merge_evaluation(
         relative = run.out_dir.relative_to(out_dir)
         hits = []
         for folder in folders:
-            done = _finished(replace(run, out_dir=folder / relative), fingerprint)
+            done = finished_record(folder / relative, run.run_spec.log_path, fingerprint)
             if done is not None:
                 hits.append((folder, done))
         name = f"{_run_name(run)} (shard {number}/{count})"
@@ -1171,7 +774,7 @@ def merge_evaluation(
             missing.append(f"  {name}" + (f": in {', '.join(elsewhere)} made by another spec, config or checkpoint"
                                           if elsewhere else ""))
     problems = []
-    unfinished = sorted(set(range(1, count + 1)) - set(seen))
+    unfinished = sorted(set(range(1, count + 1)) - {shard.index for shard, _ in markers.values()})
     if unfinished:
         problems.append(f"shard(s) {', '.join(f'{i}/{count}' for i in unfinished)} left no marker in {where} "
                         "(not finished, or its folder not named with --from)")

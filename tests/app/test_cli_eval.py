@@ -85,6 +85,43 @@ def test_the_network_methods_with_a_filter_file_and_overrides(world, tiny_checkp
     assert torch.get_num_threads() == 1
 
 
+@pytest.mark.slow
+def test_each_method_gets_its_own_settings_from_the_methods_file_and_method_set(world, tiny_checkpoint, tmp_path,
+                                                                               capsys):
+    from app.paths import config_file
+    from bevpf_core.config.loader import load_section
+    from bevpf_core.localization.evaluate import MethodSettings
+
+    shipped = load_section(config_file("methods"), MethodSettings)
+    assert shipped.overrides().keys() == {"retrieval"}  # the retrieval PF's own τ_s (docs/results/README.md)
+    out = tmp_path / "eval"
+    base = ["eval", "--manifest", str(world / "dataset.yaml"), "--model", str(tiny_checkpoint), "--set",
+            "filter.tau_s=0.05", "--methods", "bevpf,retrieval", "--routes", "route_01", "--frames", "0:3",
+            "--threads", "1", "--out", str(out), "--quiet", "--no-plot"]
+    assert cli.main(base) == 0
+
+    def tau_s(method):
+        run_dir = out / "runs" / "route_01" / method / "seed0"
+        return yaml.safe_load((run_dir / "config.yaml").read_text())["filter"]["tau_s"]
+
+    assert (tau_s("bevpf"), tau_s("retrieval")) == (0.05, shipped.retrieval["filter.tau_s"])
+    stdout = capsys.readouterr().out
+    assert f"Per-method settings (over the config above, for that method's runs only): retrieval PF: " \
+           f"`filter.tau_s={shipped.retrieval['filter.tau_s']}`." in stdout
+    # --method-set replaces the file's value: only the retrieval run runs again.
+    assert cli.main([*base, "--method-set", "retrieval:filter.tau_s=0.3"]) == 0
+    stdout = capsys.readouterr().out
+    assert "2 runs (1 run, 1 already finished)" in stdout and tau_s("retrieval") == 0.3
+    summary = json.loads((out / "summary.json").read_text())
+    assert "--method-set retrieval:filter.tau_s=0.3" in summary["command"]
+    assert summary["spec"]["method_overrides"] == {"retrieval": ["filter.tau_s=0.3"]}
+    # Another methods file: none of the shipped settings.
+    empty = tmp_path / "none.yaml"
+    empty.write_text("{}\n")
+    assert cli.main([*base, "--method-config", str(empty)]) == 0
+    assert "2 runs (1 run, 1 already finished)" in capsys.readouterr().out and tau_s("retrieval") == 0.05
+
+
 def _error(capsys, argv) -> str:
     assert cli.main(argv) == 2
     captured = capsys.readouterr()
@@ -112,6 +149,15 @@ def test_argument_errors_are_one_line_and_name_the_argument(world, tiny_checkpoi
     assert "--frames" in _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--frames", "7"])
     assert "--set" in _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--set", "filter.nope=1"])
     assert "--seeds" in _error(capsys, [*base, "--manifest", manifest, "--methods", "gps", "--seeds", "0"])
+    gps = [*base, "--manifest", manifest, "--methods", "gps"]
+    line = _error(capsys, [*gps, "--method-set", "retrieval:filter.tau_s=1"])
+    assert "--method-set 'retrieval:filter.tau_s=1': 'retrieval' is not one of the methods evaluated " \
+           "(--methods gps)" in line
+    assert "expected METHOD:KEY=VALUE" in _error(capsys, [*gps, "--method-set", "gps=filter.tau_s"])
+    assert "gps: 'filter.tau=1': unknown key 'filter.tau'" in _error(capsys, [*gps, "--method-set",
+                                                                                    "gps:filter.tau=1"])
+    line = _error(capsys, [*gps, "--method-config", "fast"])
+    assert "--method-config 'fast': not found" in line and "known: default" in line
 
 
 def test_a_missing_bag_names_the_route_and_its_path(world, tmp_path, capsys):

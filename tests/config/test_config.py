@@ -24,6 +24,7 @@ from bevpf_core.config import (
     save_config,
 )
 from bevpf_core.config.base import Schema
+from bevpf_core.localization.evaluate import MethodSettings
 
 
 def test_filter_default_yaml_holds_the_published_defaults():
@@ -58,6 +59,7 @@ def test_shipped_yaml_agrees_with_schema_defaults(section, schema):
 CONFIG_FOLDERS = {
     "filter": FilterConfig,
     "map": MapConfig,
+    "methods": MethodSettings,
     "model": ModelConfig,
     "server": ServerConfig,
     "sources": SourceConfig,

@@ -19,16 +19,14 @@ import torch
 from bevpf_core.config.schema import BevpfConfig
 from bevpf_core.data.dataset import load_dataset
 from bevpf_core.localization.eval_report import write_report
+from bevpf_core.localization.eval_shards import MergeError, Shard, shard_numbers
 from bevpf_core.localization.evaluate import (
     EvalRunError,
     EvalSpec,
-    MergeError,
-    Shard,
     merge_evaluation,
     plan_runs,
     run_evaluation,
     select_routes,
-    shard_numbers,
 )
 from tests.worlds import save_weights_checkpoint, small_world
 

@@ -15,22 +15,27 @@ import numpy as np
 import pytest
 import torch
 
+from bevpf_core.config import ConfigError
 from bevpf_core.config.schema import BevpfConfig
 from bevpf_core.data.dataset import DatasetError
 from bevpf_core.evaluation.metrics import AteResult
 from bevpf_core.localization.eval_report import format_splits_markdown, write_report
-from bevpf_core.localization.evaluate import (
-    EvalSpec,
+from bevpf_core.localization.eval_statistics import (
     MeanStd,
     RunRecord,
     Targets,
     aggregate_routes,
     aggregate_splits,
     evaluate_targets,
+)
+from bevpf_core.localization.evaluate import (
+    EvalSpec,
+    MethodSettings,
     plan_runs,
     run_evaluation,
     select_routes,
 )
+from bevpf_core.localization.runner import METHODS as RUNNER_METHODS
 
 FRAMES = 5
 METHODS = ("bevpf", "retrieval", "dead_reckoning", "gps")
@@ -163,6 +168,45 @@ def test_a_missing_bag_or_checkpoint_is_named(eval_world, tiny_checkpoint, confi
         run_evaluation(_spec(tmp_path / "empty", tiny_checkpoint), config, tmp_path / "out", progress=False)
 
 
+@pytest.mark.slow
+def test_each_method_runs_with_its_own_settings_and_the_spec_keeps_them(eval_world, tiny_checkpoint, tmp_path):
+    from bevpf_core.data.dataset import load_dataset
+
+    dataset = load_dataset(eval_world)
+    own = {"retrieval": ("filter.tau_s=0.7",), "bevpf": ("filter.num_particles=16",)}
+    spec = _spec(eval_world, tiny_checkpoint, method_overrides=own)
+    base = BevpfConfig()
+    plan = plan_runs(spec, dataset, select_routes(dataset, None, None), base, tmp_path)
+    assert {(r.method, r.config.filter.tau_s, r.config.filter.num_particles) for r in plan} == {
+        ("bevpf", base.filter.tau_s, 16), ("retrieval", 0.7, base.filter.num_particles),
+        ("dead_reckoning", base.filter.tau_s, base.filter.num_particles),
+        ("gps", base.filter.tau_s, base.filter.num_particles)}
+    # The settings travel with the spec (a shard marker's), and an older spec without them has none.
+    assert EvalSpec.from_dict(spec.to_dict()) == spec
+    older = spec.to_dict()
+    del older["method_overrides"]
+    assert EvalSpec.from_dict(older).method_overrides == {}
+
+
+def test_a_method_setting_is_checked_and_names_the_method(eval_world, tiny_checkpoint):
+    with pytest.raises(ValueError, match=r"'gps' is not one of the methods evaluated \(bevpf, dead_reckoning\)"):
+        _spec(eval_world, tiny_checkpoint, methods=("bevpf", "dead_reckoning"), method_overrides={"gps": ()})
+    with pytest.raises(ConfigError, match=r"^retrieval: 'filter.tau=1': unknown key 'filter.tau'$"):
+        _spec(eval_world, tiny_checkpoint, method_overrides={"retrieval": ("filter.tau=1",)})
+    with pytest.raises(ConfigError, match=r"^retrieval: 'filter.tau_s=-1': key 'filter.tau_s': Input should be greater than 0"):
+        _spec(eval_world, tiny_checkpoint, method_overrides={"retrieval": ("filter.tau_s=-1",)})
+    with pytest.raises(ConfigError, match=r"bevpf: 'map.res_m_per_px=0.5': a method's own setting is one of "
+                                          r"filter\.\*, global_init\.\*, recovery\.\*, model\.score_normalization"):
+        _spec(eval_world, tiny_checkpoint, method_overrides={"bevpf": ("map.res_m_per_px=0.5",)})
+    assert set(MethodSettings.model_fields) == set(RUNNER_METHODS)  # a file may set every method, no other
+    assert MethodSettings.model_validate({"retrieval": {"filter.tau_s": 1.0}}).overrides() == {
+        "retrieval": ("filter.tau_s=1.0",)}
+    with pytest.raises(ValueError, match="filter.tau_ss"):
+        MethodSettings.model_validate({"retrieval": {"filter.tau_ss": 1.0}})
+    with pytest.raises(ValueError, match="kalman"):
+        MethodSettings.model_validate({"kalman": {"filter.tau_s": 1.0}})
+
+
 # ------------------------------------------------------------------------------------ one evaluation
 
 
@@ -242,6 +286,14 @@ def test_a_second_evaluation_skips_finished_runs_and_runs_only_new_ones(evaluati
     more = run_evaluation(_spec(eval_world, tiny_checkpoint, seeds=3, routes=("route_01", "route_02")), config, out,
                           progress=False, plot_runs=False)
     assert more.run_count == {"planned": 2 * 2 * 3 + 2 * 2, "ran": 2 * 2 + 1, "skipped": 11}
+    # A method's own setting reruns that method's runs only, and is in their fingerprint.
+    own = run_evaluation(_spec(eval_world, tiny_checkpoint, routes=("route_00",),
+                               method_overrides={"retrieval": ("filter.tau_s=0.5",)}),
+                         config, out, progress=False, plot_runs=False)
+    assert own.run_count == {"planned": 6, "ran": 2, "skipped": 4}
+    assert {r.method for r in own.records if not r.skipped} == {"retrieval"}
+    fingerprint = json.loads((out / "runs" / "route_00" / "retrieval" / "seed1" / "eval_run.json").read_text())
+    assert fingerprint["fingerprint"]["config"]["filter"]["tau_s"] == 0.5
     # Another config is another run.
     other = config.model_copy(update={"filter": config.filter.model_copy(update={"num_particles": 16})})
     changed = run_evaluation(_spec(eval_world, tiny_checkpoint, methods=("dead_reckoning",), routes=("route_00",)),
