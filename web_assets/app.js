@@ -21,6 +21,10 @@
  * while the link is down are refused with a message, never queued; one whose request was lost on the
  * way is not resent (the message says to check the state).
  *
+ * What-if (the What-if card): a second parameter set over the current run's frames (POST /api/whatif);
+ * its per-frame curves (GET /api/whatif) are fetched once per what-if — when the state's `whatif`
+ * summary changes — and overlaid on the ESS and error plots in the what-if's teal.
+ *
  * Layouts (style.css): the desktop's three columns; below 1100 px wide the map first, the controls, all
  * panels and the plots in drawers (the dock's buttons), the camera and the estimate beside the map.
  */
@@ -54,6 +58,9 @@
     historyBusy: false,
     historyTimer: null,
     historyDue: Infinity, // when the scheduled /api/history fetch runs (ms, performance.now)
+    whatif: null,         // the what-if run per frame (GET /api/whatif), for `whatifKey`
+    whatifKey: null,      // log path + the state's `whatif` summary it belongs to (null: none)
+    whatifBusy: false,    // this page's POST /api/whatif is on its way
   };
 
   // ------------------------------------------------------------------------------------ REST
@@ -206,6 +213,8 @@
     document.body.classList.remove('link-down');
     $('health').classList.remove('stale');
     scheduleHistory(0);
+    ui.whatifKey = undefined; // refetch the what-if's curves too
+    if (ui.state) syncWhatIf(ui.state);
     loadLogs();
     tickPanels();
     const took = performance.now() - since;
@@ -265,6 +274,8 @@
     renderTransport(s);
     renderMarks(s);
     renderEvents(s);
+    renderWhatIf(s);
+    syncWhatIf(s);
     if (!previous || previous.version !== s.version) {
       refreshPanels(s.version);
       plotState(s);
@@ -709,6 +720,7 @@
     }
     setUnlessFocused($('init-sigma-xy'), formatParam({}, ui.params.init_sigma_xy_m));
     setUnlessFocused($('init-sigma-yaw'), (ui.params.init_sigma_yaw_rad * DEG).toFixed(1));
+    fillWhatIf(false);
   }
 
   function sendParam(p, value) {
@@ -762,6 +774,199 @@
   function bindParams() {
     $('btn-params-reset').onclick = async () => applyParams(await api('POST', '/api/params/reset'));
     $('btn-rerun').onclick = () => command('/api/rerun');
+  }
+
+  // ------------------------------------------------------------------------------------ what-if
+
+  // What-if tuning (POST /api/whatif; app/console/session_whatif.py): a second parameter set run over
+  // the current run's frames from the same start, by the same engine. The card's fields start at the
+  // live values (an edited one keeps its value until "Use live values"); only fields that differ from
+  // the live values are sent. The result line is the state's `whatif` summary; the per-frame curves
+  // (GET /api/whatif) are fetched only when that summary changes, and overlaid on the ESS and error plots.
+  const WHATIF_FIELDS = [...document.querySelectorAll('#whatif-card input[data-key]')];
+  const WHATIF_NAMES = { tau_s: 'τ_s', num_particles: 'N', motion_noise_frac: 'motion noise', init_sigma_xy_m: 'σ xy',
+    init_sigma_yaw_rad: 'σ θ' };
+
+  function whatifLive(input) {
+    const value = ui.params[input.dataset.key];
+    const v = input.dataset.index === undefined ? value : value[Number(input.dataset.index)];
+    return input.dataset.degrees ? v * DEG : v;
+  }
+
+  function formatWhatIf(input, value) {
+    if (input.dataset.key === 'num_particles') return String(Math.round(value));
+    return String(Number(Number(value).toPrecision(4)));
+  }
+
+  // Fields not edited (or edited back to the live value) show the live parameters; `all`: every field.
+  function fillWhatIf(all) {
+    if (!ui.params) return;
+    for (const input of WHATIF_FIELDS) {
+      const live = formatWhatIf(input, whatifLive(input));
+      const edited = input.classList.contains('edited') && input.value !== live;
+      input.dataset.live = live;
+      if (all || (!edited && document.activeElement !== input)) input.value = live;
+      input.classList.toggle('edited', input.value !== live);
+    }
+  }
+
+  function whatifValues() {
+    const values = {};
+    for (const input of WHATIF_FIELDS) {
+      if (input.value === input.dataset.live) continue;
+      const raw = Number(input.value);
+      if (input.value.trim() === '' || !Number.isFinite(raw)) {
+        throw new Error(`What-if: ${input.closest('.field').querySelector('span').textContent} needs a number`);
+      }
+      const key = input.dataset.key;
+      let value = input.dataset.degrees ? raw / DEG : raw;
+      if (key === 'num_particles') value = Math.round(value);
+      if (input.dataset.index === undefined) {
+        values[key] = value;
+      } else {
+        const tuple = values[key] || ui.params[key].slice(); // the other entries: the exact live values
+        tuple[Number(input.dataset.index)] = value;
+        values[key] = tuple;
+      }
+    }
+    return values;
+  }
+
+  // "τ_s 1 → 4" (from the live value, where it differs), "σ θ 5°", "motion noise 0.1, 0.1, 0.2".
+  function describeChange(key, value) {
+    const name = WHATIF_NAMES[key] || key;
+    const one = (v) => (key === 'init_sigma_yaw_rad' ? `${Number((v * DEG).toPrecision(4))}°` : String(Number(Number(v).toPrecision(4))));
+    const shown = (v) => (Array.isArray(v) ? v.map(one).join(', ') : one(v));
+    const live = ui.params ? ui.params[key] : undefined;
+    const differs = live !== undefined && JSON.stringify(live) !== JSON.stringify(value);
+    return `${name} ${differs ? `${shown(live)} → ` : ''}${shown(value)}`;
+  }
+
+  // Both ATEs with as many decimals (2 to 4) as it takes to tell them apart.
+  function formatAtes(a, b) {
+    let digits = 2;
+    while (digits < 4 && a !== null && b !== null && a !== b && a.toFixed(digits) === b.toFixed(digits)) digits += 1;
+    return [fmt(a, digits, ' m'), fmt(b, digits, ' m')];
+  }
+
+  function whatifRunning(s) {
+    return ui.whatifBusy || Boolean(s.progress && /^what-if/.test(s.message || ''));
+  }
+
+  function renderWhatIf(s) {
+    if (!s) return;
+    const running = whatifRunning(s);
+    const w = s.whatif || null;
+    const card = $('whatif-card');
+    card.toggleAttribute('data-running', running);
+    const run = $('btn-whatif');
+    run.disabled = s.frame_index === null || running;
+    run.textContent = !running ? 'Run what-if'
+      : s.progress && /^what-if/.test(s.message || '') ? `Running… ${s.progress.done} / ${s.progress.total}` : 'Running…';
+    run.title = s.frame_index === null ? 'Initialise first: a what-if runs over the frames since the initialisation'
+      : 'Run these parameters over the frames since the initialisation, beside the current run';
+    $('whatif-badge').hidden = !w;
+    $('btn-whatif-apply').disabled = !w || running || Object.keys(w.changed).length === 0;
+    $('btn-whatif-clear').disabled = !w || running;
+    const exported = $('btn-whatif-export');
+    exported.classList.toggle('disabled', !w || running);
+    exported.setAttribute('aria-disabled', String(!w || running));
+    exported.title = !w ? 'Run a what-if first'
+      : w.winner === 'whatif' ? "The winner's parameters as a filter YAML: the what-if's (the lower ATE)"
+        : `The winner's parameters as a filter YAML: the live ones (${w.winner ? 'the current run won' : 'no ground truth to judge'})`;
+
+    const result = $('whatif-result');
+    const key = `${running ? (s.message || 'running') : ''}|${JSON.stringify(w)}|${JSON.stringify(ui.params)}`;
+    if (result.dataset.key === key) return;
+    result.dataset.key = key;
+    result.dataset.winner = w && w.winner ? w.winner : 'none';
+    const lines = [];
+    const line = (cls, text) => {
+      const el = document.createElement('span');
+      el.className = cls;
+      el.textContent = text;
+      return el;
+    };
+    if (running) lines.push(line('verdict whatif-text', s.progress ? `${s.message}…` : 'Running the what-if…'));
+    if (w) {
+      const changes = Object.entries(w.changed).map(([k, v]) => describeChange(k, v));
+      lines.push(line('changes', changes.length ? changes.join(' · ') : 'no change: the live parameters'));
+      const ate = document.createElement('span');
+      ate.className = 'ates';
+      const [ateWhatIf, ateCurrent] = formatAtes(w.ate_m, w.current_ate_m);
+      const what = line(`ate whatif${w.winner === 'whatif' ? ' winner' : ''}`, `what-if ${ateWhatIf}`);
+      what.id = 'whatif-ate';
+      const now = line(`ate current${w.winner === 'current' ? ' winner' : ''}`, `current ${ateCurrent}`);
+      now.id = 'whatif-current-ate';
+      ate.append(`ATE over frames ${w.first_frame}–${w.last_frame}: `, what, ' vs ', now);
+      lines.push(ate);
+      lines.push(line('verdict', w.winner === 'whatif' ? 'The what-if wins.'
+        : w.winner === 'current' ? 'The current parameters win.' : 'No ground truth on these frames: no winner.'));
+    }
+    result.replaceChildren(...lines);
+    result.hidden = lines.length === 0;
+  }
+
+  // The per-frame curves of the what-if the state names; fetched once per what-if, not on every state.
+  function syncWhatIf(s) {
+    const key = s.whatif ? `${s.log_path}|${JSON.stringify(s.whatif)}` : null;
+    if (key === ui.whatifKey) return;
+    ui.whatifKey = key;
+    if (!key) {
+      ui.whatif = null;
+      drawPlots();
+      return;
+    }
+    fetchWhatIf(key);
+  }
+
+  async function fetchWhatIf(key) {
+    try {
+      const response = await fetch('/api/whatif');
+      if (!response.ok) throw new Error(response.statusText);
+      const run = await response.json();
+      if (ui.whatifKey !== key) return; // another what-if (or none) since
+      ui.whatif = run;
+      drawPlots();
+    } catch (_) {
+      if (ui.whatifKey === key) ui.whatifKey = undefined; // the next state tries again
+    }
+  }
+
+  function bindWhatIf() {
+    for (const input of WHATIF_FIELDS) {
+      input.addEventListener('input', () => input.classList.toggle('edited', input.value !== input.dataset.live));
+      input.addEventListener('keydown', (event) => { if (event.key === 'Enter') $('btn-whatif').click(); });
+    }
+    $('btn-whatif-live').onclick = () => fillWhatIf(true);
+    $('btn-whatif').onclick = async () => {
+      let values;
+      try {
+        values = whatifValues();
+      } catch (err) {
+        toast(err.message);
+        return;
+      }
+      ui.whatifBusy = true;
+      renderWhatIf(ui.state);
+      try {
+        await command('/api/whatif', { values });
+      } catch (_) { /* the toast says why */ } finally {
+        ui.whatifBusy = false;
+        renderWhatIf(ui.state);
+      }
+    };
+    $('btn-whatif-apply').onclick = async () => {
+      const w = ui.state && ui.state.whatif;
+      if (!w || !Object.keys(w.changed).length) return;
+      const what = Object.entries(w.changed).map(([k, v]) => describeChange(k, v)).join(' · ');
+      try {
+        applyParams(await api('PUT', '/api/params', w.changed));
+        fillWhatIf(true);
+        toast(`Applied the what-if: ${what} (from the next step)`, 'info');
+      } catch (_) { /* shown by api() */ }
+    };
+    $('btn-whatif-clear').onclick = () => command('/api/whatif', undefined, 'DELETE').catch(() => {});
   }
 
   // ------------------------------------------------------------------------------------ logs
@@ -935,12 +1140,15 @@
     }
   }
 
+  // `whatif`: the plot overlays the what-if run's series of that name (teal, WHATIF_COLOR) when there is one.
+  const WHATIF_COLOR = '#2dd4bf';
   const PLOTS = [
-    { id: 'plot-ess', key: 'ess', color: '#38bdf8', digits: 0,
-      range: (s) => [0, Math.max(s.num_particles, 1)], ref: (s) => s.params.ess_threshold_frac * s.num_particles },
+    { id: 'plot-ess', key: 'ess', color: '#38bdf8', digits: 0, whatif: 'ess',
+      range: (s, w) => [0, Math.max(s.num_particles, w ? w.numParticles : 0, 1)],
+      ref: (s) => s.params.ess_threshold_frac * s.num_particles },
     { id: 'plot-alpha', key: 'alpha', color: '#a78bfa', digits: 3, range: () => [0, 1] },
     { id: 'plot-sigma2', key: 'sigma2', color: '#f59e0b', digits: 3, range: null },
-    { id: 'plot-error', key: 'error_m', color: '#f472b6', digits: 2, unit: ' m', range: null },
+    { id: 'plot-error', key: 'error_m', color: '#f472b6', digits: 2, unit: ' m', range: null, whatif: 'error_m' },
   ];
 
   function niceStep(span, count) {
@@ -955,11 +1163,36 @@
     const s = ui.state;
     if (!h || !s) return;
     const t = h.t.map((v) => v - ui.t0);
-    for (const plot of PLOTS) drawPlot(plot, t, h[plot.key], s);
+    const w = whatifSeries();
+    for (const plot of PLOTS) drawPlot(plot, t, h[plot.key], s, plot.whatif && w ? w : null);
   }
 
-  function drawPlot(plot, t, values, s) {
+  // The what-if's series on the plots' time axis: its frames are the current run's (the same start), so
+  // each takes its stamp from the history (frames the history no longer has, after a step back, are left out).
+  function whatifSeries() {
+    const w = ui.whatif;
+    const h = ui.history;
+    if (!w || !h) return null;
+    const stamp = new Map();
+    h.frame.forEach((f, i) => { if (h.t[i] !== null) stamp.set(f, h.t[i] - ui.t0); });
+    const series = { t: [], ess: [], error_m: [], numParticles: w.params.num_particles };
+    w.frames.forEach((f, i) => {
+      if (!stamp.has(f)) return;
+      series.t.push(stamp.get(f));
+      series.ess.push(w.ess[i]);
+      series.error_m.push(w.error_m[i]);
+    });
+    return series;
+  }
+
+  function drawPlot(plot, t, values, s, whatif) {
     const canvas = $(plot.id);
+    const overlay = whatif ? whatif[plot.whatif] : null;
+    const isValue = (v) => v !== null && v !== undefined && Number.isFinite(v);
+    if (plot.whatif) { // what the page shows of the what-if, also while the plots' drawer is closed
+      canvas.dataset.whatifPoints = String(overlay ? overlay.filter(isValue).length : 0);
+      $(`${plot.id}-key`).hidden = !overlay;
+    }
     const dpr = window.devicePixelRatio || 1;
     const width = canvas.clientWidth;
     const height = canvas.clientHeight;
@@ -978,7 +1211,8 @@
     const w = width - left - right;
     const hgt = height - top - bottom;
     const finite = values.filter((v) => v !== null && Number.isFinite(v));
-    let [y0, y1] = plot.range ? plot.range(s) : [0, finite.length ? Math.max(...finite) * 1.1 : 1];
+    const both = overlay ? finite.concat(overlay.filter(isValue)) : finite;
+    let [y0, y1] = plot.range ? plot.range(s, whatif) : [0, both.length ? Math.max(...both) * 1.1 : 1];
     if (!(y1 > y0)) y1 = y0 + 1;
     const x0 = t.length ? t[0] : 0;
     let x1 = t.length ? t[t.length - 1] : 1;
@@ -1016,20 +1250,29 @@
       ctx.restore();
     }
 
-    ctx.strokeStyle = plot.color;
-    ctx.lineWidth = 1.5;
-    ctx.beginPath();
-    let drawing = false;
-    for (let i = 0; i < values.length; i++) {
-      const v = values[i];
-      if (v === null || !Number.isFinite(v)) { drawing = false; continue; }
-      const px = X(t[i]);
-      const py = Y(Math.min(Math.max(v, y0), y1));
-      if (drawing) ctx.lineTo(px, py); else ctx.moveTo(px, py);
-      drawing = true;
+    const trace = (ts, vs, color) => {
+      ctx.strokeStyle = color;
+      ctx.lineWidth = 1.5;
+      ctx.beginPath();
+      let drawing = false;
+      for (let i = 0; i < vs.length; i++) {
+        const v = vs[i];
+        if (!isValue(v)) { drawing = false; continue; }
+        const px = X(ts[i]);
+        const py = Y(Math.min(Math.max(v, y0), y1));
+        if (drawing) ctx.lineTo(px, py); else ctx.moveTo(px, py);
+        drawing = true;
+      }
+      if (vs.length === 1 && isValue(vs[0])) ctx.arc(X(ts[0]), Y(vs[0]), 1.5, 0, 2 * Math.PI);
+      ctx.stroke();
+    };
+    trace(t, values, plot.color);
+    if (overlay) { // the what-if over the current run, dashed: where the two coincide both show
+      ctx.save();
+      ctx.setLineDash([5, 3]);
+      trace(whatif.t, overlay, WHATIF_COLOR);
+      ctx.restore();
     }
-    if (values.length === 1 && finite.length === 1) ctx.arc(X(t[0]), Y(finite[0]), 1.5, 0, 2 * Math.PI);
-    ctx.stroke();
 
     const last = values.length ? values[values.length - 1] : null;
     const readout = $(`${plot.id}-value`);
@@ -1061,7 +1304,7 @@
     const channelOf = (url) => {
       const path = new URL(url, location.href).pathname;
       if (path.startsWith('/api/panels/')) return 'panels';
-      if (path.startsWith('/api/history')) return 'plots';
+      if (path.startsWith('/api/history') || path.startsWith('/api/whatif')) return 'plots';
       if (path.startsWith('/api/')) return 'api';
       return null; // the page's own files
     };
@@ -1151,6 +1394,7 @@
   bindTransport();
   bindInit();
   bindParams();
+  bindWhatIf();
   bindMarks();
   bindDrawers();
   loadLogs();

@@ -5,7 +5,8 @@ the global search it began with) and the frames processed since, up to the curre
 second `RunStepper` over exactly those frames with the parameters changed by `values` (validated as
 every parameter change is: `params.validate_params`). Same log, same network, same seed, the same
 engine as every other run (`RunStepper.start` / `start_from_particles`, then `step`); only the
-parameters differ. The result (`WhatIfRun`) is in the snapshot: its track (drawn on the map beside the
+parameters differ (a changed initial spread applies to a start from a pose; a start from a global
+search re-seeds its modes with the search's own spread, `global_init.sigma_*`). The result (`WhatIfRun`) is in the snapshot: its track (drawn on the map beside the
 current one), its error and ESS per frame (``GET /api/whatif``), and the ATE of both runs over the
 frames with ground truth; the winner's parameters export as a filter YAML (``GET
 /api/params/export?which=whatif``). The what-if runs on the worker like a global search (other
@@ -88,8 +89,10 @@ class WhatIfRuns:
         assert isinstance(localizer, ParticleFilterLocalizer)
         stepper = RunStepper(self._view, self.geomap, localizer)
         if init.kind == "pose":
-            first = stepper.start(init.frame, init.anchor_utm, sigma_xy_m=init.sigma_xy_m,
-                                  sigma_yaw_rad=init.sigma_yaw_rad)
+            # The start's own spread, unless the what-if changes the initial spread.
+            sx = params.init_sigma_xy_m if "init_sigma_xy_m" in changed else init.sigma_xy_m
+            sy = params.init_sigma_yaw_rad if "init_sigma_yaw_rad" in changed else init.sigma_yaw_rad
+            first = stepper.start(init.frame, init.anchor_utm, sigma_xy_m=sx, sigma_yaw_rad=sy)
         else:
             search = self._last_search
             if search is None:

@@ -79,9 +79,10 @@ class RecoveryConfig(Schema):
 
 class HealthConfig(Schema):
     """The localisation health (`health.update_health`): tracking, uncertain or lost, from what the filter
-    knows. "lost" is the lost-track monitor's verdict (`RecoveryConfig`: score drop, spread, ESS over
-    `patience_frames`); the thresholds here say when a frame that is not lost is only "uncertain", and
-    how many healthy frames clear "lost"."""
+    knows. "lost" takes `RecoveryConfig.patience_frames` frames in a row the lost-track monitor finds
+    suspicious (score drop, spread, ESS) and, for a score drop, a collapse (`lost_score_drop_z`); the
+    other thresholds say when a frame that is not lost is only "uncertain", and how many healthy frames
+    clear "lost"."""
 
     uncertain_spread_m: float = Field(
         5.0, gt=0, allow_inf_nan=False, description="Uncertain: the cloud's position std (√(σ_x² + σ_y²)) above this."
@@ -95,6 +96,12 @@ class HealthConfig(Schema):
     )
     uncertain_ess_frac: float = Field(
         0.0, ge=0, le=1, allow_inf_nan=False, description="Uncertain: ESS below this fraction of N (0: off)."
+    )
+    lost_score_drop_z: float = Field(
+        5.0, gt=0, allow_inf_nan=False,
+        description="Lost by the score needs a collapse: the best score this many running stds below its mean (a "
+        "shallower dip that lasts the monitor's patience is 'uncertain'); a spread beyond recovery.max_spread_m or "
+        "an ESS collapse is lost as it is.",
     )
     clear_frames: int = Field(
         5, ge=1, description="Lost: consecutive frames the monitor finds healthy before the state leaves 'lost'."

@@ -4,10 +4,14 @@ Derived from what the filter already knows after each step (`StepInfo`: the best
 the particles, ESS, the posterior's covariance, α), with the lost-track monitor of
 `bevpf_core.localization.recovery` as the judge of "lost":
 
-* **lost** — the monitor declared the track lost (`update_monitor`: `patience_frames` suspicious frames
-  in a row: the best score far below its running mean, the cloud spread beyond `max_spread_m`, or ESS
-  collapsed). It stays lost until `HealthConfig.clear_frames` frames in a row look healthy to the
-  monitor again; the reason says since which frame and why.
+* **lost** — `patience_frames` frames in a row the monitor finds suspicious (`update_monitor`: the best
+  score below its running mean by its margin, the cloud spread beyond `max_spread_m`, or ESS collapsed),
+  and at the last of them a collapse: the best score at least `HealthConfig.lost_score_drop_z` running
+  stds down, or the spread or the ESS beyond the monitor's limits. A shallower dip that lasts is
+  *uncertain*: on the demo's train route_01 a tracked filter (0.4 m spread, 1 m off) saw its best score
+  dip 4.4σ for seven frames where the view is ambiguous, while a kidnapped filter's score falls to that
+  of unrelated poses (`bevpf robustness health`). It stays lost until `HealthConfig.clear_frames`
+  frames in a row look healthy to the monitor again; the reason says since which frame and why.
 * **uncertain** — not lost, but this frame is suspicious to the monitor, or the cloud's spread is above
   `uncertain_spread_m`, or the best score is `uncertain_score_drop_z` running stds below its mean, or
   α is below `uncertain_alpha` (the network finds the view unreliable), or ESS is low.
@@ -82,12 +86,14 @@ class HealthState:
         lost_since: the frame "lost" was declared at, while it holds (None otherwise).
         lost_reason: the monitor's reason then.
         healthy_run: consecutive healthy frames since "lost" was declared.
+        suspicious_run: consecutive frames the monitor found suspicious (its cool-down does not reset it).
     """
 
     monitor: MonitorState = MonitorState()
     lost_since: int | None = None
     lost_reason: str = ""
     healthy_run: int = 0
+    suspicious_run: int = 0
 
 
 def step_health(info: StepInfo, num_particles: int) -> FrameHealth:
@@ -122,15 +128,18 @@ def update_health(config: HealthConfig, recovery: RecoveryConfig, state: HealthS
     z = decision.score_drop_z
     shown = {"frame": frame, "spread_m": measured.spread_m, "score_drop_z": z, "ess_frac": measured.ess_frac,
              "alpha": info.alpha}
-    if decision.lost:
-        state = HealthState(monitor, frame, decision.reason, 0)
+    suspicious_run = state.suspicious_run + 1 if decision.suspicious else 0
+    collapse = ((math.isfinite(z) and z >= config.lost_score_drop_z) or measured.spread_m > recovery.max_spread_m
+                or (recovery.min_ess_frac > 0 and measured.ess_frac < recovery.min_ess_frac))
+    if state.lost_since is None and suspicious_run >= recovery.patience_frames and collapse:
+        state = HealthState(monitor, frame, decision.reason, 0, suspicious_run)
     elif state.lost_since is not None:
         run = 0 if decision.suspicious or not measured.updated else state.healthy_run + 1
-        state = replace(state, monitor=monitor, healthy_run=run)
+        state = replace(state, monitor=monitor, healthy_run=run, suspicious_run=suspicious_run)
         if run >= config.clear_frames:
-            state = HealthState(monitor)
+            state = HealthState(monitor, suspicious_run=suspicious_run)
     else:
-        state = replace(state, monitor=monitor)
+        state = replace(state, monitor=monitor, suspicious_run=suspicious_run)
     if state.lost_since is not None:
         return state, Health("lost", f"lost since frame {state.lost_since}: {_short(state.lost_reason)}", **shown)
     reasons = []

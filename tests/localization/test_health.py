@@ -63,3 +63,13 @@ def test_the_thresholds_are_config():
     assert {h.state for h in shown} == {"tracking"}
     as_json = shown[-1].to_dict()
     assert as_json["state"] == "tracking" and as_json["spread_m"] == 6.0 and as_json["frame"] == 7
+
+
+def test_a_shallow_dip_that_lasts_is_uncertain_not_lost():
+    # Noisy steady scores (std ≈ 0.028), then seven frames 0.12 down: past the monitor's margin (suspicious) but
+    # only ~4σ — an ambiguous view, not a collapse — then back.
+    steady = [0.40 + 0.04 * math.sin(1.7 * k) for k in range(30)]
+    shown = run(steady + [0.40 - 0.12] * 7 + steady[:10])
+    assert "lost" not in {h.state for h in shown}, [(h.state, h.reason) for h in shown[28:40]]
+    assert {h.state for h in shown[30:37]} == {"uncertain"}
+    assert shown[-1].state == "tracking"
