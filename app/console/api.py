@@ -13,6 +13,10 @@ origin (the routers are in `app.console.routes`, one module per job; the JSON mo
 - ``/viser/`` — the viser client and its websocket, proxied to a viser server that listens on
   loopback only (`app.console.viser_proxy`).
 
+At most `max_map_views` map views and `max_stream_clients` state streams at once (`ServerConfig`); the
+next websocket of either is closed with 1013 "try again later" (`routes.context.ConnectionSlots`; the
+resource bounds are in docs/console_security.md).
+
 Every JSON body is checked for text that is not valid Unicode (a lone surrogate: 422 naming the
 field, `app.console.user_text`) before a route sees it. Errors of a command come back as 4xx with ``{"detail": "<what was wrong>"}``: 400 bad arguments
 (a pose off the map, an unknown parameter, a search region off the map or a whole-map search of a large
@@ -47,7 +51,12 @@ from fastapi.staticfiles import StaticFiles
 from app.console.api_models import state_dict, validation_errors
 from app.console.auth import MAX_BODY_BYTES, AccessPolicy, ConsoleGuard
 from app.console.routes.access import access_router
-from app.console.routes.context import ApiContext
+from app.console.routes.context import (
+    MAX_MAP_VIEWS,
+    MAX_STREAM_CLIENTS,
+    ApiContext,
+    ConnectionSlots,
+)
 from app.console.routes.control import control_router
 from app.console.routes.parameters import parameters_router
 from app.console.routes.reading import PANEL_NAMES, reading_router
@@ -94,6 +103,8 @@ def create_app(
     policy: AccessPolicy | None = None,
     max_body_bytes: int = MAX_BODY_BYTES,
     ingest_max_message_bytes: int = INGEST_MAX_MESSAGE_BYTES,
+    max_map_views: int = MAX_MAP_VIEWS,
+    max_stream_clients: int = MAX_STREAM_CLIENTS,
 ) -> FastAPI:
     """The console's FastAPI app (see the module docstring for the routes).
 
@@ -108,9 +119,16 @@ def create_app(
             right for a console on loopback).
         max_body_bytes: the largest HTTP request body (413 beyond).
         ingest_max_message_bytes: live: the largest ingest message (bigger ones are refused and counted).
+        max_map_views: the map views (``/viser`` websockets) served at once; the next is closed with 1013.
+        max_stream_clients: the state streams (``/api/stream``) served at once; the next is closed with 1013.
+
+    Raises:
+        ValueError: a client bound below 1.
     """
     web_assets_dir = Path(web_assets_dir)
-    ctx = ApiContext(session=session, policy=policy or AccessPolicy(), command_wait_s=command_wait_s, hub=StateHub())
+    ctx = ApiContext(session=session, policy=policy or AccessPolicy(), command_wait_s=command_wait_s, hub=StateHub(),
+                     map_views=ConnectionSlots("map views", max_map_views),
+                     streams=ConnectionSlots("state streams", max_stream_clients))
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -134,6 +152,7 @@ def create_app(
         "heading in radians counter-clockwise from east).",
         lifespan=lifespan,
     )
+    app.state.context = ctx  # the shared state (`ApiContext`): what is connected, for tests and probes
     app.add_middleware(ConsoleGuard, policy=ctx.policy, max_body_bytes=max_body_bytes)
 
     @app.exception_handler(RequestValidationError)
@@ -158,7 +177,7 @@ def create_app(
             tags=["live"],
         )
     app.include_router(stream_router(ctx))
-    app.include_router(viser_router(viser_url, lambda: ctx.http["client"], ctx.faults))
+    app.include_router(viser_router(viser_url, lambda: ctx.http["client"], ctx.faults, ctx.map_views))
 
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:

@@ -10,7 +10,8 @@ start-up, never at import.
 
 Both take the access policy (`app.console.auth.AccessPolicy`): a console on any address but
 loopback needs an operator token (`ValueError` without one); `bevpf console` resolves it with
-`resolve_token` (a file, ``$BEVPF_TOKEN``, or a generated one it prints).
+`resolve_token` (a file, ``$BEVPF_TOKEN``, or a generated one it prints). Both take the client bounds
+`max_map_views` and `max_stream_clients` (`ServerConfig`; see `app.console.api.create_app`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from app.console.auth import AccessPolicy, is_loopback
+from app.console.routes.context import MAX_MAP_VIEWS, MAX_STREAM_CLIENTS
 from app.console.session import ConsoleSession
 
 __all__ = ["RunningConsole", "bind_socket", "serve", "start_console"]
@@ -157,6 +159,8 @@ def start_console(
     web_assets_dir: Path | str | None = None,
     startup_timeout_s: float = 30.0,
     policy: AccessPolicy | None = None,
+    max_map_views: int = MAX_MAP_VIEWS,
+    max_stream_clients: int = MAX_STREAM_CLIENTS,
 ) -> RunningConsole:
     """Start viser, the map scene and the web app (uvicorn in a background thread) for a session.
 
@@ -166,10 +170,12 @@ def start_console(
         web_assets_dir: the operator page's folder (default: the repository's `web_assets/`).
         startup_timeout_s: how long to wait for uvicorn to accept connections.
         policy: who may watch and control; default: no token (loopback only).
+        max_map_views, max_stream_clients: the map views and state streams served at once (the next is
+            closed with 1013).
 
     Raises:
-        ValueError: a host other than loopback without a token. OSError: host:port cannot be bound.
-        RuntimeError: uvicorn did not start in time.
+        ValueError: a host other than loopback without a token, a client bound below 1. OSError: host:port
+        cannot be bound. RuntimeError: uvicorn did not start in time.
     """
     from app.console.api import create_app
 
@@ -181,7 +187,7 @@ def start_console(
         scene = _start_scene(viser_server, session)
         viser_url = f"http://127.0.0.1:{viser_server.get_port()}"
         app = create_app(session, viser_url=viser_url, web_assets_dir=web_assets_dir or _default_assets(),
-                         policy=policy)
+                         policy=policy, max_map_views=max_map_views, max_stream_clients=max_stream_clients)
         server = _uvicorn_server(app)
         thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="bevpf-console-http",
                                   daemon=True)
@@ -217,11 +223,15 @@ def serve(
     port: int = 8080,
     web_assets_dir: Path | str | None = None,
     policy: AccessPolicy | None = None,
+    max_map_views: int = MAX_MAP_VIEWS,
+    max_stream_clients: int = MAX_STREAM_CLIENTS,
 ) -> None:
-    """Run the console in this thread until SIGINT / SIGTERM; then stop everything and close the session.
+    """Run the console in this thread until SIGINT / SIGTERM; then stop everything and close the session
+    (the arguments as `start_console`).
 
     Raises:
-        ValueError: a host other than loopback without a token. OSError: host:port cannot be bound (e.g. in use).
+        ValueError: a host other than loopback without a token, a client bound below 1. OSError: host:port
+        cannot be bound (e.g. in use).
     """
     from app.console.api import create_app
 
@@ -236,7 +246,8 @@ def serve(
     try:
         scene = _start_scene(viser_server, session)
         app = create_app(session, viser_url=f"http://127.0.0.1:{viser_server.get_port()}",
-                         web_assets_dir=web_assets_dir or _default_assets(), policy=policy)
+                         web_assets_dir=web_assets_dir or _default_assets(), policy=policy,
+                         max_map_views=max_map_views, max_stream_clients=max_stream_clients)
         server = _uvicorn_server(app)
         print(f"bevpf console: {_url(host, sock.getsockname()[1])} (Ctrl+C to stop)", flush=True)
         with _quiet_stop_signals():

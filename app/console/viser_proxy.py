@@ -8,6 +8,13 @@ stripped (`getDefaultServerFromUrl` in viser's `client/src/App.tsx`), so a page 
 server with the ``viser-v1.1.1`` subprotocol passed through; HTTP requests under ``/viser/`` are
 forwarded with httpx. One origin means one port to open and one place for authentication, and viser
 itself is never reachable from outside.
+
+At most `slots.limit` map views at once (`ServerConfig.max_map_views`): the next websocket is accepted
+and closed at once with 1013 and the reason "the console serves at most N map views; try again later",
+before any viser client (and so any per-browser scene state) exists for it. The proxy holds no buffer of
+its own: each direction awaits its send (uvicorn waits for the browser's socket to drain, `websockets`
+for viser's), so a slow browser holds back the viser client of its own connection only, whose messages
+viser coalesces per scene node.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from fastapi import APIRouter, HTTPException, Request, WebSocket, WebSocketDisco
 from fastapi.responses import RedirectResponse, Response
 
 from app.console.client_faults import ClientFaults
+from app.console.routes.context import TRY_AGAIN_LATER, ConnectionSlots
 
 logger = logging.getLogger("bevpf.console")
 
@@ -50,10 +58,11 @@ def viser_message_for_watcher(data: bytes | str) -> bool:
     return isinstance(decoded, dict) and decoded.get("type") in VISER_WATCHER_MESSAGES
 
 
-def viser_router(viser_url: str | None, http: Callable[[], Any], faults: ClientFaults) -> APIRouter:
+def viser_router(viser_url: str | None, http: Callable[[], Any], faults: ClientFaults,
+                 slots: ConnectionSlots) -> APIRouter:
     """The ``/viser`` routes: HTTP forwarded with the shared httpx client `http()`, the websocket both ways
-    (a watcher's messages filtered by `viser_message_for_watcher`, those dropped reported to `faults`);
-    `viser_url` None: 503 / close 1011."""
+    (a watcher's messages filtered by `viser_message_for_watcher`, those dropped reported to `faults`; at
+    most `slots.limit` at once, the next closed with 1013); `viser_url` None: 503 / close 1011."""
     router = APIRouter()
 
     @router.get("/viser", include_in_schema=False)
@@ -79,6 +88,14 @@ def viser_router(viser_url: str | None, http: Callable[[], Any], faults: ClientF
                         headers={k: upstream.headers[k] for k in keep if k in upstream.headers})
 
     async def viser_ws(websocket: WebSocket) -> None:
+        with slots.hold() as admitted:
+            if not admitted:
+                await websocket.accept(subprotocol=next(iter(websocket.scope.get("subprotocols", [])), None))
+                await websocket.close(code=TRY_AGAIN_LATER, reason=slots.refusal)
+                return
+            await proxy_ws(websocket)
+
+    async def proxy_ws(websocket: WebSocket) -> None:
         if viser_url is None:
             await websocket.close(code=1011, reason="the map view (viser) is not running")
             return
@@ -132,8 +149,6 @@ def viser_router(viser_url: str | None, http: Callable[[], Any], faults: ClientF
             await upstream.close()
             with contextlib.suppress(RuntimeError, WebSocketDisconnect):  # the browser may be gone already
                 await websocket.close(code=code if code and code != 1006 else 1000, reason=reason or "")
-
-    # The client connects to its page URL without the trailing slash (`/viser`); accept both.
 
     # The client connects to its page URL without the trailing slash (`/viser`); accept both.
     router.add_api_websocket_route("/viser", viser_ws)

@@ -124,6 +124,10 @@ class ServerConfig(Schema):
     data_root: Path | None = Field(None, description="Logs and maps may only be opened below this folder.")
     token_env: str = Field("BEVPF_TOKEN", description="Environment variable holding the operator token.")
     private: bool = Field(False, description="Without the token, show nothing (instead of watch-only).")
+    max_map_views: int = Field(32, ge=1, description="Map views (viser websockets through /viser) served at once; "
+                               "the next is closed with 1013 until one leaves (docs/console_security.md).")
+    max_stream_clients: int = Field(64, ge=1, description="State-stream websockets (/api/stream) served at once; "
+                                    "the next is closed with 1013 until one leaves.")
 
 
 class BevpfConfig(Schema):

@@ -4,3 +4,5 @@ port: 8080
 data_root: null         # logs and maps may only be opened below this folder
 token_env: BEVPF_TOKEN
 private: false
+max_map_views: 32       # map views (viser websockets) at once; the next is closed with 1013 (docs/console_security.md)
+max_stream_clients: 64  # state-stream websockets (/api/stream) at once; the next is closed with 1013

@@ -1,4 +1,9 @@
 """The state stream `/api/stream`: the state JSON whenever it changes, flow-controlled per client.
+
+At most `ApiContext.streams.limit` clients at once (`ServerConfig.max_stream_clients`): the next is
+accepted and closed at once with 1013 and the reason "the console serves at most N state streams; try
+again later". What a client costs is its `LatestWinsSender` (the newest snapshot only, never a backlog),
+in `StateHub.senders` while it is connected and gone when it leaves.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from app.console.api_models import state_dict
 from app.console.bandwidth import LatestWinsSender, parse_ack
-from app.console.routes.context import ApiContext
+from app.console.routes.context import TRY_AGAIN_LATER, ApiContext
 from app.console.snapshot import SessionSnapshot
 
 _STREAM_MIN_INTERVAL_S = 0.03  # at most ~30 state messages per second per client
@@ -48,7 +53,16 @@ def stream_router(ctx: ApiContext) -> APIRouter:
     async def stream(websocket: WebSocket) -> None:
         """The state JSON whenever it changes (at most every 30 ms). ``?ack=1``: the client acknowledges
         each state with ``{"ack": <version>}`` and gets the next one only then (one in flight: a slow
-        client reads the newest state, never a backlog); ``?max_rate_hz=R``: at most R states a second."""
+        client reads the newest state, never a backlog); ``?max_rate_hz=R``: at most R states a second.
+        Beyond `ctx.streams.limit` clients: closed with 1013 (see the module docstring)."""
+        with ctx.streams.hold() as admitted:
+            if not admitted:
+                await websocket.accept()
+                await websocket.close(code=TRY_AGAIN_LATER, reason=ctx.streams.refusal)
+                return
+            await serve_stream(websocket)
+
+    async def serve_stream(websocket: WebSocket) -> None:
         query = websocket.query_params
         try:
             max_rate_hz = float(query.get("max_rate_hz", "inf"))
