@@ -50,7 +50,10 @@ def test_replaying_a_bag_delivers_its_frames_through_the_server(live_bag, ingest
     assert status.received == report.messages + 1 and status.rejected == {}
     a = status.assembler
     assert a["frames_emitted"] == n and a["pending"] == 0 and a["rejected"] == {}
-    assert a["frames_taken"] + a["frames_dropped"] == n and len(taken) == a["frames_taken"] >= n // 2
+    # The status was read when the last message had been received: the assembler may still have been putting
+    # the last frame in the slot then. Once the pipeline stopped, every frame was taken or dropped.
+    slot = assembler.slot
+    assert slot.taken + slot.dropped == n and len(taken) == slot.taken >= n // 2
 
     stamps = log.timestamps_s
     for frame in taken:
