@@ -229,11 +229,21 @@ def test_a_touch_drag_initialises_the_pose_and_a_pinch_zooms_on_a_phone(browser,
               "viser's panel to fold", timeout_s=5.0)
         (x0, y0), (x1, y1) = to_page(target), to_page(tip)
         cdp = context.new_cdp_session(page)
-        touch(cdp, "touchStart", (x0, y0))
-        for i in range(1, 13):
-            touch(cdp, "touchMove", (x0 + (x1 - x0) * i / 12, y0 + (y1 - y0) * i / 12))
-            time.sleep(0.04)
-        poll(lambda: console_server.scene._preview.visible, "the preview arrow", timeout_s=10.0)
+        # The sheet folds with an animation: a press during it lands on the sheet, not on the map. A press
+        # the map never saw starts no drag (no preview), so it is cancelled and made again (at most 3 times).
+        for attempt in range(3):
+            touch(cdp, "touchStart", (x0, y0))
+            for i in range(1, 13):
+                touch(cdp, "touchMove", (x0 + (x1 - x0) * i / 12, y0 + (y1 - y0) * i / 12))
+                time.sleep(0.04)
+            try:
+                poll(lambda: console_server.scene._preview.visible, "the preview arrow", timeout_s=8.0)
+                break
+            except AssertionError:
+                if attempt == 2:
+                    raise
+                touch(cdp, "touchCancel")
+                time.sleep(0.5)
         page.screenshot(path=str(SCREENSHOTS / "layout_phone_touch_pose.png"))
         touch(cdp, "touchEnd")
         poll(lambda: http.get("/api/state").json()["estimate"], "the initialisation")
