@@ -19,8 +19,8 @@ from app.console.bandwidth import LinkMonitor
 from app.console.client_faults import ClientFaults
 from app.console.commands import Initialise, SetParams, StepForward
 from app.console.panels import weight_colors
-from app.console.scene import (
-    MapScene,
+from app.console.scene import MapScene
+from app.console.scene_geometry import (
     chunk_slices,
     ground_to_screen,
     meters_per_pixel,
@@ -412,8 +412,8 @@ def test_a_box_dragged_on_the_map_runs_a_global_search_on_its_utm_corners(make_s
     import asyncio
     from types import SimpleNamespace
 
-    from app.console.scene import scene_of
     from app.console.commands import GlobalLocalise
+    from app.console.scene import scene_of
 
     session = make_session()
     scene = MapScene(viser_server, session)

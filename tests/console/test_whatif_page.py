@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import httpx
 import pytest
 import yaml
 
-CHROMIUM = Path("/usr/bin/chromium")
-SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+
 TIMEOUT_S = 60.0
 STEPS = 4
 
@@ -32,23 +31,7 @@ LAYOUTS = {
     "phone": ({"width": 390, "height": 844}, True),
 }
 
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not CHROMIUM.exists(), reason=f"no Chromium at {CHROMIUM} (Debian: apt-get install chromium)"),
-]
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        # No GPU here: WebGL on SwiftShader, which recent Chromium only enables when asked to.
-        browser = playwright.chromium.launch(
-            executable_path=str(CHROMIUM), args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-        )
-        yield browser
-        browser.close()
+pytestmark = BROWSER_TESTS
 
 
 @pytest.fixture
@@ -64,17 +47,6 @@ def http(console_server):
         client.delete("/api/whatif")
 
 
-def _wait(probe: Callable[[], object], what: str, timeout_s: float = TIMEOUT_S, interval_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = probe()
-        if value is not None and value is not False:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(interval_s)
-
-
 def open_page(browser, console_server, layout: str):
     """A browser context at `layout`'s size with the page loaded: (context, page); page errors in `page.errors`."""
     viewport, touch = LAYOUTS[layout]
@@ -84,7 +56,7 @@ def open_page(browser, console_server, layout: str):
     page.on("pageerror", lambda error: errors.append(str(error)))
     page.errors = errors
     page.goto(console_server.url + "/")
-    _wait(lambda: page.evaluate("document.body.dataset.stateVersion !== undefined"), "the first state")
+    poll(lambda: page.evaluate("document.body.dataset.stateVersion !== undefined"), "the first state")
     page.frame_locator("#map").locator("canvas").first.wait_for(timeout=TIMEOUT_S * 1000)
     notice = page.frame_locator("#map").locator("#webgl-software-rendering button")  # viser's software-WebGL notice
     if notice.count():
@@ -96,14 +68,14 @@ def open_drawer(page, name: str) -> None:
     button = page.locator(f'#dock [data-drawer="{name}"]')
     if button.get_attribute("aria-expanded") != "true":
         button.tap()
-    _wait(lambda: button.get_attribute("aria-expanded") == "true", f"the {name} drawer", timeout_s=5.0)
+    poll(lambda: button.get_attribute("aria-expanded") == "true", f"the {name} drawer", timeout_s=5.0)
     time.sleep(0.3)  # the drawer's slide
 
 
 def close_drawers(page) -> None:
     for button in page.locator('#dock [aria-expanded="true"]').all():
         button.tap()
-    _wait(lambda: page.locator('#dock [aria-expanded="true"]').count() == 0, "the drawers closed", timeout_s=5.0)
+    poll(lambda: page.locator('#dock [aria-expanded="true"]').count() == 0, "the drawers closed", timeout_s=5.0)
     time.sleep(0.3)
 
 
@@ -129,16 +101,16 @@ def test_a_what_if_runs_from_the_page_overlays_its_curves_exports_the_winner_and
         page.fill("#init-y", f"{gt['y']:.2f}")
         page.fill("#init-theta", f"{gt['theta'] * 180 / 3.141592653589793:.1f}")
         page.locator("#btn-init").click()
-        _wait(lambda: http.get("/api/state").json()["frame_index"] == 0, "the initialisation")
+        poll(lambda: http.get("/api/state").json()["frame_index"] == 0, "the initialisation")
         if phone:
             close_drawers(page)  # the transport is under the drawer's scrim
         for i in range(1, STEPS + 1):
-            _wait(lambda: page.locator("#btn-step").is_enabled(), "the step button")
+            poll(lambda: page.locator("#btn-step").is_enabled(), "the step button")
             page.locator("#btn-step").click()
-            _wait(lambda i=i: http.get("/api/state").json()["frame_index"] == i, f"frame {i}")
+            poll(lambda i=i: http.get("/api/state").json()["frame_index"] == i, f"frame {i}")
         state = http.get("/api/state").json()
         tau = state["params"]["tau_s"]
-        _wait(lambda: page.evaluate("Number(document.body.dataset.stateVersion)") >= state["version"], "the state")
+        poll(lambda: page.evaluate("Number(document.body.dataset.stateVersion)") >= state["version"], "the state")
         assert whatif_points(page) == {"plot-ess": 0, "plot-error": 0}
         assert page.locator("#plot-error-key").is_hidden()
 
@@ -159,13 +131,13 @@ def test_a_what_if_runs_from_the_page_overlays_its_curves_exports_the_winner_and
         page.route("**/api/whatif", lambda route: held.append(route) if route.request.method == "POST"
                    else route.continue_())
         page.locator("#btn-whatif").click()
-        _wait(lambda: bool(page.evaluate("1") and held), "the what-if request", timeout_s=10.0)
+        poll(lambda: bool(page.evaluate("1") and held), "the what-if request", timeout_s=10.0)
         assert page.locator("#btn-whatif").is_disabled()
         assert page.locator("#btn-whatif").inner_text().startswith("Running")
         assert held[0].request.post_data_json == {"values": {"tau_s": new_tau}}  # only what differs from live
         held[0].continue_()
-        summary = _wait(lambda: http.get("/api/state").json()["whatif"], "the what-if in the console")
-        _wait(lambda: page.locator("#btn-whatif").is_enabled(), "the run button back", timeout_s=30.0)
+        summary = poll(lambda: http.get("/api/state").json()["whatif"], "the what-if in the console")
+        poll(lambda: page.locator("#btn-whatif").is_enabled(), "the run button back", timeout_s=30.0)
         page.unroute("**/api/whatif")
         assert summary["changed"] == {"tau_s": new_tau}
         assert (summary["first_frame"], summary["last_frame"]) == (0, STEPS)
@@ -173,7 +145,7 @@ def test_a_what_if_runs_from_the_page_overlays_its_curves_exports_the_winner_and
 
         # The result line: both ATEs over the frames, the winner highlighted.
         result = page.locator("#whatif-result")
-        _wait(lambda: result.is_visible() and "ATE" in result.inner_text(), "the result line", timeout_s=10.0)
+        poll(lambda: result.is_visible() and "ATE" in result.inner_text(), "the result line", timeout_s=10.0)
         text = result.inner_text()
         assert f"frames 0–{STEPS}" in text and "τ_s" in text
         shown = {name: float(re.fullmatch(rf"{name} (\d+\.\d+) m", page.locator(f"#{id_}").inner_text()).group(1))
@@ -193,7 +165,7 @@ def test_a_what_if_runs_from_the_page_overlays_its_curves_exports_the_winner_and
         run = http.get("/api/whatif").json()
         frames = len(run["frames"])
         assert frames == STEPS + 1
-        _wait(lambda: whatif_points(page) == {"plot-ess": frames, "plot-error": frames}, "the what-if curves",
+        poll(lambda: whatif_points(page) == {"plot-ess": frames, "plot-error": frames}, "the what-if curves",
               timeout_s=10.0)
         assert len(whatif_gets) == 1, whatif_gets  # fetched once, when the state's `whatif` appeared
         SCREENSHOTS.mkdir(parents=True, exist_ok=True)
@@ -218,9 +190,9 @@ def test_a_what_if_runs_from_the_page_overlays_its_curves_exports_the_winner_and
         if phone:
             close_drawers(page)
         page.locator("#btn-step").click()
-        _wait(lambda: http.get("/api/state").json()["frame_index"] == STEPS + 1, "one more frame")
+        poll(lambda: http.get("/api/state").json()["frame_index"] == STEPS + 1, "one more frame")
         version = http.get("/api/state").json()["version"]
-        _wait(lambda: page.evaluate("Number(document.body.dataset.stateVersion)") >= version, "the state")
+        poll(lambda: page.evaluate("Number(document.body.dataset.stateVersion)") >= version, "the state")
         assert len(whatif_gets) == 1, whatif_gets
         assert whatif_points(page) == {"plot-ess": frames, "plot-error": frames}
 
@@ -235,15 +207,15 @@ def test_a_what_if_runs_from_the_page_overlays_its_curves_exports_the_winner_and
 
         if not phone:  # Apply: the what-if's parameters become the live ones
             page.locator("#btn-whatif-apply").click()
-            _wait(lambda: http.get("/api/params").json()["params"]["tau_s"] == pytest.approx(new_tau), "the apply")
-            _wait(lambda: "edited" not in page.locator("#whatif-tau_s").get_attribute("class"), "the card refilled",
+            poll(lambda: http.get("/api/params").json()["params"]["tau_s"] == pytest.approx(new_tau), "the apply")
+            poll(lambda: "edited" not in page.locator("#whatif-tau_s").get_attribute("class"), "the card refilled",
                   timeout_s=5.0)
             assert float(page.input_value("#whatif-tau_s")) == pytest.approx(new_tau)
 
         # Clear: the what-if and its curves are gone.
         page.locator("#btn-whatif-clear").click()
-        _wait(lambda: http.get("/api/state").json()["whatif"] is None, "the what-if cleared")
-        _wait(lambda: whatif_points(page) == {"plot-ess": 0, "plot-error": 0}, "the curves removed", timeout_s=10.0)
+        poll(lambda: http.get("/api/state").json()["whatif"] is None, "the what-if cleared")
+        poll(lambda: whatif_points(page) == {"plot-ess": 0, "plot-error": 0}, "the curves removed", timeout_s=10.0)
         assert page.locator("#whatif-result").is_hidden()
         assert page.locator("#plot-error-key").is_hidden() and page.locator("#plot-ess-key").is_hidden()
         assert page.locator("#btn-whatif-export").get_attribute("aria-disabled") == "true"
