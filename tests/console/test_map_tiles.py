@@ -235,10 +235,12 @@ def test_a_browser_gets_the_base_layer_at_load_and_tiles_that_follow_its_camera(
 
 def test_a_browser_holds_at_most_max_tiles_the_least_recently_wanted_going_first(bench_geomap, viser_server):
     layer = OrthophotoLayer(viser_server, bench_geomap, on_click=lambda event: None, max_tiles=4, margin_tiles=0.0)
-    viser_server.on_client_connect(layer.add_client)
     reader = ViserReader(f"http://127.0.0.1:{viser_server.get_port()}", direct=True).start()
     try:
         client, = _wait(lambda: viser_server.get_clients(), "the client").values()
+        # viser lists a client before its connect callbacks run (in its thread pool): a camera change
+        # told to the layer before an `on_client_connect(layer.add_client)` callback ran would be lost.
+        layer.add_client(client)
         views = []
         for center in ((-280.0, 280.0), (280.0, -300.0), (280.0, 280.0)):  # three corners, 40 m up
             client.camera.position, client.camera.look_at = top_down_camera(np.array(center), 40.0)
