@@ -19,6 +19,16 @@ is written (a crash of the process loses at most the frame being processed):
 
 A line cut short by a crash (no final newline) is ignored when reading and cut off before appending,
 so the files stay valid.
+
+**Compaction.** ``journal.jsonl`` grows with every processed frame. When it passes ``max_bytes`` (and
+twice its size after the last compaction, so a journal that cannot shrink is not rewritten on every
+line), it is rewritten to the records a resume needs (`resume_records`: the last session record, the
+last marks, and the operations `ConsoleSession`'s resume reads), plus one ``{"type": "compacted"}``
+record saying where the rest went. The full file is kept as ``journal.<n>.jsonl`` (the newest
+``keep_rotated`` of them). The rewrite is a new file moved over the old one (`os.replace`): a crash
+at any moment leaves either the old journal or the compacted one, never neither. A live journal
+compacts to a few records; a log's to the operations since its last fresh state, which a resume
+replays one by one.
 """
 
 from __future__ import annotations
@@ -27,7 +37,8 @@ import datetime
 import json
 import math
 import os
-from collections.abc import Mapping
+import shutil
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +46,8 @@ import numpy as np
 
 from bevpf_core.localization.runner import CSV_COLUMNS, FrameResult
 
-__all__ = ["JOURNAL_NAME", "JOURNAL_VERSION", "TRAJECTORY_NAME", "SessionJournal", "read_journal"]
+__all__ = ["JOURNAL_NAME", "JOURNAL_VERSION", "TRAJECTORY_NAME", "SessionJournal", "is_estimated_step", "read_journal",
+           "read_journal_file", "resume_records"]
 
 JOURNAL_NAME = "journal.jsonl"
 TRAJECTORY_NAME = "trajectory.csv"
@@ -59,6 +71,11 @@ def _jsonable(value: Any) -> Any:
     if value is None or isinstance(value, bool | int | float | str):
         return value
     return repr(value)
+
+
+def _now() -> str:
+    """The time stamp of a record: UTC, ISO 8601, milliseconds."""
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
 
 
 def _cut_torn_line(path: Path) -> None:
@@ -87,12 +104,18 @@ def _cut_torn_line(path: Path) -> None:
 
 
 def read_journal(folder: Path | str) -> list[dict[str, Any]]:
-    """The complete records of a journal folder, oldest first ([] when there is none).
+    """The complete records of a journal folder's `journal.jsonl`, oldest first ([] when there is none).
 
     Raises:
         ValueError: a complete line is not a JSON object (the message names the file and line).
     """
-    path = Path(folder) / JOURNAL_NAME
+    return read_journal_file(Path(folder) / JOURNAL_NAME)
+
+
+def read_journal_file(path: Path | str) -> list[dict[str, Any]]:
+    """The complete records of one journal file (`journal.jsonl` or a compacted-away ``journal.<n>.jsonl``),
+    oldest first ([] when there is none); raises as `read_journal`."""
+    path = Path(path)
     if not path.is_file():
         return []
     data = path.read_bytes()
@@ -111,30 +134,98 @@ def read_journal(folder: Path | str) -> list[dict[str, Any]]:
     return records
 
 
+# The operations after which a resume starts from a fresh state (`session_journal.JournalReplay`).
+LOG_CUTS = ("load", "fresh")
+LIVE_CUTS = ("load", "live_reset")
+
+
+def _last(records: Sequence[dict[str, Any]], wanted: Any, end: int | None = None) -> int | None:
+    """Index of the last record in `records[:end]` for which `wanted(record)` holds, or None."""
+    for i in range(len(records) if end is None else end, 0, -1):
+        if wanted(records[i - 1]):
+            return i - 1
+    return None
+
+
+def is_estimated_step(record: dict[str, Any]) -> bool:
+    """A ``start`` / ``step`` operation with a whole estimate (a live resume re-initialises around the last one)."""
+    estimate = record.get("estimate")
+    return (record.get("type") == "op" and record.get("op") in ("start", "step") and estimate is not None
+            and all(v is not None for v in estimate))
+
+
+def resume_records(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The records of a journal that a resume reads, in their order: a journal of these alone resumes
+    to the same state as the whole one.
+
+    That is the last ``session`` and ``marks`` records, and of the operations: in a log session (the
+    resume replays from the last ``load`` / ``fresh``) the last ``load`` up to that cut, the last
+    ``params`` and ``speed`` before it, the cut and every operation after it; in a live session (the
+    resume restores the parameters and the last estimate) the last ``load`` / ``live_reset``, the last
+    ``params`` and ``speed``, and the last ``start`` / ``step`` after the cut. A journal with no cut
+    keeps all its operations.
+    """
+    records = list(records)
+
+    def kind(*types: str) -> Any:
+        return lambda r: r.get("type") == "op" and r.get("op") in types
+
+    last_session = _last(records, lambda r: r.get("type") == "session")
+    keep = {last_session, _last(records, lambda r: r.get("type") == "marks")}
+    session = {} if last_session is None else records[last_session]
+    ops = [i for i, r in enumerate(records) if r.get("type") == "op"]
+    live = session.get("mode") == "live"
+    cut = _last(records, kind(*(LIVE_CUTS if live else LOG_CUTS)))
+    if cut is None:
+        keep.update(ops)
+    elif live:
+        step = _last(records, is_estimated_step)
+        keep.update({cut, _last(records, kind("params")), _last(records, kind("speed")),
+                     step if step is not None and step > cut else None})
+    else:
+        keep.update({_last(records, kind("load"), cut + 1), _last(records, kind("params"), cut),
+                     _last(records, kind("speed"), cut)})
+        keep.update(i for i in ops if i >= cut)
+    return [records[i] for i in sorted(i for i in keep if i is not None)]
+
+
 class SessionJournal:
     """Appends to a journal folder (created): `journal.jsonl` and `trajectory.csv`, flushed per line.
 
     Args:
         folder: the journal folder.
+        max_bytes: compact `journal.jsonl` when it grows past this (see the module docstring); None: never.
+        keep_rotated: how many compacted-away journals (``journal.<n>.jsonl``) to keep, the oldest
+            deleted first; None: all.
 
     Attributes:
         folder, journal_path, trajectory_path: where it writes.
         records_written, rows_written: lines written by this object.
+        compactions: compactions done by this object.
 
     Not thread-safe: the session's worker thread is its only writer.
     """
 
-    def __init__(self, folder: Path | str) -> None:
+    def __init__(self, folder: Path | str, *, max_bytes: int | None = None, keep_rotated: int | None = None) -> None:
+        if max_bytes is not None and max_bytes <= 0 or keep_rotated is not None and keep_rotated < 0:
+            raise ValueError(f"need max_bytes > 0 and keep_rotated ≥ 0, got {max_bytes}, {keep_rotated}")
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.journal_path = self.folder / JOURNAL_NAME
         self.trajectory_path = self.folder / TRAJECTORY_NAME
+        self._compacting_path = self.folder / (JOURNAL_NAME + ".compacting")
+        self._compacting_path.unlink(missing_ok=True)  # a compaction a crash interrupted: the journal is whole
         _cut_torn_line(self.journal_path)
         _cut_torn_line(self.trajectory_path)
         self._journal = self.journal_path.open("a", encoding="utf-8")
+        self._journal_bytes = self.journal_path.stat().st_size
+        self._max_bytes = max_bytes
+        self._keep_rotated = keep_rotated
+        self._compact_at = max_bytes
         self._last_t = self._open_trajectory()
         self.records_written = 0
         self.rows_written = 0
+        self.compactions = 0
 
     def _open_trajectory(self) -> float | None:
         """Open the trajectory file for appending (a header if new); the stamp of its last row, or None."""
@@ -154,11 +245,61 @@ class SessionJournal:
 
     def write(self, type: str, **fields: Any) -> None:
         """Append one record `{"type": type, "time": <UTC ISO 8601>, **fields}` and flush it."""
-        record = {"type": type, "time": datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds"),
-                  **fields}
-        self._journal.write(json.dumps(_jsonable(record), allow_nan=False) + "\n")
+        record = {"type": type, "time": _now(), **fields}
+        line = json.dumps(_jsonable(record), allow_nan=False) + "\n"
+        self._journal.write(line)
         self._journal.flush()
         self.records_written += 1
+        self._journal_bytes += len(line.encode("utf-8"))
+        if self._compact_at is not None and self._journal_bytes > self._compact_at:
+            self.compact()
+
+    def rotated(self) -> list[Path]:
+        """The compacted-away journals kept (``journal.<n>.jsonl``), oldest first."""
+        numbered = []
+        for path in self.folder.glob("journal.*.jsonl"):
+            middle = path.name[len("journal."):-len(".jsonl")]
+            if middle.isdigit():
+                numbered.append((int(middle), path))
+        return [path for _, path in sorted(numbered)]
+
+    def compact(self) -> Path:
+        """Rewrite `journal.jsonl` to `resume_records` of it and keep the full file as
+        ``journal.<n>.jsonl`` (then delete the oldest beyond `keep_rotated`). Returns the kept file's path.
+
+        Raises:
+            OSError: the folder cannot be written (the journal is then as before the call).
+        """
+        self._journal.close()
+        try:
+            records = read_journal(self.folder)
+            kept = resume_records(records)
+            taken = self.rotated()
+            rotated = self.folder / f"journal.{int(taken[-1].name.split('.')[1]) + 1 if taken else 1}.jsonl"
+            kept.append({"type": "compacted", "time": _now(), "rotated": rotated.name, "records": len(records),
+                         "kept": len(kept)})
+            with self._compacting_path.open("w", encoding="utf-8") as f:
+                for record in kept:
+                    f.write(json.dumps(_jsonable(record), allow_nan=False) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            try:
+                os.link(self.journal_path, rotated)  # the full journal, under its new name, before the swap
+            except OSError:  # a file system without hard links
+                shutil.copy2(self.journal_path, rotated)
+            os.replace(self._compacting_path, self.journal_path)
+        except BaseException:
+            self._compacting_path.unlink(missing_ok=True)
+            raise
+        finally:
+            self._journal = self.journal_path.open("a", encoding="utf-8")
+        self._journal_bytes = self.journal_path.stat().st_size
+        self._compact_at = max(self._max_bytes or 0, 2 * self._journal_bytes)
+        self.compactions += 1
+        if self._keep_rotated is not None:
+            for old in self.rotated()[: -self._keep_rotated or None]:
+                old.unlink(missing_ok=True)
+        return rotated
 
     def write_row(self, result: FrameResult) -> bool:
         """Append the result's trajectory row (`CSV_COLUMNS`) and flush it, if its stamp is after the last

@@ -338,7 +338,9 @@ class ConsoleSession(FrameChain, SnapshotBuilding, JournalReplay, GlobalSearchCo
             records = read_journal(self.journal_dir)
             self._check_journal(records)
             self._marks = marks_from_journal(records)
-            self._journal = SessionJournal(self.journal_dir)
+            server = self.config.server
+            self._journal = SessionJournal(self.journal_dir, max_bytes=int(server.journal_max_mb * 2**20),
+                                           keep_rotated=server.journal_keep)
             self._pending_resume = [r for r in records if r.get("type") == "op"]
             self._journal_write("session", **self._session_record(resumed=bool(self._pending_resume)))
             if not self._pending_resume:

@@ -25,10 +25,7 @@ from typing import Any
 import numpy as np
 
 from app.console.history import ChainStart
-from app.console.journal import (
-    JOURNAL_NAME,
-    JOURNAL_VERSION,
-)
+from app.console.journal import JOURNAL_NAME, JOURNAL_VERSION, LIVE_CUTS, LOG_CUTS, is_estimated_step
 from app.console.user_text import bounded_args, printable
 from bevpf_core.config.schema import FilterConfig
 from bevpf_core.localization.runner import (
@@ -177,7 +174,7 @@ class JournalReplay:
 
     def _replay(self, ops: list[dict[str, Any]]) -> str:
         kinds = [op.get("op") for op in ops]
-        cuts = [i for i, kind in enumerate(kinds) if kind in ("load", "fresh")]
+        cuts = [i for i, kind in enumerate(kinds) if kind in LOG_CUTS]
         if not cuts:
             raise ValueError("the journal has no 'load' operation to start from")
         cut = cuts[-1]
@@ -258,7 +255,7 @@ class JournalReplay:
 
 
     def _resume_live(self, ops: list[dict[str, Any]]) -> str:
-        cuts = [i for i, op in enumerate(ops) if op.get("op") in ("load", "live_reset")]
+        cuts = [i for i, op in enumerate(ops) if op.get("op") in LIVE_CUTS]
         cut = cuts[-1] if cuts else 0
         params = next((op for op in reversed(ops) if op.get("op") == "params"), None)
         speed = next((op for op in reversed(ops) if op.get("op") == "speed"), None)
@@ -266,8 +263,7 @@ class JournalReplay:
             self._apply_params(FilterConfig.model_validate(params["values"]), "resume")
         if speed is not None:
             self._speed = float(speed["factor"])
-        last = next((op for op in reversed(ops[cut:]) if op.get("op") in ("start", "step")
-                     and op.get("estimate") is not None and all(v is not None for v in op["estimate"])), None)
+        last = next((op for op in reversed(ops[cut:]) if is_estimated_step(op)), None)
         if last is None:
             return f"resumed the live session from the journal {self.journal_dir}: parameters restored"
         pose = np.asarray(last["estimate"], dtype=np.float64)

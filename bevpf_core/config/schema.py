@@ -128,6 +128,12 @@ class ServerConfig(Schema):
                                "the next is closed with 1013 until one leaves (docs/console_security.md).")
     max_stream_clients: int = Field(64, ge=1, description="State-stream websockets (/api/stream) served at once; "
                                     "the next is closed with 1013 until one leaves.")
+    journal_max_mb: float = Field(64.0, gt=0, allow_inf_nan=False,
+                                  description="The journal (journal.jsonl) is compacted to what a resume needs "
+                                  "when it grows past this (and past twice its size after the last compaction); "
+                                  "the full file is kept as journal.<n>.jsonl (docs/console_security.md).")
+    journal_keep: int = Field(8, ge=0, description="Compacted-away journals (journal.<n>.jsonl) kept; older ones "
+                              "are deleted. 0: none kept.")
 
 
 class BevpfConfig(Schema):

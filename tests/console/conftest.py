@@ -140,14 +140,15 @@ def console_config(console_world) -> BevpfConfig:
 
 @pytest.fixture
 def make_session(console_config, console_world, console_checkpoint):
-    """A factory of `ConsoleSession`s on route_00 (keyword arguments as `ConsoleSession.open`); closed after the test."""
+    """A factory of `ConsoleSession`s on route_00 (keyword arguments as `ConsoleSession.open`, and `config`
+    instead of `console_config`); closed after the test."""
     from app.console.session import ConsoleSession
 
     sessions = []
 
-    def make(**kwargs):
+    def make(config=console_config, **kwargs):
         kwargs.setdefault("data_root", console_world / "bags")
-        session = ConsoleSession.open(console_config, console_world / "bags" / "route_00", console_checkpoint, **kwargs)
+        session = ConsoleSession.open(config, console_world / "bags" / "route_00", console_checkpoint, **kwargs)
         sessions.append(session)
         return session
 
@@ -172,13 +173,14 @@ def console_server(console_config, console_world, console_checkpoint):
 
 @pytest.fixture
 def make_live_session(console_config, console_checkpoint):
-    """A factory of live `ConsoleSession`s on the test world's map (keyword arguments as `ConsoleSession.open`)."""
+    """A factory of live `ConsoleSession`s on the test world's map (keyword arguments as `ConsoleSession.open`,
+    and `config`)."""
     from app.console.session import ConsoleSession
 
     sessions = []
 
-    def make(**kwargs):
-        session = ConsoleSession.open(console_config, None, console_checkpoint, live=True, **kwargs)
+    def make(config=console_config, **kwargs):
+        session = ConsoleSession.open(config, None, console_checkpoint, live=True, **kwargs)
         sessions.append(session)
         return session
 

@@ -10,8 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from app.console.journal import JOURNAL_NAME, TRAJECTORY_NAME, read_journal
-from app.console.commands import Initialise, Play, Rerun, Seek, SetParams, SetSpeed, StepBack, StepForward
+from app.console.commands import Initialise, Play, Rerun, Reset, Seek, SetParams, SetSpeed, StepBack, StepForward
+from app.console.journal import (
+    JOURNAL_NAME,
+    TRAJECTORY_NAME,
+    SessionJournal,
+    read_journal,
+    read_journal_file,
+    resume_records,
+)
 from bevpf_core.evaluation.trajectory import read_csv
 from bevpf_core.localization.runner import CSV_COLUMNS
 
@@ -167,3 +174,163 @@ def test_a_live_session_resumes_around_its_last_estimate(make_live_session, cons
     assert np.hypot(*(start[:2] - last.pose_utm[:2])) < 3 * np.sqrt(max(np.trace(last.covariance[:2, :2]), 9.0))
     time.sleep(0.1)
     assert b.worker_alive
+
+
+# ------------------------------------------------------------------------------------------ compaction
+
+
+def _op(op, **fields):
+    return {"type": "op", "op": op, **fields}
+
+
+def _log_journal():
+    """A log session's records: an old log, a switch, a reset (the cut), and operations after it."""
+    return [
+        {"type": "session", "mode": "log", "seed": 0},
+        _op("load", log="/logs/a"), _op("params", values={"tau_s": 0.05}), _op("start", frame=0, kind="pose"),
+        _op("step", frame=1, estimate=[1.0, 2.0, 0.1]),
+        {"type": "command", "command": "OpenLog"}, _op("load", log="/logs/b"),
+        _op("params", values={"tau_s": 0.5}), _op("speed", factor=4.0), {"type": "marks", "marks": [1]},
+        _op("start", frame=3, kind="pose"), _op("step", frame=4, estimate=[5.0, 6.0, 0.2]),
+        {"type": "event", "text": "reset"}, _op("fresh", cursor=4),
+        {"type": "session", "mode": "log", "seed": 0, "resumed": True},
+        _op("cursor", frame=5), _op("start", frame=5, kind="pose"), _op("step", frame=6, estimate=[7.0, 8.0, 0.3]),
+        {"type": "command", "command": "StepForward"}, {"type": "marks", "marks": [1, 6]},
+    ]
+
+
+def test_a_log_journal_compacts_to_what_its_replay_reads():
+    records = _log_journal()
+    kept = resume_records(records)
+    # The log of the last load before the cut, the parameters and speed in effect there, the cut and all after it.
+    assert kept == [records[i] for i in (6, 7, 8, 13, 14, 15, 16, 17, 19)]
+    assert resume_records(kept) == kept  # compacting again changes nothing
+
+
+def test_a_live_journal_compacts_to_its_last_estimate_and_parameters():
+    steps = [_op("step", frame=i, estimate=[float(i), 0.0, 0.0]) for i in range(1, 200)]
+    records = [{"type": "session", "mode": "live"}, _op("load", log="live"), _op("params", values={"tau_s": 1.0}),
+               _op("start", frame=0, kind="pose", estimate=[0.0, 0.0, 0.0]), *steps,
+               _op("params", values={"tau_s": 0.25}), _op("step", frame=200, estimate=None)]
+    kept = resume_records(records)
+    assert kept == [records[0], records[1], steps[-1], records[-2]]
+    # A reset after the last estimate: nothing to re-initialise around.
+    reset = [*records, _op("live_reset")]
+    assert resume_records(reset) == [records[0], records[-2], reset[-1]]
+
+
+def test_a_journal_past_its_bound_is_compacted_and_the_full_one_kept(tmp_path):
+    journal = SessionJournal(tmp_path, max_bytes=4000, keep_rotated=2)
+    journal.write("session", mode="live")
+    journal.write("op", op="load", log="live")
+    written = []
+    for i in range(400):
+        journal.write("op", op="step", frame=i, estimate=[float(i), 1.0, 0.5], sigma=[0.1, 0.1, 0.01])
+        written.append(i)
+        assert (tmp_path / JOURNAL_NAME).stat().st_size < 4000 + 400  # past the bound by at most one record
+    journal.close()
+    records = read_journal(tmp_path)
+    assert [r["type"] for r in records[:3]] == ["session", "op", "op"]
+    assert [r.get("op") for r in records if r["type"] == "op"][:2] == ["load", "step"]
+    assert records[-1]["frame"] == 399  # every record after the last compaction is there
+    assert journal.compactions >= 10
+    rotated = journal.rotated()
+    assert [p.name for p in rotated] == [f"journal.{journal.compactions - 1}.jsonl", f"journal.{journal.compactions}.jsonl"]
+    # The kept files hold the full journal up to each compaction: the newest ends where the live one took over.
+    last_full = read_journal_file(rotated[-1])
+    compacted = next(r for r in records if r["type"] == "compacted")
+    assert compacted["rotated"] == rotated[-1].name and compacted["records"] == len(last_full)
+    steps = [r["frame"] for r in last_full if r.get("op") == "step"]
+    assert steps == sorted(steps) and records[2]["frame"] == steps[-1]
+
+
+def test_a_journal_that_cannot_shrink_is_not_rewritten_on_every_line(tmp_path):
+    journal = SessionJournal(tmp_path, max_bytes=2000, keep_rotated=None)
+    journal.write("session", mode="log")
+    journal.write("op", op="load", log="/logs/a")
+    for i in range(2000):  # a log session's replay needs every step since the load
+        journal.write("op", op="step", frame=i, estimate=[float(i), 0.0, 0.0])
+    journal.close()
+    assert len(read_journal(tmp_path)) >= 2000  # nothing a resume needs was dropped
+    assert journal.compactions <= 8  # the bound doubles with what cannot go: log2(2000 × 70 B / 2 kB) + 1
+    assert len(journal.rotated()) == journal.compactions
+
+
+def test_a_compaction_interrupted_by_a_crash_leaves_the_whole_journal(tmp_path):
+    journal = SessionJournal(tmp_path)
+    journal.write("session", mode="log")
+    journal.write("op", op="load", log="/logs/a")
+    journal.close()
+    before = (tmp_path / JOURNAL_NAME).read_bytes()
+    (tmp_path / (JOURNAL_NAME + ".compacting")).write_text('{"type": "session"}\n{"type": "op", "op"')
+    again = SessionJournal(tmp_path)  # the half-written compaction is dropped; the journal is as it was
+    again.close()
+    assert (tmp_path / JOURNAL_NAME).read_bytes() == before
+    assert not (tmp_path / (JOURNAL_NAME + ".compacting")).exists()
+
+
+def _with_journal_bound(config, max_bytes):
+    return config.model_copy(update={"server": config.server.model_copy(update={"journal_max_mb": max_bytes / 2**20})})
+
+
+def test_a_compacted_journal_resumes_a_log_session_identically(make_session, console_config, tmp_path):
+    """The operations of the first test under a 3 kB bound (compacted several times while they ran): the
+    restarted session reaches the same state, and the rotated files hold every command."""
+    config = _with_journal_bound(console_config, 3000)
+    journal = tmp_path / "journal"
+    a = make_session(config=config, journal_dir=journal)
+    run(a, Seek(frame=2))
+    run(a, Initialise(tuple(float(v) for v in a.snapshot().frame.gt_pose_utm)))
+    for _ in range(3):
+        run(a, StepForward())
+    run(a, Reset())  # a fresh state: what came before it is not needed to resume
+    run(a, Initialise(tuple(float(v) for v in a.snapshot().frame.gt_pose_utm)))
+    run(a, SetParams({"tau_s": 0.5, "num_particles": 48}))
+    for _ in range(4):
+        run(a, StepForward())
+    run(a, StepBack())
+    at_k = run(a, Rerun())
+    crash = tmp_path / "copy"
+    shutil.copytree(journal, crash)
+    later = run(a, StepForward())
+
+    rotated = sorted(crash.glob("journal.*.jsonl"))
+    assert rotated and (crash / JOURNAL_NAME).stat().st_size < 2 * 3000 + 2000
+    kept = read_journal(crash)
+    assert sum(r["type"] == "compacted" for r in kept) == 1
+    everything = [r for path in rotated for r in read_journal_file(path)] + kept
+    commands = [r["command"] for r in everything if r["type"] == "command"]
+    assert {"Seek", "Initialise", "StepForward", "Reset", "SetParams", "StepBack", "Rerun"} <= set(commands)
+
+    b = make_session(config=config, journal_dir=crash)
+    state = resumed(b)
+    assert "every estimate identical to the journal's" in state.resumed
+    assert_same_state(state, at_k)
+    assert_same_state(run(b, StepForward()), later)
+
+
+def test_a_compacted_live_journal_resumes_around_its_last_estimate(make_live_session, console_config, console_world,
+                                                                    tmp_path):
+    from bevpf_core.data import open_log
+
+    config = _with_journal_bound(console_config, 2000)
+    log = open_log(console_world / "bags" / "route_00")
+    journal = tmp_path / "journal"
+    a = make_live_session(config=config, journal_dir=journal)
+    feed_frame(a.assembler, log[0])
+    wait_until(lambda: a.snapshot().num_frames == 1, TIMEOUT_S, "a live frame")
+    run(a, SetParams({"tau_s": 0.25}))
+    run(a, Initialise(tuple(float(v) for v in log[0].gt_pose_utm)))
+    for i in range(1, 8):
+        feed_frame(a.assembler, log[i])
+        wait_until(lambda i=i: a.snapshot().frame_index == i, TIMEOUT_S, f"live frame {i}")
+    last = a.snapshot().result
+    a.close()
+    assert sorted(journal.glob("journal.*.jsonl"))  # compacted at least once
+    ops = [r for r in read_journal(journal) if r["type"] == "op"]
+    assert len(ops) < 8  # a live journal compacts to a few operations
+
+    b = make_live_session(config=config, journal_dir=journal)
+    state = resumed(b)
+    assert state.params.tau_s == 0.25 and "re-initialises around the last estimate" in state.resumed
+    assert f"({last.pose_utm[0]:.2f}, {last.pose_utm[1]:.2f}," in state.resumed
