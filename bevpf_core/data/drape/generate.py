@@ -30,7 +30,6 @@ from __future__ import annotations
 import hashlib
 import multiprocessing
 import os
-import shutil
 import tempfile
 import warnings
 from collections.abc import Iterator
@@ -61,13 +60,13 @@ from bevpf_core.data.drape.routes import (
     plan_routes,
 )
 from bevpf_core.data.frame import Frame, GpsFix
+from bevpf_core.data.world.generate import frame_index, prepare_out_dir, render_frame
 from bevpf_core.data.world.presets import (
     CameraConfig,
     DriveConfig,
     GpsConfig,
     OdometryConfig,
 )
-from bevpf_core.data.world.generate import frame_index, render_frame
 from bevpf_core.data.world.raster import stream_rng
 from bevpf_core.data.world.render import Camera, single_threaded
 from bevpf_core.data.world.sensors import simulate_gps, simulate_odometry
@@ -462,18 +461,6 @@ class DrapeResult:
     margin_m: float
 
 
-def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
-    if out_dir.exists() and not out_dir.is_dir():
-        raise FileExistsError(f"{out_dir} exists and is not a folder")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    present = [name for name in _OUTPUTS if (out_dir / name).exists()]
-    if present and not overwrite:
-        raise FileExistsError(f"{out_dir} already holds a dataset ({', '.join(present)}); pass --overwrite")
-    for name in present:
-        target = out_dir / name
-        shutil.rmtree(target) if target.is_dir() else target.unlink()
-
-
 def _depth_colour(depth: np.ndarray, max_m: float) -> np.ndarray:
     d = np.clip(depth / max_m, 0.0, 1.0)
     rgb = cv2.applyColorMap((255 * (1.0 - d)).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
@@ -663,7 +650,7 @@ def drape_world(
         sensors.append((odom, errors, drift, fixes, cov))
     steps.update()
 
-    _prepare_out_dir(out_dir, overwrite)
+    prepare_out_dir(out_dir, _OUTPUTS, overwrite, what="a dataset", how_to_overwrite="pass --overwrite")
     geomap.save(out_dir / MAP_NAME) if not geomap.full_raster()[1].all() else _save_rgb(geomap, out_dir / MAP_NAME)
     (out_dir / BAGS_DIR).mkdir()
     dataset_name = name or map_path.stem

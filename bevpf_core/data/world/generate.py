@@ -57,6 +57,7 @@ __all__ = [
     "frame_digest",
     "generate_world",
     "load_world_record",
+    "prepare_out_dir",
     "route_sensors",
     "world_dataset",
 ]
@@ -424,13 +425,21 @@ def _clean(matrix: np.ndarray) -> list[list[float]]:
     return (np.round(matrix, 12) + 0.0).tolist()
 
 
-def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+def prepare_out_dir(out_dir: Path, outputs: Sequence[str], overwrite: bool, *, what: str = "a world",
+                    how_to_overwrite: str = "pass overwrite=True") -> None:
+    """Make `out_dir` (a folder) ready for a generator's `outputs` (names in it): created if missing,
+    and the outputs there already removed when `overwrite`.
+
+    Raises:
+        FileExistsError: `out_dir` is a file, or holds some of `outputs` and not `overwrite` (the message
+            says it holds `what` and `how_to_overwrite`).
+    """
     if out_dir.exists() and not out_dir.is_dir():
         raise FileExistsError(f"{out_dir} exists and is not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)
-    present = [name for name in _OUTPUTS if (out_dir / name).exists()]
+    present = [name for name in outputs if (out_dir / name).exists()]
     if present and not overwrite:
-        raise FileExistsError(f"{out_dir} already holds a world ({', '.join(present)}); pass overwrite=True")
+        raise FileExistsError(f"{out_dir} already holds {what} ({', '.join(present)}); {how_to_overwrite}")
     for name in present:
         target = out_dir / name
         shutil.rmtree(target) if target.is_dir() else target.unlink()
@@ -474,7 +483,7 @@ def generate_world(
     out_dir = Path(out_dir)
     if routes is not None and (isinstance(routes, str) or not routes):
         raise ValueError(f"routes: expected a non-empty list of route names (e.g. ['route_06']), got {routes!r}")
-    _prepare_out_dir(out_dir, overwrite)
+    prepare_out_dir(out_dir, _OUTPUTS, overwrite)
     steps = tqdm(total=5, desc="world", unit="step", disable=not progress)
 
     steps.set_postfix_str("terrain, trails, cover")
