@@ -124,10 +124,11 @@ def resolve_config(
     model_path: Path | None = None,
 ):
     """The `BevpfConfig` of the command line (see the epilog)."""
-    from app.commands.run import INFERENCE_MODEL_KEYS, default_map, resolve_filter
+    from app.commands.run import default_map, resolve_filter
     from app.paths import config_dir, config_file
     from bevpf_core.config import BevpfConfig, ConfigError, MapConfig, SourceConfig, apply_overrides
     from bevpf_core.config.loader import load_section
+    from bevpf_core.localization.runner import check_model_overrides
 
     if isinstance(source, SourceConfig):
         source_config = source
@@ -139,11 +140,7 @@ def resolve_config(
         source_config = load_section(path, SourceConfig)
     config = BevpfConfig(filter=resolve_filter(filter_name, model_path), map=load_section(config_file("map"), MapConfig),
                          source=source_config)
-    for item in overrides:
-        key = item.partition("=")[0].strip()
-        if key.startswith("model.") and key.removeprefix("model.") not in INFERENCE_MODEL_KEYS:
-            raise ConfigError(f"--set {item!r}: the architecture comes from the checkpoint; only "
-                              + ", ".join(f"model.{k}" for k in INFERENCE_MODEL_KEYS) + " may be set")
+    check_model_overrides(overrides)
     if map_path is None and not any(o.strip().startswith("map.path=") for o in overrides):
         if log is None:
             raise ValueError("--map is required with --live (or leave out --map, --model and --log for the demo)")

@@ -7,6 +7,7 @@ import argparse
 import shlex
 from pathlib import Path
 
+from app.commands.method_settings import METHOD_CONFIG, add_method_config_argument, load_method_settings
 from app.commands.run import CACHE_POLICIES, METHODS
 
 NAME = "eval"
@@ -54,8 +55,6 @@ Examples:
 """
 
 DEFAULT_METHODS = ("bevpf", "retrieval", "dead_reckoning", "gps")
-METHOD_CONFIG = "default"
-"""The per-method settings file read without --method-config: configs/methods/default.yaml."""
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -85,8 +84,7 @@ def register(parser: argparse.ArgumentParser) -> None:
         add("--filter", default=None, metavar="CFG",
             help="filter config: a name in configs/filter/ or a YAML file (default: the paper's "
                  "defaults with the checkpoint's own settings)"),
-        add("--method-config", default=METHOD_CONFIG, metavar="CFG",
-            help="per-method settings: a name in configs/methods/ or a YAML file (default: %(default)s)"),
+        add_method_config_argument(parser),
         add("--method-set", dest="method_sets", action="append", default=[], metavar="METHOD:KEY=VALUE",
             help="one method's own setting over --method-config's, e.g. retrieval:filter.tau_s=0.3 (repeatable)"),
         add("--threads", type=int, default=None, metavar="N",
@@ -178,18 +176,12 @@ def resolve_method_overrides(args: argparse.Namespace) -> dict[str, tuple[str, .
         ConfigError: no such file, a file that does not validate (`MethodSettings`), an item not
             METHOD:KEY=VALUE or of a method that is not evaluated, or a setting the config refuses.
     """
-    from app.paths import config_dir, config_file
     from bevpf_core.config import ConfigError
-    from bevpf_core.config.loader import load_section
-    from bevpf_core.localization.evaluate import MethodSettings, check_method_overrides
+    from bevpf_core.localization.evaluate import check_method_overrides
 
-    path = config_file("methods", args.method_config)
-    if not path.is_file():
-        known = sorted(p.stem for p in (config_dir() / "methods").glob("*.yaml"))
-        raise ConfigError(f"--method-config {args.method_config!r}: not found ({path}); known: "
-                          f"{', '.join(known) or 'none'}")
+    _, in_file = load_method_settings(args.method_config)
     settings = {method: {item.partition("=")[0].strip(): item for item in items}
-                for method, items in load_section(path, MethodSettings).overrides().items() if method in args.methods}
+                for method, items in in_file.items() if method in args.methods}
     for given in args.method_sets:
         method, sep, item = given.partition(":")
         method = method.strip()

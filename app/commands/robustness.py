@@ -10,6 +10,8 @@ import shlex
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from app.commands.method_settings import METHOD_CONFIG, add_method_config_argument, apply_method_settings
+
 if TYPE_CHECKING:
     from bevpf_core.config.schema import BevpfConfig
     from bevpf_core.localization.global_init import GlobalInitConfig
@@ -52,8 +54,10 @@ experiments, global_init.* (yaw_bins, search_stride, top_k, nms_radius_m, refine
 num_particles, sigma_xy_m, sigma_yaw_rad, mode_temperature, tile_px, overlap_px) and recovery.*
 (warmup_frames, baseline_rate, score_drop_z, min_score_drop, min_score_std, min_ess_frac,
 max_spread_m, patience_frames, cooldown_frames, action global|spread, reinject_frac, search_radius_m,
-search_frames, spread_sigma_xy_m, spread_sigma_yaw_rad). --frames sets the K of global-init (a list) and
-recovery.search_frames of kidnap (one value).
+search_frames, spread_sigma_xy_m, spread_sigma_yaw_rad). Then the bevpf method's own settings, as
+`bevpf eval` gives them to its bevpf runs: configs/methods/default.yaml (or --method-config), under
+--set (a --set key wins over theirs); the settings applied are printed. --frames sets the K
+of global-init (a list) and recovery.search_frames of kidnap (one value).
 
 Writes to OUT: global_init.json/.md/.png or kidnap.json/.md/.png (trials, the table per split, error
 against frame), search_bench.json/.md, or health.json/.md, and prints the table.
@@ -72,6 +76,8 @@ Examples:
 """
 
 EXPERIMENTS = ("global-init", "kidnap", "health")
+METHOD = "bevpf"
+"""The method every experiment runs (`RobustnessWorld.stepper`): its own settings of --method-config apply."""
 SPLITS = ("seen_test", "unseen_test")
 
 
@@ -131,6 +137,7 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "defaults with the checkpoint's own settings)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. filter.tau_s=0.05 or recovery.reinject_frac=0.7 (repeatable)")
+    add_method_config_argument(parser)
     parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the filter and the kidnap directions (default: 0)")
     parser.add_argument("--threads", type=int, default=None, metavar="N", help="torch CPU threads (default: torch's choice)")
@@ -145,6 +152,8 @@ def _command_line(args: argparse.Namespace) -> str:
         parts += ["--filter", args.filter]
     for item in args.overrides:
         parts += ["--set", item]
+    if args.method_config != METHOD_CONFIG:
+        parts += ["--method-config", args.method_config]
     if args.splits is not None:
         parts += ["--splits", ",".join(args.splits)]
     if args.routes:
@@ -210,6 +219,9 @@ def run(args: argparse.Namespace) -> int:
     map_path = dataset.map_path(dataset.recordings[0].map)  # each route runs on its own map (RobustnessWorld)
     config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=args.overrides,
                                                filter=args.filter, model=args.model))
+    config, method_items, method_path = apply_method_settings(config, METHOD, args.method_config, args.overrides)
+    if method_items:
+        print(f"{METHOD}'s own settings ({method_path}): {', '.join(method_items)}")
     search, recovery = config.global_init, config.recovery
     if args.experiment == "kidnap" and args.frames is not None:
         recovery = recovery.model_copy(update={"search_frames": args.frames[0]})

@@ -6,6 +6,8 @@ import argparse
 import math
 from pathlib import Path
 
+from app.commands.method_settings import add_method_config_argument, apply_method_settings
+
 NAME = "run"
 HELP = "Localize a recorded log on an aerial orthophoto (BEV-Patch-PF or a baseline); write the trajectory."
 
@@ -28,9 +30,12 @@ particles from a global search (bevpf only; encodes the whole map's features onc
 
 Config: the filter settings the checkpoint carries (its learned tau_s) over configs/filter/default.yaml,
 or configs/filter/<--filter>.yaml when given; configs/map/default.yaml, the source config (--source), then
---set overrides (section.key=VALUE, YAML values), e.g. --set filter.num_particles=512. The network's
-architecture is the checkpoint's; only model.score_normalization and model.score_memory_budget_mib
-may be overridden. --map defaults to the map named in the log's sidecar (<log>.yaml).
+--set overrides (section.key=VALUE, YAML values), e.g. --set filter.num_particles=512. Then the method's
+own settings, as `bevpf eval` gives them to its runs: configs/methods/default.yaml (or --method-config),
+e.g. the retrieval filter's own tau_s, under --set (a --set key wins over theirs); the settings
+applied are printed. The network's architecture is the checkpoint's; only
+model.score_normalization and model.score_memory_budget_mib may be overridden. --map defaults to the
+map named in the log's sidecar (<log>.yaml).
 
 Writes to OUT: trajectory.csv (written as it runs: t, x, y, theta in UTM, covariance, ess, alpha,
 sigma2, crop_x, crop_y), config.yaml (the resolved config), run.yaml (these arguments),
@@ -42,7 +47,6 @@ Examples:
   bevpf run --log run1/ --map ortho.tif --method dead_reckoning --init 603061.1,4478917.6,-2.12 --out runs/dr
 """
 
-INFERENCE_MODEL_KEYS = ("score_normalization", "score_memory_budget_mib")
 # The library's `runner.METHODS` and `feature_cache.CACHE_POLICIES`, spelt out so that building the CLI
 # parser imports no torch (tests/app/test_cli_run.py checks they agree).
 METHODS = ("bevpf", "dead_reckoning", "retrieval", "gps")
@@ -72,6 +76,7 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="source config: a name in configs/sources/ or a YAML file (default: %(default)s)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. filter.tau_s=0.5 (repeatable)")
+    add_method_config_argument(parser)
     parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N", help="device (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the filter's random generator (default: 0)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
@@ -151,6 +156,7 @@ def resolve_config(args: argparse.Namespace):
     from app.paths import config_dir, config_file
     from bevpf_core.config import BevpfConfig, ConfigError, MapConfig, SourceConfig, apply_overrides
     from bevpf_core.config.loader import load_section
+    from bevpf_core.localization.runner import check_model_overrides
 
     source_path = config_file("sources", args.source)
     if not source_path.is_file():
@@ -161,13 +167,7 @@ def resolve_config(args: argparse.Namespace):
         map=load_section(config_file("map"), MapConfig),
         source=load_section(source_path, SourceConfig),
     )
-    for item in args.overrides:
-        key = item.partition("=")[0].strip()
-        if key.startswith("model.") and key.removeprefix("model.") not in INFERENCE_MODEL_KEYS:
-            raise ConfigError(
-                f"--set {item!r}: the architecture comes from the checkpoint; only "
-                + ", ".join(f"model.{k}" for k in INFERENCE_MODEL_KEYS) + " may be set"
-            )
+    check_model_overrides(args.overrides)
     map_path = args.map if args.map is not None else None
     if map_path is None and not any(o.strip().startswith("map.path=") for o in args.overrides):
         map_path = default_map(args.log)
@@ -198,7 +198,10 @@ def run(args: argparse.Namespace) -> int:
         args.model = default_model(log=args.log)
     if args.model is not None and not args.model.is_file():
         raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
-    config = resolve_config(args)
+    config, method_items, method_path = apply_method_settings(resolve_config(args), args.method,
+                                                              args.method_config, args.overrides)
+    if method_items:
+        print(f"{args.method}'s own settings ({method_path}): {', '.join(method_items)}")
     spec = RunSpec(
         log_path=args.log,
         model_path=args.model,

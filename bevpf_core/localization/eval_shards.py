@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from bevpf_core.config.schema import BevpfConfig
-from bevpf_core.localization.runner import RunSpec
+from bevpf_core.localization.runner import INFERENCE_MODEL_KEYS, RunSpec
 
 __all__ = [
     "EVAL_RUN_NAME",
@@ -46,7 +46,6 @@ SHARDS_DIR_NAME = "shards"
 """The folder of an evaluation where finished shards leave their markers."""
 FINGERPRINT_SECTIONS = ("filter", "map", "source", "model", "global_init", "recovery")
 """The config sections a run's output depends on (of `model` only the inference settings)."""
-INFERENCE_MODEL_KEYS = ("score_normalization", "score_memory_budget_mib")
 IDENTITY_KEYS = ("spec", "config", "targets", "model_sha256")
 """What a shard marker records of its evaluation; the markers of one evaluation agree on all of it."""
 

@@ -59,7 +59,6 @@ from bevpf_core.evaluation.metrics import ate
 from bevpf_core.evaluation.trajectory import Trajectory, read_csv
 from bevpf_core.localization.eval_shards import (
     EVAL_RUN_NAME,
-    INFERENCE_MODEL_KEYS,
     SHARDS_DIR_NAME,
     MergeError,
     Shard,
@@ -80,7 +79,7 @@ from bevpf_core.localization.eval_statistics import (
     aggregate_splits,
     evaluate_targets,
 )
-from bevpf_core.localization.runner import METHODS, RunSpec
+from bevpf_core.localization.runner import INFERENCE_MODEL_KEYS, METHODS, RunSpec
 
 __all__ = [
     "DETERMINISTIC_METHODS",

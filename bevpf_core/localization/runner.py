@@ -25,7 +25,7 @@ import json
 import math
 import statistics
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -33,6 +33,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from bevpf_core.config.loader import ConfigError
 from bevpf_core.config.schema import BevpfConfig
 from bevpf_core.data.frame import Frame, Log
 from bevpf_core.filter.particle_filter import ParticleFilter, StepInfo
@@ -59,6 +60,7 @@ __all__ = [
     "StepperCheckpoint",
     "TrajectoryCsvWriter",
     "build_localizer",
+    "check_model_overrides",
     "load_network",
     "localize",
     "parse_init",
@@ -563,6 +565,25 @@ def _open_map(config: BevpfConfig, log: Log) -> GeoMap:
 
 INFERENCE_MODEL_KEYS = ("score_normalization", "score_memory_budget_mib")
 """The keys of the config's model section that apply to a loaded network: the rest is its checkpoint's."""
+
+
+def check_model_overrides(overrides: Sequence[str]) -> None:
+    """Refuse `--set` overrides of the network's architecture before they are silently lost.
+
+    A loaded network keeps its checkpoint's architecture (`with_inference_settings`): of the config's
+    model section only `INFERENCE_MODEL_KEYS` take effect, so any other ``model.*`` key is an error.
+
+    Args:
+        overrides: ``KEY=VALUE`` items, as given to `--set`.
+
+    Raises:
+        ConfigError: an item of a ``model.*`` key outside `INFERENCE_MODEL_KEYS` (the item named).
+    """
+    for item in overrides:
+        key = item.partition("=")[0].strip()
+        if key.startswith("model.") and key.removeprefix("model.") not in INFERENCE_MODEL_KEYS:
+            raise ConfigError(f"--set {item!r}: the architecture comes from the checkpoint; only "
+                              + ", ".join(f"model.{k}" for k in INFERENCE_MODEL_KEYS) + " may be set")
 
 
 def with_inference_settings(net: Any, config: BevpfConfig) -> BevpfConfig:

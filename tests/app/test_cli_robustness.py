@@ -201,3 +201,47 @@ def test_the_network_runs_with_the_configs_inference_settings(checkpoint):
     assert net.config.bev_cells == stored.bev_cells and resolved.model == net.config and not net.training
     with pytest.raises(FileNotFoundError, match="no such checkpoint"):
         load_network(checkpoint.with_name("none.pt"), config)
+
+
+class _Stop(ValueError):
+    """Raised in place of loading the network: the config the experiments would run with is known."""
+
+
+def test_the_experiments_run_with_bevpfs_own_settings(world, checkpoint, tmp_path, capsys, monkeypatch):
+    """`--method-config` (configs/methods/default.yaml unless given): the bevpf method's own settings go
+    over the config, as `bevpf eval` gives them to its bevpf runs, and under this command's --set."""
+    from bevpf_core.localization import runner
+
+    configs = []
+
+    def stop(model_path, config, device="cpu"):
+        configs.append(config)
+        raise _Stop("stopped before the network")
+
+    monkeypatch.setattr(runner, "load_network", stop)
+    own = tmp_path / "own.yaml"
+    own.write_text("bevpf: {filter.tau_s: 0.7, global_init.yaw_bins: 8}\nretrieval: {filter.tau_s: 9.0}\n")
+    args = ["robustness", "kidnap", "--manifest", str(world / "dataset.yaml"), "--model", str(checkpoint),
+            "--splits", "train", "--set", "filter.num_particles=32", "--out", str(tmp_path / "x")]
+    assert cli.main(args) == 2
+    captured = capsys.readouterr()
+    assert "stopped before the network" in captured.err and "own settings" not in captured.out  # none for bevpf
+    assert cli.main([*args, "--method-config", str(own)]) == 2
+    assert f"bevpf's own settings ({own}): filter.tau_s=0.7, global_init.yaw_bins=8" in capsys.readouterr().out
+    shipped, custom = configs
+    assert (custom.filter.tau_s, custom.global_init.yaw_bins, custom.filter.num_particles) == (0.7, 8, 32)
+    assert custom.filter.tau_s != shipped.filter.tau_s and shipped.global_init.yaw_bins != 8
+    # A --set of the same key is what the operator asked of this run, and wins.
+    assert cli.main([*args, "--method-config", str(own), "--set", "filter.tau_s=0.3"]) == 2
+    assert f"bevpf's own settings ({own}): global_init.yaw_bins=8" in capsys.readouterr().out
+    assert (configs[-1].filter.tau_s, configs[-1].global_init.yaw_bins) == (0.3, 8)
+
+
+def test_a_bad_method_config_is_named(world, checkpoint, tmp_path, capsys):
+    args = ["robustness", "kidnap", "--manifest", str(world / "dataset.yaml"), "--model", str(checkpoint),
+            "--out", str(tmp_path / "x")]
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("bevpf: {map.path: other.tif}\n")
+    assert cli.main([*args, "--method-config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"bevpf robustness: error: --method-config {bad}: ") and "a method's own setting" in err

@@ -8,13 +8,13 @@ import torch
 import yaml
 
 from app import cli
-from tests.worlds import small_world
 from app.commands import run as run_command
 from bevpf_core.config.schema import BevpfConfig
 from bevpf_core.data.rosbag_reader import BagLog
 from bevpf_core.evaluation.trajectory import Trajectory, read_csv, write_csv
 from bevpf_core.localization.feature_cache import CACHE_POLICIES
 from bevpf_core.localization.runner import CSV_COLUMNS, METHODS
+from tests.worlds import small_world
 
 FRAMES = 6
 
@@ -133,3 +133,44 @@ def test_argument_errors_are_one_line_and_name_the_argument(world, lite_checkpoi
 def test_the_command_spells_the_library_choices():
     assert run_command.METHODS == METHODS
     assert run_command.CACHE_POLICIES == CACHE_POLICIES
+
+
+def test_run_gives_the_method_its_own_settings_as_bevpf_eval_does(world, lite_checkpoint, tmp_path, capsys):
+    """`--method-config` (configs/methods/default.yaml unless given) goes over the config, as in `bevpf
+    eval`: `bevpf run --method retrieval` runs with the retrieval filter's own τ_s, unless --set says."""
+    from app.paths import config_file
+
+    shipped = yaml.safe_load(config_file("methods").read_text())["retrieval"]["filter.tau_s"]
+    base = ["run", "--log", str(world / "bags" / "route_00"), "--model", str(lite_checkpoint), "--method", "retrieval",
+            "--frames", "0:2", "--set", "filter.num_particles=16", "--no-plot", "--quiet"]
+
+    def tau_s(out) -> float:
+        return yaml.safe_load((out / "config.yaml").read_text())["filter"]["tau_s"]
+
+    assert cli.main([*base, "--out", str(tmp_path / "shipped")]) == 0
+    assert tau_s(tmp_path / "shipped") == shipped
+    assert f"retrieval's own settings ({config_file('methods')}): filter.tau_s={shipped}" in capsys.readouterr().out
+    own = tmp_path / "own.yaml"
+    own.write_text("retrieval: {filter.tau_s: 0.7}\nbevpf: {filter.tau_s: 9.0}\n")
+    assert cli.main([*base, "--method-config", str(own), "--out", str(tmp_path / "own")]) == 0
+    assert tau_s(tmp_path / "own") == 0.7  # the retrieval entry only
+    assert f"retrieval's own settings ({own}): filter.tau_s=0.7" in capsys.readouterr().out
+    # One method runs: a --set of the same key is what the operator asked of it, and wins.
+    assert cli.main([*base, "--set", "filter.tau_s=0.3", "--out", str(tmp_path / "told")]) == 0
+    assert tau_s(tmp_path / "told") == 0.3 and "own settings" not in capsys.readouterr().out
+
+
+def test_method_config_errors_name_the_file_or_the_key(world, lite_checkpoint, tmp_path, capsys):
+    bag = str(world / "bags" / "route_00")
+
+    def error(*args: str) -> str:
+        return _one_line_error(capsys, ["run", "--log", bag, "--model", str(lite_checkpoint), *args,
+                                        "--out", str(tmp_path / "out")])
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("retrieval: {filter.tau_ss: 1.0}\n")
+    line = error("--method", "retrieval", "--method-config", str(bad))
+    assert line.startswith(f"bevpf run: error: --method-config {bad}: ") and "unknown key 'filter.tau_ss'" in line
+    line = error("--method-config", "fast")
+    assert "--method-config 'fast': not found" in line and "known: default" in line
+    assert not (tmp_path / "out").exists()
