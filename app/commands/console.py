@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from app.commands.method_settings import add_method_config_argument, apply_method_settings
+
 if TYPE_CHECKING:
     from bevpf_core.config import SourceConfig
 
@@ -50,7 +52,8 @@ JSON-lines journal of commands, events and filter operations, flushed per line; 
 on a folder holding a journal resumes from it (replaying its operations: the same estimates).
 
 Config: the checkpoint's filter settings over configs/filter/default.yaml (or --filter), configs/map/default.yaml,
-the source config (--source, or the dataset's), then --set overrides (section.key=VALUE, YAML values).
+the source config (--source, or the dataset's), then --set overrides (section.key=VALUE, YAML values);
+the method's own settings (configs/methods/default.yaml or --method-config, as bevpf run) under --set.
 --map defaults to the map named in the log's sidecar. Other logs of the same map can be opened from
 the page or with POST /api/log: those under --data-root (default: the folder holding --log, or the
 dataset's folder).
@@ -90,6 +93,7 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="override a config value, e.g. filter.num_particles=512 (repeatable)")
     parser.add_argument("--method", choices=("bevpf", "retrieval"), default="bevpf",
                         help="observation model (default: %(default)s)")
+    add_method_config_argument(parser)
     parser.add_argument("--device", default="cpu", metavar="cpu|cuda|cuda:N|auto",
                         help="device; auto: cuda where available, else cpu (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the filter's random generator (default: 0)")
@@ -233,6 +237,9 @@ def run(args: argparse.Namespace) -> int:
         if not data_root.is_dir():
             raise FileNotFoundError(f"--data-root {data_root}: no such folder")
     config = resolve_config(log, map_path, source, args.filter, overrides, args.model)
+    config, method_items, method_path = apply_method_settings(config, args.method, args.method_config, overrides)
+    if method_items:
+        print(f"bevpf console: {args.method}'s own settings ({method_path}): {', '.join(method_items)}")
     max_map_views = config.server.max_map_views if args.max_map_views is None else args.max_map_views
     max_stream_clients = config.server.max_stream_clients if args.max_stream_clients is None \
         else args.max_stream_clients

@@ -327,6 +327,33 @@ def test_console_command_arguments_are_checked(console_world, capsys):
     assert "--port 0" in capsys.readouterr().err
 
 
+def test_the_console_gives_the_method_its_own_settings(console_world, console_checkpoint, monkeypatch, capsys):
+    """`bevpf console --method retrieval`: the retrieval filter's own τ_s of configs/methods/default.yaml,
+    as `bevpf run` and `bevpf eval` give it; a --set of the same key wins."""
+    import yaml
+
+    from app import cli
+    from app.console.session import ConsoleSession
+    from app.paths import config_file
+
+    configs = []
+
+    def stop(config, *args, **kwargs):
+        configs.append(config)
+        raise RuntimeError("stopped before the session")
+
+    monkeypatch.setattr(ConsoleSession, "open", stop)
+    base = ["console", "--log", str(console_world / "bags" / "route_00"), "--model", str(console_checkpoint),
+            "--no-journal", "--port", str(_free_port())]
+    shipped = yaml.safe_load(config_file("methods").read_text())["retrieval"]["filter.tau_s"]
+    for extra in (["--method", "retrieval"], ["--method", "retrieval", "--set", "filter.tau_s=0.4"], []):
+        with pytest.raises(RuntimeError, match="stopped before the session"):
+            cli.main([*base, *extra])
+    retrieval, told, bevpf = (c.filter.tau_s for c in configs)
+    assert (retrieval, told) == (shipped, 0.4) and bevpf != shipped
+    assert f"retrieval's own settings ({config_file('methods')}): filter.tau_s={shipped}" in capsys.readouterr().out
+
+
 def _free_port() -> int:
     import socket
 
