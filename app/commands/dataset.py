@@ -58,9 +58,10 @@ def _splits(args: argparse.Namespace) -> dict[str, list[Path]]:
 
 
 def run_init(args: argparse.Namespace) -> int:
+    from bevpf_core.data.dataset import manifest_file
     from bevpf_core.data.dataset_init import init_dataset
 
-    out = args.out if args.out.suffix in (".yaml", ".yml") else args.out / "dataset.yaml"
+    out = manifest_file(args.out)
     spec = init_dataset(
         out,
         map_path=args.map,

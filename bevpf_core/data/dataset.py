@@ -48,12 +48,13 @@ __all__ = [
     "frames_on_map",
     "ground_truth_reason",
     "load_dataset",
+    "manifest_file",
     "parse_frame_range",
     "problems",
 ]
 
 DATASET_NAME = "dataset.yaml"
-"""The manifest's file name; a folder given for a dataset means `<folder>/dataset.yaml`."""
+"""The manifest's file name; a folder given for a dataset means `<folder>/dataset.yaml` (`manifest_file`)."""
 FORMAT_VERSION = 1
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$"
 """Recording names, map keys and dataset names: they name folders (`runs/<recording>/…`), so no `/`."""
@@ -499,11 +500,30 @@ def problems(dataset: Dataset) -> list[str]:
     return out
 
 
+def manifest_file(path: Path | str) -> Path:
+    """The manifest file a dataset path names: the `dataset.yaml` itself, or the one in a folder.
+
+    One rule for reading a dataset (`load_dataset`) and for writing one (`init_dataset`): a name ending
+    in `.yaml` or `.yml` is the manifest; anything else, or an existing folder, is the folder holding
+    `dataset.yaml`. The rule goes by the name, so a folder that does not exist yet can be written to.
+
+    Args:
+        path: a manifest file or the folder holding it.
+
+    Returns:
+        `path` for a `.yaml`/`.yml` name that is not an existing folder, else `path / DATASET_NAME`.
+    """
+    path = Path(path)
+    if path.is_dir() or path.suffix not in (".yaml", ".yml"):
+        return path / DATASET_NAME
+    return path
+
+
 def load_dataset(path: Path | str, *, check_files: bool = True) -> Dataset:
     """Read and validate a `dataset.yaml` (or the one in a folder): schema, names, map keys, files.
 
     Args:
-        path: the manifest or its folder.
+        path: the manifest or its folder (`manifest_file`).
         check_files: raise on any of `problems` (missing files, unknown map keys, duplicate names);
             False: return the parsed manifest anyway (a checker reports them one by one).
 
@@ -511,9 +531,10 @@ def load_dataset(path: Path | str, *, check_files: bool = True) -> Dataset:
         DatasetError: no manifest there, invalid YAML or schema, or (with `check_files`) any of
             `problems` (all of them in one message, one per line).
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / DATASET_NAME
+    given, path = Path(path), manifest_file(path)
+    if given.is_file() and path != given:
+        raise DatasetError(f"{given}: a dataset is a manifest named *.yaml or *.yml, or the folder holding "
+                           f"{DATASET_NAME}")
     if not path.is_file():
         hint = ""
         if (path.parent / "manifest.yaml").is_file():

@@ -28,12 +28,12 @@ from pathlib import Path
 from bevpf_core.config.schema import SourceConfig
 from bevpf_core.data.bag_files import read_sidecar
 from bevpf_core.data.dataset import (
-    DATASET_NAME,
     Dataset,
     DatasetError,
     DatasetSpec,
     MapSpec,
     RecordingSpec,
+    manifest_file,
     problems,
 )
 
@@ -197,8 +197,8 @@ def init_dataset(
     """Build a dataset manifest and write it to `out`.
 
     Args:
-        out: the manifest to write (a folder means `<folder>/dataset.yaml`); recording and map paths
-            are written relative to its folder.
+        out: the manifest to write (a folder means `<folder>/dataset.yaml`, as in `manifest_file`);
+            recording and map paths are written relative to its folder.
         map_path: the orthophoto (GeoTIFF in any CRS) every recording drives on.
         source: the source config of every recording: a name in `sources_dir` or a YAML file
             (written relative to the manifest).
@@ -224,9 +224,7 @@ def init_dataset(
             without recordings, a source config that does not validate.
         DatasetError: the manifest would not validate (the message names the field).
     """
-    out = Path(out)
-    if out.is_dir() or out.suffix not in (".yaml", ".yml"):
-        out = out / DATASET_NAME
+    out = manifest_file(out)
     if out.exists() and not force:
         raise FileExistsError(f"{out}: a dataset manifest is already there; overwrite it with force (--force)")
     map_path = Path(map_path)

@@ -30,7 +30,7 @@ from bevpf_core.config.schema import SourceConfig, TopicsConfig
 from bevpf_core.data import messages as rosmsg
 from bevpf_core.data.frame import Frame
 from bevpf_core.data.interpolation import interpolate_se2, match_nearest
-from bevpf_core.geometry.se2_np import wrap_angle
+from bevpf_core.geometry.se2_np import wrap_angle, yaw_from_quaternion
 
 __all__ = [
     "TARTANDRIVE_IMAGE_HW",
@@ -159,12 +159,6 @@ def _columns(names: list[str] | None, data: np.ndarray, wanted: tuple[str, ...])
     if names is None or not set(wanted) <= set(names):
         return None
     return data[:, [names.index(w) for w in wanted]]
-
-
-def _yaw_of(quat_xyzw: np.ndarray) -> np.ndarray:
-    q = np.asarray(quat_xyzw, dtype=np.float64)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return wrap_angle(np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
 
 
 def _se3_rows_to_matrices(rows: np.ndarray, where: Path) -> np.ndarray:
@@ -451,7 +445,7 @@ class TartanDriveSceneLog(_FileLog):
                 poses = se2_cols.copy()
             elif se3_cols is not None:
                 poses = tartandrive_to_utm(
-                    np.stack([se3_cols[:, 0], se3_cols[:, 1], _yaw_of(se3_cols[:, 2:6])], axis=-1)
+                    np.stack([se3_cols[:, 0], se3_cols[:, 1], yaw_from_quaternion(*se3_cols[:, 2:6].T)], axis=-1)
                 )
             else:
                 raise TartanDriveError(
@@ -571,7 +565,7 @@ def _read_odometry_folder(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     stamps = _read_timestamps(folder / "timestamps.txt")
     if len(stamps) != len(rows):
         raise TartanDriveError(f"{folder}: {len(rows)} rows in {path.name} but {len(stamps)} stamps in timestamps.txt")
-    return stamps, np.stack([rows[:, 0], rows[:, 1], _yaw_of(rows[:, 3:7])], axis=-1)
+    return stamps, np.stack([rows[:, 0], rows[:, 1], yaw_from_quaternion(*rows[:, 3:7].T)], axis=-1)
 
 
 class TartanDriveKittiLog(_FileLog):

@@ -17,7 +17,6 @@ from bevpf_core.evaluation.trajectory import (
     read_tum,
     write_csv,
     write_tum,
-    yaw_from_quaternion,
 )
 
 __all__ = [
@@ -36,5 +35,4 @@ __all__ = [
     "read_tum",
     "write_csv",
     "write_tum",
-    "yaw_from_quaternion",
 ]

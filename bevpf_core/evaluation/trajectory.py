@@ -23,25 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bevpf_core.geometry.se2_np import wrap_angle
+from bevpf_core.geometry.se2_np import wrap_angle, yaw_from_quaternion
 
 CSV_REQUIRED_COLUMNS = ("t", "x", "y", "theta")
 TUM_FIELDS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
 TRAJECTORY_FORMATS = ("auto", "csv", "tum")
 DEFAULT_MAX_DT_S = 1.0
-
-
-def yaw_from_quaternion(qx, qy, qz, qw) -> np.ndarray:
-    """Yaw (rotation about z, radians in [-π, π]) of unit quaternions, ZYX (yaw-pitch-roll) convention.
-
-    Args:
-        qx, qy, qz, qw: arrays of the same shape (need not be normalised; the yaw is scale-invariant).
-
-    Returns:
-        float64 array of that shape.
-    """
-    qx, qy, qz, qw = (np.asarray(q, dtype=np.float64) for q in (qx, qy, qz, qw))
-    return np.arctan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
 
 
 def _first_not_increasing(t_s: np.ndarray) -> int | None:

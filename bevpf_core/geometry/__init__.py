@@ -3,9 +3,10 @@
 The leaf of the package: imports only torch and numpy. The pose and camera functions are pure and
 batched over leading dimensions; see each module's "Convention" block for frames and
 parameterisations. `se2` works on tensors; `se2_np` is its float64 numpy twin (angle wrap, compose,
-inverse, relative) for host-side poses such as UTM trajectories and odometry streams. `tf_tree`
-chains 4×4 static transforms (ROS tf) between two frames of a tree; its `TransformTree` is the one
-stateful object here (a thread-safe set of edges that grows as messages arrive).
+inverse, relative, and `se3`'s yaw of a quaternion) for host-side poses such as UTM trajectories and
+odometry streams. `tf_tree` chains 4×4 static transforms (ROS tf) between two frames of a tree; its
+`TransformTree` is the one stateful object here (a thread-safe set of edges that grows as messages
+arrive).
 
 Usage::
 

@@ -1,16 +1,19 @@
-"""SE(2) on the host: the angle wrap and the group laws as float64 numpy functions over `(..., 3)` arrays.
+"""SE(2) on the host: the angle wrap, the group laws and the heading of a quaternion, as float64 numpy.
 
 The numpy twin of `bevpf_core.geometry.se2` for host-side poses (UTM trajectories, odometry
 streams, sampled training poses), which stay float64 numpy and never need a tensor. Same
 convention as `se2`: a pose is `(x, y, θ)`, `compose(T_a_b, T_b_c) = T_a_c`, headings wrapped to
 `[-π, π)`. `wrap_angle` here and `se2.wrap_angle` on float64 tensors agree bit for bit; the group
 laws agree with `se2`'s to rounding (numpy's and torch's `sin`/`cos` may differ in the last bit).
+`yaw_from_quaternion` is the numpy twin of `se3.yaw_from_quaternion` (the heading of a 3-D pose read
+from a TUM file, a TartanDrive CSV or a ROS pose message); the two agree to rounding (`arctan2`).
 
 Usage::
 
     from bevpf_core.geometry import se2_np
     T_int_raw = se2_np.compose(T_int_last, se2_np.inverse(T_raw_first))
     dyaw = float(se2_np.wrap_angle(theta_b - theta_a))
+    theta = se2_np.yaw_from_quaternion(q[:, 0], q[:, 1], q[:, 2], q[:, 3])   # (x, y, z, w) order
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["compose", "inverse", "relative", "wrap_angle"]
+__all__ = ["compose", "inverse", "relative", "wrap_angle", "yaw_from_quaternion"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -111,3 +114,23 @@ def relative(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     x = cos_a * dx + sin_a * dy
     y = -sin_a * dx + cos_a * dy
     return np.stack([x, y, wrap_angle(b[..., 2] - a[..., 2])], axis=-1)
+
+
+def yaw_from_quaternion(qx: ArrayLike, qy: ArrayLike, qz: ArrayLike, qw: ArrayLike) -> np.ndarray:
+    """Heading of rotations given as quaternions in (x, y, z, w) order, as `se3.yaw_from_quaternion`.
+
+    The yaw is the heading of the rotated x axis projected on the x–y plane, `atan2(R₁₀, R₀₀)`: the
+    first angle of the intrinsic z-y'-x'' (yaw, pitch, roll) decomposition.
+
+    Args:
+        qx, qy, qz, qw: (...) quaternion components (scalars or arrays, broadcast together). Non-unit
+            quaternions are fine: the result does not depend on the sign and, up to rounding, not on
+            the norm.
+
+    Returns:
+        (...) float64 yaw (0-d for scalars) in `[-π, π)`: `atan2(2 (w z + x y), w² + x² − y² − z²)`.
+    """
+    qx, qy, qz, qw = (np.asarray(q, dtype=np.float64) for q in (qx, qy, qz, qw))
+    num = 2.0 * (qw * qz + qx * qy)
+    den = qw * qw + qx * qx - qy * qy - qz * qz  # = |q|² (1 − 2(y² + z²)) for a unit quaternion
+    return wrap_angle(np.arctan2(num, den))

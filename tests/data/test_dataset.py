@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from bevpf_core.data.dataset import DATASET_NAME, DatasetError, load_dataset
+from bevpf_core.data.dataset import DATASET_NAME, DatasetError, load_dataset, manifest_file
 from tests.datasets import PIX4D, copy_map, rec, write_manifest, write_recording
 
 # ---------------------------------------------------------------------------------------------- tests
@@ -36,9 +36,21 @@ def test_a_valid_manifest_loads_with_paths_relative_to_it(farm):
     assert dataset.frame_range(dataset.recording("run2"), log) == (0, 3)  # 0, 0.2, 0.4 s
 
 
+def test_a_dataset_path_is_the_manifest_or_the_folder_holding_it(tmp_path):
+    assert manifest_file(tmp_path / "farm" / "dataset.yaml") == tmp_path / "farm" / DATASET_NAME
+    assert manifest_file(str(tmp_path / "farm" / "other.yml")) == tmp_path / "farm" / "other.yml"
+    assert manifest_file(tmp_path) == tmp_path / DATASET_NAME  # an existing folder
+    assert manifest_file(tmp_path / "new") == tmp_path / "new" / DATASET_NAME  # a folder not written yet
+    (tmp_path / "odd.yaml").mkdir()
+    assert manifest_file(tmp_path / "odd.yaml") == tmp_path / "odd.yaml" / DATASET_NAME  # a folder, by what it is
+
+
 def test_no_manifest_is_a_clear_error(tmp_path):
     with pytest.raises(DatasetError, match=rf"{tmp_path / DATASET_NAME}: no dataset manifest there"):
         load_dataset(tmp_path)
+    (tmp_path / "ortho.tif").write_bytes(b"II*\x00")  # a file that is not a manifest by its name
+    with pytest.raises(DatasetError, match=r"ortho.tif: a dataset is a manifest named \*.yaml or \*.yml"):
+        load_dataset(tmp_path / "ortho.tif")
 
 
 def test_a_missing_recording_and_map_name_the_manifest_recording_and_field(farm):

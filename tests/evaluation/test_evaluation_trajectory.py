@@ -18,7 +18,6 @@ from bevpf_core.evaluation.trajectory import (
     read_tum,
     write_csv,
     write_tum,
-    yaw_from_quaternion,
 )
 from bevpf_core.geometry.se2_np import wrap_angle
 
@@ -141,12 +140,6 @@ def test_read_real_tum_file(real_data_dir):
     np.testing.assert_allclose(wrap_angle(traj.theta - yaw_scipy), 0.0, atol=1e-9)
     assert traj.path_length_m() == pytest.approx(1165.685, abs=1e-3)  # the README's "1.17 km"
     assert traj.t_s[-1] - traj.t_s[0] == pytest.approx(1348.8, abs=1e-3)
-
-
-def test_yaw_from_quaternion_is_scale_invariant():
-    q = Rotation.from_euler("ZYX", [2.5, 0.1, -0.2]).as_quat()
-    assert yaw_from_quaternion(*q) == pytest.approx(2.5, abs=1e-12)
-    assert yaw_from_quaternion(*(3.0 * q)) == pytest.approx(2.5, abs=1e-12)
 
 
 CSV_HEADER = "t,x,y,theta\n"

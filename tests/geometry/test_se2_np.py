@@ -1,4 +1,5 @@
-"""The numpy SE(2) twin (bevpf_core.geometry.se2_np): the same wrap as se2.wrap_angle, the same group laws."""
+"""The numpy SE(2) twin (bevpf_core.geometry.se2_np): the same wrap as se2.wrap_angle, the same group laws and
+the same yaw of a quaternion as se3.yaw_from_quaternion."""
 
 from __future__ import annotations
 
@@ -7,8 +8,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
-from bevpf_core.geometry import se2, se2_np
+from bevpf_core.geometry import se2, se2_np, se3
 
 PI = math.pi
 # The awkward angles: ±π and their neighbours, multiples of π, tiny and huge magnitudes, signed zeros.
@@ -104,3 +106,56 @@ def test_broadcasting_float64_and_bad_shapes():
         se2_np.inverse(np.zeros((4, 2)))
     with pytest.raises(ValueError, match="b must have shape"):
         se2_np.compose(a, 1.0)
+
+
+# (x, y, z, w) quaternions where the yaw formula is delicate: identity, yaw ±π (signed zeros), yaw ±π/2, the x axis
+# straight up or down (gimbal lock: num = den = 0), the zero quaternion, and far from unit norm.
+H = math.sqrt(0.5)
+QUATERNION_EDGES = np.array([
+    [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, -1.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, -1.0, 0.0],
+    [-0.0, 0.0, 1.0, -0.0], [0.0, 0.0, H, H], [0.0, 0.0, -H, H], [0.0, H, 0.0, H], [0.0, -H, 0.0, H],
+    [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 3e-200, 1e-200],
+    [0.0, 0.0, 7e150, -2e150], [0.5, -0.5, 0.5, 0.5],
+])
+
+
+def _yaw_np(q: np.ndarray) -> np.ndarray:
+    return se2_np.yaw_from_quaternion(q[..., 0], q[..., 1], q[..., 2], q[..., 3])
+
+
+def _yaw_torch(q: np.ndarray) -> np.ndarray:
+    t = torch.from_numpy(q)
+    return se3.yaw_from_quaternion(t[..., 0], t[..., 1], t[..., 2], t[..., 3]).numpy()
+
+
+def test_numpy_and_torch_yaw_from_quaternion_agree_to_float64_precision():
+    rng = np.random.default_rng(7)
+    unit = Rotation.random(5000, random_state=8).as_quat()
+    q = np.concatenate([
+        unit,
+        unit[:1000] * rng.uniform(1e-3, 1e3, (1000, 1)),  # unnormalised
+        rng.normal(0.0, 1.0, (1000, 4)),                  # unnormalised, any direction
+        -unit[:1000],                                     # the same rotations, negated
+        QUATERNION_EDGES,
+        -QUATERNION_EDGES,
+    ])
+    yaw_np, yaw_torch = _yaw_np(q), _yaw_torch(q)
+    assert yaw_np.dtype == yaw_torch.dtype == np.float64
+    assert np.all((yaw_np >= -PI) & (yaw_np < PI)) and np.all((yaw_torch >= -PI) & (yaw_torch < PI))
+    # numpy's and torch's atan2 may differ in the last bit; the difference is taken around the circle.
+    np.testing.assert_allclose(se2_np.wrap_angle(yaw_np - yaw_torch), 0.0, rtol=0, atol=np.spacing(PI))
+    np.testing.assert_array_equal(_yaw_np(QUATERNION_EDGES), _yaw_torch(QUATERNION_EDGES))
+
+
+def test_yaw_from_quaternion_edge_cases_sign_and_scale():
+    assert float(se2_np.yaw_from_quaternion(0.0, 0.0, 0.0, 1.0)) == 0.0  # identity
+    assert se2_np.yaw_from_quaternion(0.0, 0.0, 0.0, 1.0).shape == ()
+    assert float(se2_np.yaw_from_quaternion(0.0, 0.0, 1.0, 0.0)) == -PI  # yaw π wraps to -π, as in se3
+    assert float(se2_np.yaw_from_quaternion(0.0, 0.0, H, H)) == pytest.approx(PI / 2, abs=1e-15)
+    q = Rotation.from_euler("ZYX", [2.5, 0.1, -0.2]).as_quat()
+    assert float(se2_np.yaw_from_quaternion(*q)) == pytest.approx(2.5, abs=1e-12)
+    assert float(se2_np.yaw_from_quaternion(*(3.0 * q))) == pytest.approx(2.5, abs=1e-12)
+    unit = Rotation.random(500, random_state=9).as_quat()
+    np.testing.assert_array_equal(_yaw_np(-unit), _yaw_np(unit))  # the sign cancels exactly in both terms
+    np.testing.assert_array_equal(_yaw_np(-QUATERNION_EDGES), _yaw_np(QUATERNION_EDGES))
+    assert se2_np.yaw_from_quaternion(np.zeros((4, 1)), np.zeros((1, 3)), 0.0, np.ones((4, 3))).shape == (4, 3)
