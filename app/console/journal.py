@@ -25,8 +25,10 @@ twice its size after the last compaction, so a journal that cannot shrink is not
 line), it is rewritten to the records a resume needs (`resume_records`: the last session record, the
 last marks, and the operations `ConsoleSession`'s resume reads), plus one ``{"type": "compacted"}``
 record saying where the rest went. The full file is kept as ``journal.<n>.jsonl`` (the newest
-``keep_rotated`` of them). The rewrite is a new file moved over the old one (`os.replace`): a crash
-at any moment leaves either the old journal or the compacted one, never neither. A live journal
+``keep_rotated`` of them). The compaction runs on a thread of its own (reading 64 MiB of records takes
+seconds), and holds the writer only to copy the lines written meanwhile and swap the files. The new
+file is moved over the old one (`os.replace`): a crash at any moment leaves either the old journal or
+the compacted one, never neither. A live journal
 compacts to a few records; a log's to the operations since its last fresh state, which a resume
 replays one by one.
 """
@@ -35,9 +37,11 @@ from __future__ import annotations
 
 import datetime
 import json
+import logging
 import math
 import os
 import shutil
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -48,6 +52,8 @@ from bevpf_core.localization.runner import CSV_COLUMNS, FrameResult
 
 __all__ = ["JOURNAL_NAME", "JOURNAL_VERSION", "TRAJECTORY_NAME", "SessionJournal", "is_estimated_step", "read_journal",
            "read_journal_file", "resume_records"]
+
+_log = logging.getLogger("bevpf.console")
 
 JOURNAL_NAME = "journal.jsonl"
 TRAJECTORY_NAME = "trajectory.csv"
@@ -118,7 +124,11 @@ def read_journal_file(path: Path | str) -> list[dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         return []
-    data = path.read_bytes()
+    return _parse_records(path.read_bytes(), path)
+
+
+def _parse_records(data: bytes, path: Path) -> list[dict[str, Any]]:
+    """The complete lines of a journal file's bytes as records (a last line without its newline is left out)."""
     records: list[dict[str, Any]] = []
     lines = data.split(b"\n")
     for number, line in enumerate(lines[:-1], start=1):  # the last piece is "" or a torn line
@@ -194,7 +204,8 @@ class SessionJournal:
 
     Args:
         folder: the journal folder.
-        max_bytes: compact `journal.jsonl` when it grows past this (see the module docstring); None: never.
+        max_bytes: compact `journal.jsonl` when it grows past this (see the module docstring), on a
+            thread of its own so the writer does not wait for it; None: never.
         keep_rotated: how many compacted-away journals (``journal.<n>.jsonl``) to keep, the oldest
             deleted first; None: all.
 
@@ -203,7 +214,8 @@ class SessionJournal:
         records_written, rows_written: lines written by this object.
         compactions: compactions done by this object.
 
-    Not thread-safe: the session's worker thread is its only writer.
+    One writer (the session's worker thread); a compaction runs beside it, and takes the writer's lock
+    only to copy the lines written meanwhile and swap the files.
     """
 
     def __init__(self, folder: Path | str, *, max_bytes: int | None = None, keep_rotated: int | None = None) -> None:
@@ -217,11 +229,14 @@ class SessionJournal:
         self._compacting_path.unlink(missing_ok=True)  # a compaction a crash interrupted: the journal is whole
         _cut_torn_line(self.journal_path)
         _cut_torn_line(self.trajectory_path)
+        self._lock = threading.Lock()  # the writer's: held to append a line, and for a compaction's swap
+        self._one_compaction = threading.Lock()
         self._journal = self.journal_path.open("a", encoding="utf-8")
         self._journal_bytes = self.journal_path.stat().st_size
         self._max_bytes = max_bytes
         self._keep_rotated = keep_rotated
         self._compact_at = max_bytes
+        self._compactor: threading.Thread | None = None
         self._last_t = self._open_trajectory()
         self.records_written = 0
         self.rows_written = 0
@@ -244,15 +259,20 @@ class SessionJournal:
         return last_t
 
     def write(self, type: str, **fields: Any) -> None:
-        """Append one record `{"type": type, "time": <UTC ISO 8601>, **fields}` and flush it."""
+        """Append one record `{"type": type, "time": <UTC ISO 8601>, **fields}` and flush it; past the
+        bound, start a compaction (unless one runs)."""
         record = {"type": type, "time": _now(), **fields}
         line = json.dumps(_jsonable(record), allow_nan=False) + "\n"
-        self._journal.write(line)
-        self._journal.flush()
-        self.records_written += 1
-        self._journal_bytes += len(line.encode("utf-8"))
-        if self._compact_at is not None and self._journal_bytes > self._compact_at:
-            self.compact()
+        with self._lock:
+            self._journal.write(line)
+            self._journal.flush()
+            self.records_written += 1
+            self._journal_bytes += len(line.encode("utf-8"))
+            due = self._compact_at is not None and self._journal_bytes > self._compact_at
+            if due and self._compactor is None:
+                self._compactor = threading.Thread(target=self._compact_in_background, name="journal-compaction",
+                                                   daemon=True)
+                self._compactor.start()
 
     def rotated(self) -> list[Path]:
         """The compacted-away journals kept (``journal.<n>.jsonl``), oldest first."""
@@ -263,39 +283,72 @@ class SessionJournal:
                 numbered.append((int(middle), path))
         return [path for _, path in sorted(numbered)]
 
+    def wait_compaction(self, timeout_s: float | None = None) -> None:
+        """Wait for a compaction that runs (nothing when none does)."""
+        compactor = self._compactor
+        if compactor is not None:
+            compactor.join(timeout_s)
+
     def compact(self) -> Path:
-        """Rewrite `journal.jsonl` to `resume_records` of it and keep the full file as
-        ``journal.<n>.jsonl`` (then delete the oldest beyond `keep_rotated`). Returns the kept file's path.
+        """Compact now, in this thread (after any running compaction): rewrite `journal.jsonl` to
+        `resume_records` of it and keep the full file as ``journal.<n>.jsonl`` (then delete the oldest
+        beyond `keep_rotated`). Returns the kept file's path.
 
         Raises:
-            OSError: the folder cannot be written (the journal is then as before the call).
+            OSError, ValueError: the folder cannot be written, or the journal holds a line that is not a
+                record (the journal is then as before the call).
         """
-        self._journal.close()
+        self.wait_compaction()
+        return self._compact()
+
+    def _compact_in_background(self) -> None:
         try:
-            records = read_journal(self.folder)
+            self._compact()
+        except (OSError, ValueError) as exc:  # the journal is whole; try again when it has doubled
+            _log.warning("journal %s: compaction failed (%s); journaling goes on uncompacted", self.folder, exc)
+            with self._lock:
+                self._compact_at = 2 * self._journal_bytes
+        finally:
+            with self._lock:
+                self._compactor = None
+
+    def _compact(self) -> Path:
+        with self._one_compaction:  # one at a time: each reads the file the previous one left
+            return self._compact_prefix()
+
+    def _compact_prefix(self) -> Path:
+        with self._lock:
+            end = self._journal_bytes  # every line up to here is complete and flushed
+        try:
+            with self.journal_path.open("rb") as f:  # the writer only appends: this prefix stays as read
+                records = _parse_records(f.read(end), self.journal_path)
             kept = resume_records(records)
             taken = self.rotated()
             rotated = self.folder / f"journal.{int(taken[-1].name.split('.')[1]) + 1 if taken else 1}.jsonl"
             kept.append({"type": "compacted", "time": _now(), "rotated": rotated.name, "records": len(records),
                          "kept": len(kept)})
-            with self._compacting_path.open("w", encoding="utf-8") as f:
+            with self._compacting_path.open("wb") as out:
                 for record in kept:
-                    f.write(json.dumps(_jsonable(record), allow_nan=False) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            try:
-                os.link(self.journal_path, rotated)  # the full journal, under its new name, before the swap
-            except OSError:  # a file system without hard links
-                shutil.copy2(self.journal_path, rotated)
-            os.replace(self._compacting_path, self.journal_path)
-        except BaseException:
-            self._compacting_path.unlink(missing_ok=True)
-            raise
+                    out.write((json.dumps(_jsonable(record), allow_nan=False) + "\n").encode("utf-8"))
+                with self._lock:  # the writer waits from here: copy what it wrote meanwhile, then swap
+                    self._journal.flush()
+                    with self.journal_path.open("rb") as f:
+                        f.seek(end)
+                        shutil.copyfileobj(f, out)
+                    out.flush()
+                    os.fsync(out.fileno())
+                    try:
+                        os.link(self.journal_path, rotated)  # the full journal, under its new name
+                    except OSError:  # a file system without hard links
+                        shutil.copy2(self.journal_path, rotated)
+                    os.replace(self._compacting_path, self.journal_path)
+                    self._journal.close()
+                    self._journal = self.journal_path.open("a", encoding="utf-8")
+                    self._journal_bytes = self.journal_path.stat().st_size
+                    self._compact_at = max(self._max_bytes or 0, 2 * self._journal_bytes)
+                    self.compactions += 1
         finally:
-            self._journal = self.journal_path.open("a", encoding="utf-8")
-        self._journal_bytes = self.journal_path.stat().st_size
-        self._compact_at = max(self._max_bytes or 0, 2 * self._journal_bytes)
-        self.compactions += 1
+            self._compacting_path.unlink(missing_ok=True)
         if self._keep_rotated is not None:
             for old in self.rotated()[: -self._keep_rotated or None]:
                 old.unlink(missing_ok=True)
@@ -327,6 +380,8 @@ class SessionJournal:
         return kept
 
     def close(self) -> None:
+        """Close the files, after any running compaction."""
+        self.wait_compaction()
         for f in (self._journal, self._csv):
             if not f.closed:
                 f.close()

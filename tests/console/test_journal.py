@@ -227,6 +227,7 @@ def test_a_journal_past_its_bound_is_compacted_and_the_full_one_kept(tmp_path):
     for i in range(400):
         journal.write("op", op="step", frame=i, estimate=[float(i), 1.0, 0.5], sigma=[0.1, 0.1, 0.01])
         written.append(i)
+        journal.wait_compaction()  # one write at a time: what the bound allows, without the race
         assert (tmp_path / JOURNAL_NAME).stat().st_size < 4000 + 400  # past the bound by at most one record
     journal.close()
     records = read_journal(tmp_path)
@@ -242,6 +243,25 @@ def test_a_journal_past_its_bound_is_compacted_and_the_full_one_kept(tmp_path):
     assert compacted["rotated"] == rotated[-1].name and compacted["records"] == len(last_full)
     steps = [r["frame"] for r in last_full if r.get("op") == "step"]
     assert steps == sorted(steps) and records[2]["frame"] == steps[-1]
+
+
+def test_lines_written_while_a_compaction_runs_are_all_kept(tmp_path):
+    """A writer that does not wait: compactions run beside it, and every line lands in the live journal
+    or in a kept one, each in order."""
+    journal = SessionJournal(tmp_path, max_bytes=20_000, keep_rotated=None)
+    journal.write("session", mode="live")
+    journal.write("op", op="load", log="live")
+    for i in range(5000):
+        journal.write("op", op="step", frame=i, estimate=[float(i), 1.0, 0.5])
+    journal.close()
+    assert journal.compactions >= 3
+    seen = set()
+    for path in [*journal.rotated(), tmp_path / JOURNAL_NAME]:
+        frames = [r["frame"] for r in read_journal_file(path) if r.get("op") == "step"]
+        assert frames == sorted(frames), path.name
+        seen.update(frames)
+    assert seen == set(range(5000))
+    assert [r["frame"] for r in read_journal(tmp_path) if r.get("op") == "step"][-1] == 4999
 
 
 def test_a_journal_that_cannot_shrink_is_not_rewritten_on_every_line(tmp_path):
