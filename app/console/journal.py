@@ -42,9 +42,9 @@ import math
 import os
 import shutil
 import threading
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -124,14 +124,20 @@ def read_journal_file(path: Path | str) -> list[dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         return []
-    return _parse_records(path.read_bytes(), path)
+    with path.open("rb") as f:
+        return _parse_records(f, path)
 
 
-def _parse_records(data: bytes, path: Path) -> list[dict[str, Any]]:
-    """The complete lines of a journal file's bytes as records (a last line without its newline is left out)."""
+def _parse_records(lines: Iterable[bytes], path: Path) -> list[dict[str, Any]]:
+    """The complete lines of a journal file as records (a last line without its newline is left out).
+
+    Line by line (not one split of the whole file): a compaction parses beside the session's worker,
+    and one long call would hold the interpreter from it.
+    """
     records: list[dict[str, Any]] = []
-    lines = data.split(b"\n")
-    for number, line in enumerate(lines[:-1], start=1):  # the last piece is "" or a torn line
+    for number, line in enumerate(lines, start=1):
+        if not line.endswith(b"\n"):  # the last line, cut short by a crash
+            break
         if not line.strip():
             continue
         try:
@@ -142,6 +148,16 @@ def _parse_records(data: bytes, path: Path) -> list[dict[str, Any]]:
             raise ValueError(f"{path}, line {number}: not a journal record (a JSON object with a 'type')")
         records.append(record)
     return records
+
+
+def _lines_before(f: IO[bytes], end: int) -> Iterator[bytes]:
+    """The lines of a file opened for reading, up to byte `end` (a line boundary)."""
+    at = 0
+    for line in f:
+        if at >= end:
+            return
+        at += len(line)
+        yield line
 
 
 # The operations after which a resume starts from a fresh state (`session_journal.JournalReplay`).
@@ -321,7 +337,7 @@ class SessionJournal:
             end = self._journal_bytes  # every line up to here is complete and flushed
         try:
             with self.journal_path.open("rb") as f:  # the writer only appends: this prefix stays as read
-                records = _parse_records(f.read(end), self.journal_path)
+                records = _parse_records(_lines_before(f, end), self.journal_path)
             kept = resume_records(records)
             taken = self.rotated()
             rotated = self.folder / f"journal.{int(taken[-1].name.split('.')[1]) + 1 if taken else 1}.jsonl"
