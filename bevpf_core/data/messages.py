@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from bevpf_core.geometry.se2_np import yaw_from_quaternion
+
 __all__ = [
     "DEPTH_FLOAT_ENCODINGS",
     "DEPTH_INTEGER_ENCODINGS",
@@ -418,11 +420,10 @@ def _pose_of(msg: Any) -> Any:
 def pose_msg_to_se2(msg: Any) -> tuple[float, float, float]:
     """Planar pose `(x, y, yaw)` of a `nav_msgs/Odometry`, `geometry_msgs/PoseStamped` or
     `geometry_msgs/PoseWithCovarianceStamped` (z, roll and pitch dropped; yaw as in
-    `bevpf_core.geometry.se3.yaw_from_quaternion`), in the message's `header.frame_id`."""
+    `bevpf_core.geometry.se2_np.yaw_from_quaternion`), in the message's `header.frame_id`."""
     pose = _pose_of(msg)
     q = pose.orientation
-    yaw = np.arctan2(2.0 * (q.w * q.z + q.x * q.y), q.w * q.w + q.x * q.x - q.y * q.y - q.z * q.z)
-    yaw = (yaw + np.pi) % (2.0 * np.pi) - np.pi
+    yaw = yaw_from_quaternion(q.x, q.y, q.z, q.w)
     return float(pose.position.x), float(pose.position.y), float(yaw)
 
 
