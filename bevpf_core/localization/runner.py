@@ -39,7 +39,7 @@ from bevpf_core.data.frame import Frame, Log
 from bevpf_core.filter.particle_filter import ParticleFilter, StepInfo
 from bevpf_core.filter.particles import ParticleSet
 from bevpf_core.geo.geomap import GeoMap
-from bevpf_core.geometry import se2
+from bevpf_core.geometry import se2, se2_np
 from bevpf_core.localization.feature_cache import AerialFeatureCache, CachePolicy, CacheStats
 from bevpf_core.localization.localizer import (
     TIMING_KEYS,
@@ -238,7 +238,7 @@ class RunStepper:
         if init.shape != (3,) or not np.isfinite(init).all():
             raise ValueError(f"the initial pose must be a finite (x, y, theta), got {init.tolist()}")
         _check_pose_in_map(init, self.geomap, "the initial pose")
-        pose_local = np.array([*self.geomap.utm_to_local(init[:2]), float(se2.wrap_angle(torch.tensor(init[2])))])
+        pose_local = np.array([*self.geomap.utm_to_local(init[:2]), float(se2_np.wrap_angle(init[2]))])
         if sigma_xy_m is None and sigma_yaw_rad is None:
             estimate = self.localizer.start(frame, pose_local)
         else:
