@@ -35,7 +35,7 @@ from torch import Tensor
 
 from bevpf_core.data.drape.heights import HeightModel
 from bevpf_core.data.world.raster import tileable_noise
-from bevpf_core.data.world.render import Camera, attitude_on_slope, coarse_fine_grid
+from bevpf_core.data.world.render import Camera, attitude_on_slope, coarse_fine_grid, first_crossing
 from bevpf_core.geo.geomap import GeoMap
 
 __all__ = ["Appearance", "DrapeRenderer"]
@@ -265,31 +265,10 @@ class DrapeRenderer:
         frac = torch.linspace(0.0, 1.0, steps)[None, :]
         ts = a * (b / a) ** frac  # (M, K) geometric samples
         g = self._gap(o, dt, ts)
-        below = g <= 0.0
-        k = torch.argmax(below.to(torch.uint8), dim=1)
-        hit = below.any(dim=1)
-        if above_first:
-            hit &= k > 0
+        hit, t_final = first_crossing(lambda rays, t: self._gap(o, rays, t), dt, ts, g, _REFINE_STEPS, above_first)
         sel = torch.nonzero(hit)[:, 0]
         if sel.numel() == 0:
             return t_out, found
-        k = k[sel]
-        first = (k == 0)[:, None]
-        km1 = torch.clamp(k - 1, min=0)
-        t_hi = ts[sel, k][:, None]
-        g_hi = g[sel, k][:, None]
-        t_lo = torch.where(first, torch.zeros_like(t_hi), ts[sel, km1][:, None])
-        g_lo = torch.where(first, torch.ones_like(g_hi), g[sel, km1][:, None])
-        ds = dt[sel]
-        for _ in range(_REFINE_STEPS):
-            t_mid = t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.05, 0.95)
-            g_mid = self._gap(o, ds, t_mid)
-            above = g_mid > 0
-            t_lo = torch.where(above, t_mid, t_lo)
-            g_lo = torch.where(above, g_mid, g_lo)
-            t_hi = torch.where(above, t_hi, t_mid)
-            g_hi = torch.where(above, g_hi, g_mid)
-        t_final = t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.0, 1.0)
         rows = idx[sel.numpy()]
         t_out[rows] = t_final[:, 0].numpy()
         found[rows] = True

@@ -17,7 +17,7 @@ robot's pitch and roll follow the terrain slope (the SE(2) pose is its projectio
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -34,7 +34,15 @@ from bevpf_core.data.world.scene import World
 from bevpf_core.data.world.shading import Textures, ground_albedo
 from bevpf_core.data.world.trails import DIST_UNIT_M
 
-__all__ = ["Camera", "GroundRenderer", "attitude_on_slope", "coarse_fine_grid", "robot_attitude", "single_threaded"]
+__all__ = [
+    "Camera",
+    "GroundRenderer",
+    "attitude_on_slope",
+    "coarse_fine_grid",
+    "first_crossing",
+    "robot_attitude",
+    "single_threaded",
+]
 
 _NEAR_M = 0.05
 _MARCH_T0_M = 0.4
@@ -124,6 +132,52 @@ class Camera:
         T[:3, :3] = np.column_stack([x_c, y_c, z_c])
         T[:3, 3] = [config.forward_m, 0.0, config.height_m]
         return Camera(w, h, K, T, float(config.max_depth_m), float(config.object_range_m))
+
+
+def first_crossing(
+    gap: Callable[[Tensor, Tensor], Tensor], d: Tensor, ts: Tensor, g: Tensor, refine_steps: int, above_first: bool
+) -> tuple[Tensor, Tensor]:
+    """The first crossing of a surface along each ray, from samples of its gap, refined by regula falsi.
+
+    Shared by the world's and the drape's ray marchers: a bracket between the last sample above the
+    surface and the first at or below it (or the ray's start, above it), then `refine_steps` of regula
+    falsi with the step kept in [5 %, 95 %] of the bracket so that it always shrinks.
+
+    Args:
+        gap: `gap(d_rays, t)` → height of the ray above the surface at depths `t` (S, K) for the rays
+            `d_rays` (S, 3); > 0 above.
+        d: (M, 3) ray directions. ts: (M, K) increasing samples of t. g: (M, K) `gap` at them.
+        refine_steps: regula-falsi iterations.
+        above_first: the first sample must be above the surface (a bracket from a guess); if False,
+            the ray's start counts as above it.
+
+    Returns:
+        found (M,) bool (a crossing was bracketed), and t (S, 1) float32 of the rays where found, in
+        their order.
+    """
+    below = g <= 0.0
+    k = torch.argmax(below.to(torch.uint8), dim=1)
+    found = below.any(dim=1) & ((k > 0) if above_first else torch.ones_like(k, dtype=torch.bool))
+    sel = torch.nonzero(found)[:, 0]
+    if sel.numel() == 0:
+        return found, torch.empty(0, 1, dtype=ts.dtype)
+    k = k[sel]
+    first = (k == 0)[:, None]
+    km1 = torch.clamp(k - 1, min=0)
+    t_hi = ts[sel, k][:, None]
+    g_hi = g[sel, k][:, None]
+    t_lo = torch.where(first, torch.zeros_like(t_hi), ts[sel, km1][:, None])
+    g_lo = torch.where(first, torch.ones_like(g_hi), g[sel, km1][:, None])
+    ds = d[sel]
+    for _ in range(refine_steps):
+        t_mid = t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.05, 0.95)
+        g_mid = gap(ds, t_mid)
+        above = g_mid > 0
+        t_lo = torch.where(above, t_mid, t_lo)
+        g_lo = torch.where(above, g_mid, g_lo)
+        t_hi = torch.where(above, t_hi, t_mid)
+        g_hi = torch.where(above, g_hi, g_mid)
+    return found, t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.0, 1.0)
 
 
 def robot_attitude(world: World, pose_local: np.ndarray) -> np.ndarray:
@@ -248,32 +302,14 @@ class GroundRenderer:
         dt = torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32))
         ts = ts.expand(m, -1) if ts.ndim == 1 else ts
         g, _ = self._gap(o, dt, ts)
-        below = g <= 0.0
-        k = torch.argmax(below.to(torch.uint8), dim=1)
-        found = below.any(dim=1) & ((k > 0) if above_first else torch.ones_like(k, dtype=torch.bool))
+        found, t_final = first_crossing(lambda rays, t: self._gap(o, rays, t)[0], dt, ts, g, refine_steps,
+                                        above_first)
         t_out = np.full(m, np.inf, np.float32)
         far = np.zeros(m, bool)
         sel = torch.nonzero(found)[:, 0]
         if sel.numel() == 0:
             return t_out, far, found.numpy()
-        k = k[sel]
-        km1 = torch.clamp(k - 1, min=0)
-        rows = sel
-        t_hi = ts[rows, k][:, None]
-        g_hi = g[rows, k][:, None]
-        first = (k == 0)[:, None]
-        t_lo = torch.where(first, torch.zeros_like(t_hi), ts[rows, km1][:, None])
-        g_lo = torch.where(first, torch.ones_like(g_hi), g[rows, km1][:, None])
         ds = dt[sel]
-        for _ in range(refine_steps):
-            t_mid = t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.05, 0.95)
-            g_mid, _ = self._gap(o, ds, t_mid)
-            above = g_mid > 0
-            t_lo = torch.where(above, t_mid, t_lo)
-            g_lo = torch.where(above, g_mid, g_lo)
-            t_hi = torch.where(above, t_hi, t_mid)
-            g_hi = torch.where(above, g_hi, g_mid)
-        t_final = t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.0, 1.0)
         _, canopy_h = self._gap(o, ds, t_final)
         idx = sel.numpy()
         t_out[idx] = t_final[:, 0].numpy()
