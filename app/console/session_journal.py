@@ -97,7 +97,7 @@ class JournalReplay:
 
     def _journal_op(self, op: str, **fields: Any) -> None:
         self._journal_write("op", op=op, **fields)
-        if op in ("load", "fresh", "live_reset") and self._journal is not None and not self._replaying:
+        if op in (*LOG_CUTS, *LIVE_CUTS) and self._journal is not None and not self._replaying:  # a fresh state
             try:
                 self._journal.new_trajectory()
             except OSError as exc:
