@@ -366,7 +366,10 @@
     const shown = initialised ? s.frame_index : s.cursor_frame;
     const slider = $('seek-slider');
     slider.max = String(Math.max(s.num_frames - 1, 0));
-    if (document.activeElement !== slider || !slider.dataset.dragging) slider.value = String(shown);
+    // Not while the operator drags it, nor while its seek is on the way (a state sent before the seek
+    // would pull it back for a moment).
+    const held = slider.dataset.pending || (document.activeElement === slider && slider.dataset.dragging);
+    if (!held) slider.value = String(shown);
     setUnlessFocused($('seek-frame'), shown);
     setUnlessFocused($('seek-time'), s.time_from_start_s === null ? '' : s.time_from_start_s.toFixed(2));
     $('seek-frame').max = String(s.num_frames - 1);
@@ -404,9 +407,15 @@
       slider.dataset.dragging = '1';
       $('seek-frame').value = slider.value;
     });
-    slider.addEventListener('change', () => {
+    slider.addEventListener('change', async () => {
       delete slider.dataset.dragging;
-      command('/api/seek', { frame: Number(slider.value) });
+      slider.dataset.pending = slider.value;
+      try {
+        await command('/api/seek', { frame: Number(slider.value) });
+      } finally {
+        delete slider.dataset.pending;
+        if (ui.state) renderTransport(ui.state);
+      }
     });
     $('seek-frame').addEventListener('change', (event) => {
       const frame = Math.round(Number(event.target.value));

@@ -303,10 +303,24 @@ def test_step_and_seek_change_the_frame(ui, console):
     ui.page.press("#seek-time", "Enter")
     poll(lambda: state(console)["frame_index"] == 3, "a seek by time")
     poll(lambda: ui.page.locator("#seek-slider").input_value() == "3", "the page to show frame 3")
-    ui.page.focus("#seek-slider")
-    ui.page.keyboard.press("ArrowRight")
-    poll(lambda: state(console)["frame_index"] == 4, "a seek with the slider")
-    assert ui.page.locator("#seek-slider").input_value() == "4"
+    # A seek with the slider, its request held back while another client's change (the speed) streams
+    # a state of frame 3: the slider keeps the frame it was moved to.
+    held, speed = [], state(console)["speed"]
+    other = 2.0 if speed != 2.0 else 4.0
+    ui.page.route("**/api/seek", held.append)
+    try:
+        ui.page.focus("#seek-slider")
+        ui.page.keyboard.press("ArrowRight")
+        poll(lambda: held, "the slider's seek request")
+        console.http.post("/api/speed", json={"factor": other}).raise_for_status()
+        poll(lambda: ui.page.locator("#speed").input_value() == f"{other:g}", "the other client's change on the page")
+        assert ui.page.locator("#seek-slider").input_value() == "4" and state(console)["frame_index"] == 3
+        held[0].continue_()
+        poll(lambda: state(console)["frame_index"] == 4, "a seek with the slider")
+        poll(lambda: ui.page.locator("#seek-slider").input_value() == "4", "the page to show frame 4")
+    finally:
+        ui.page.unroute("**/api/seek")
+    console.http.post("/api/speed", json={"factor": speed}).raise_for_status()
 
 
 def test_a_slider_changes_tau_s_inside_the_filter(ui, console):
