@@ -146,7 +146,7 @@ def to_page(ui: Ui, xy_local: np.ndarray) -> tuple[float, float]:
 
 def test_the_page_loads_and_the_map_renders_the_orthophoto_north_up(ui, console):
     fit_and_settle(console, ui.client)
-    assert ui.page.locator("#ro-log").inner_text() == "route_00"
+    poll(lambda: ui.page.locator("#ro-log").inner_text() == "route_00", "the log's name on the page")
     poll(lambda: ui.page.locator("#status-pill").inner_text().lower() == "idle", "the state stream")
 
     def view_if_textured():
