@@ -237,9 +237,9 @@ def run(args: argparse.Namespace) -> int:
         if not data_root.is_dir():
             raise FileNotFoundError(f"--data-root {data_root}: no such folder")
     config = resolve_config(log, map_path, source, args.filter, overrides, args.model)
-    config, method_items, method_path = apply_method_settings(config, args.method, args.method_config, overrides)
-    if method_items:
-        print(f"bevpf console: {args.method}'s own settings ({method_path}): {', '.join(method_items)}")
+    config, applied = apply_method_settings(config, args.method, args.method_config, overrides)
+    if applied:
+        print(f"bevpf console: {applied}")
     max_map_views = config.server.max_map_views if args.max_map_views is None else args.max_map_views
     max_stream_clients = config.server.max_stream_clients if args.max_stream_clients is None \
         else args.max_stream_clients

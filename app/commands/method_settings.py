@@ -62,13 +62,14 @@ def load_method_settings(name: str) -> tuple[Path, dict[str, tuple[str, ...]]]:
     try:
         settings = load_section(path, MethodSettings)
     except ConfigError as exc:  # its message starts with the file: named once when NAME is the file
-        raise ConfigError(f"--method-config {exc}" if str(path) == name else f"--method-config {name!r}: {exc}") from None
+        named = str(exc) if str(path) == name else f"{name!r}: {exc}"
+        raise ConfigError(f"--method-config {named}") from None
     return path, settings.overrides()
 
 
 def apply_method_settings(
     config: BevpfConfig, method: str, method_config: str, overrides: Sequence[str]
-) -> tuple[BevpfConfig, tuple[str, ...], Path]:
+) -> tuple[BevpfConfig, str | None]:
     """One method's own settings over a one-method command's resolved config, under its `--set`.
 
     `bevpf eval` puts each method's settings over `--set` (there `--set` is for every method). A command
@@ -82,8 +83,8 @@ def apply_method_settings(
         overrides: the command's `--set` items, already in `config`.
 
     Returns:
-        The config with the settings, the settings applied (``KEY=VALUE`` items: the file's for `method`
-        less those `--set` replaced; empty when none) and the file they came from.
+        The config with the settings, and a line saying which were applied from which file (the file's
+        ``KEY=VALUE`` items for `method` less those `--set` replaced; None when none were).
 
     Raises:
         ConfigError: a bad file (`load_method_settings`).
@@ -92,5 +93,6 @@ def apply_method_settings(
 
     path, settings = load_method_settings(method_config)
     told = {item.partition("=")[0].strip() for item in overrides}
-    items = tuple(item for item in settings.get(method, ()) if item.partition("=")[0].strip() not in told)
-    return apply_overrides(config, list(items)), items, path
+    items = [item for item in settings.get(method, ()) if item.partition("=")[0].strip() not in told]
+    applied = f"{method}'s own settings ({path}): {', '.join(items)}" if items else None
+    return apply_overrides(config, items), applied

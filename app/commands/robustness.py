@@ -219,9 +219,9 @@ def run(args: argparse.Namespace) -> int:
     map_path = dataset.map_path(dataset.recordings[0].map)  # each route runs on its own map (RobustnessWorld)
     config = resolve_config(argparse.Namespace(log=None, map=map_path, source="default", overrides=args.overrides,
                                                filter=args.filter, model=args.model))
-    config, method_items, method_path = apply_method_settings(config, METHOD, args.method_config, args.overrides)
-    if method_items:
-        print(f"{METHOD}'s own settings ({method_path}): {', '.join(method_items)}")
+    config, applied = apply_method_settings(config, METHOD, args.method_config, args.overrides)
+    if applied:
+        print(applied)
     search, recovery = config.global_init, config.recovery
     if args.experiment == "kidnap" and args.frames is not None:
         recovery = recovery.model_copy(update={"search_frames": args.frames[0]})

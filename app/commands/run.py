@@ -198,10 +198,9 @@ def run(args: argparse.Namespace) -> int:
         args.model = default_model(log=args.log)
     if args.model is not None and not args.model.is_file():
         raise FileNotFoundError(f"--model {args.model}: no such checkpoint")
-    config, method_items, method_path = apply_method_settings(resolve_config(args), args.method,
-                                                              args.method_config, args.overrides)
-    if method_items:
-        print(f"{args.method}'s own settings ({method_path}): {', '.join(method_items)}")
+    config, applied = apply_method_settings(resolve_config(args), args.method, args.method_config, args.overrides)
+    if applied:
+        print(applied)
     spec = RunSpec(
         log_path=args.log,
         model_path=args.model,

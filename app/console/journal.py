@@ -292,12 +292,17 @@ class SessionJournal:
 
     def rotated(self) -> list[Path]:
         """The compacted-away journals kept (``journal.<n>.jsonl``), oldest first."""
+        return [path for _, path in self._numbered(JOURNAL_NAME)]
+
+    def _numbered(self, name: str) -> list[tuple[int, Path]]:
+        """The kept files ``<stem>.<n><suffix>`` of a file `name` in the folder, with their n, by n."""
+        stem, suffix = os.path.splitext(name)
         numbered = []
-        for path in self.folder.glob("journal.*.jsonl"):
-            middle = path.name[len("journal."):-len(".jsonl")]
+        for path in self.folder.glob(f"{stem}.*{suffix}"):
+            middle = path.name[len(stem) + 1 : -len(suffix)]
             if middle.isdigit():
                 numbered.append((int(middle), path))
-        return [path for _, path in sorted(numbered)]
+        return sorted(numbered)
 
     def wait_compaction(self, timeout_s: float | None = None) -> None:
         """Wait for a compaction that runs (nothing when none does)."""
@@ -339,8 +344,8 @@ class SessionJournal:
             with self.journal_path.open("rb") as f:  # the writer only appends: this prefix stays as read
                 records = _parse_records(_lines_before(f, end), self.journal_path)
             kept = resume_records(records)
-            taken = self.rotated()
-            rotated = self.folder / f"journal.{int(taken[-1].name.split('.')[1]) + 1 if taken else 1}.jsonl"
+            taken = self._numbered(JOURNAL_NAME)
+            rotated = self.folder / f"journal.{taken[-1][0] + 1 if taken else 1}.jsonl"
             kept.append({"type": "compacted", "time": _now(), "rotated": rotated.name, "records": len(records),
                          "kept": len(kept)})
             with self._compacting_path.open("wb") as out:
@@ -388,9 +393,8 @@ class SessionJournal:
         if self._last_t is None:
             return None
         self._csv.close()
-        taken = [int(p.suffixes[0][1:]) for p in self.folder.glob("trajectory.*.csv")
-                 if len(p.suffixes) == 2 and p.suffixes[0][1:].isdigit()]
-        kept = self.folder / f"trajectory.{max(taken, default=0) + 1}.csv"
+        taken = self._numbered(TRAJECTORY_NAME)
+        kept = self.folder / f"trajectory.{taken[-1][0] + 1 if taken else 1}.csv"
         self.trajectory_path.rename(kept)
         self._last_t = self._open_trajectory()
         return kept

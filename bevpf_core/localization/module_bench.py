@@ -29,8 +29,8 @@ from bevpf_core.localization.observation import prepare_ground_input
 from bevpf_core.networks.model import BevOutput, build_model, model_config
 from bevpf_core.networks.patch_sampler import feature_transform
 
-__all__ = ["MODULE_STAGES", "ModuleBench", "ModuleBenchResult", "format_module_markdown", "run_module_bench",
-           "tensor_peak_mib", "write_module_bench"]
+__all__ = ["MODULE_STAGES", "ModuleBench", "ModuleBenchResult", "cpu_tensor_peak_bytes", "format_module_markdown",
+           "run_module_bench", "tensor_peak_mib", "write_module_bench"]
 
 MODULE_STAGES = ("ground_encoder", "lift_splat", "bev_encoder", "aerial_encoder", "sampler_scoring")
 """The stages `run_module_bench` times; "sampler_scoring" is timed once per particle count."""
@@ -130,6 +130,14 @@ def tensor_peak_mib(fn: Callable[[], Any], device: torch.device) -> tuple[Any, f
         out = fn()
         sync_device(device)
         return out, (torch.cuda.max_memory_allocated(device) - base) / 2**20
+    out, peak = cpu_tensor_peak_bytes(fn)
+    return out, peak / 2**20
+
+
+def cpu_tensor_peak_bytes(fn: Callable[[], Any]) -> tuple[Any, int]:
+    """Run `fn` once: its result and the peak of the CPU tensor memory it allocates, bytes (the
+    profiler's allocation and free events replayed in time order; tensors allocated before the call
+    are not counted)."""
     prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], profile_memory=True)
     with _stderr_to_devnull():  # the profiler's C++ side logs each start and stop on fd 2
         prof.start()
@@ -146,7 +154,7 @@ def tensor_peak_mib(fn: Callable[[], Any], device: torch.device) -> tuple[Any, f
     for event in events:
         current += event.nbytes()
         highest = max(highest, current)
-    return out, highest / 2**20
+    return out, highest
 
 
 def _bench_modules(

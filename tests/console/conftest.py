@@ -60,15 +60,19 @@ def browser():
         launched.close()
 
 
+def reset_console(http, *, whatif: bool = False) -> None:
+    """Bring the shared console back to a known state: paused, not initialised, the config's parameters,
+    frame 0 (and no what-if run, with `whatif`)."""
+    steps = [("POST", "/api/pause", None), ("POST", "/api/reset", None), ("POST", "/api/params/reset", None)]
+    if whatif:
+        steps.append(("DELETE", "/api/whatif", None))
+    for method, path, body in [*steps, ("POST", "/api/seek", {"frame": 0})]:
+        http.request(method, path, json=body).raise_for_status()
+
+
 def wait_until(predicate: Callable[[], object], timeout_s: float = 60.0, what: str = "the condition") -> object:
     """Poll `predicate` every 20 ms until it returns something true; that value (AssertionError on timeout)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+    return poll(lambda: predicate() or None, what, timeout_s, interval_s=0.02)
 
 
 @contextlib.contextmanager

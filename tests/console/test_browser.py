@@ -27,7 +27,7 @@ from app.console.scene import ground_to_screen, meters_per_pixel, screen_to_grou
 from bevpf_core.geo import GeoMap
 from bevpf_core.geo.bench_map import write_bench_map
 
-from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll, reset_console
 
 VIEWPORT = {"width": 1600, "height": 1000}
 TIMEOUT_S = 60.0
@@ -67,9 +67,7 @@ class Ui:
 def console(console_server):
     """The running console, reset to a known state: not initialised, the config's parameters, frame 0."""
     with httpx.Client(base_url=console_server.url, timeout=TIMEOUT_S) as http:
-        for path, body in (("/api/pause", None), ("/api/reset", None), ("/api/params/reset", None),
-                           ("/api/seek", {"frame": 0})):
-            http.post(path, json=body).raise_for_status()
+        reset_console(http)
         yield Console(console_server, http)
 
 

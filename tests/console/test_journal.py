@@ -236,7 +236,8 @@ def test_a_journal_past_its_bound_is_compacted_and_the_full_one_kept(tmp_path):
     assert records[-1]["frame"] == 399  # every record after the last compaction is there
     assert journal.compactions >= 10
     rotated = journal.rotated()
-    assert [p.name for p in rotated] == [f"journal.{journal.compactions - 1}.jsonl", f"journal.{journal.compactions}.jsonl"]
+    n = journal.compactions
+    assert [p.name for p in rotated] == [f"journal.{n - 1}.jsonl", f"journal.{n}.jsonl"]
     # The kept files hold the full journal up to each compaction: the newest ends where the live one took over.
     last_full = read_journal_file(rotated[-1])
     compacted = next(r for r in records if r["type"] == "compacted")

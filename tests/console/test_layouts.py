@@ -20,7 +20,7 @@ import pytest
 
 from app.console.scene import ground_to_screen, meters_per_pixel
 
-from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll, reset_console
 
 TIMEOUT_S = 60.0
 
@@ -38,9 +38,7 @@ pytestmark = BROWSER_TESTS
 def http(console_server):
     """An HTTP client on the console, reset to a known state and initialised at frame 0's ground truth."""
     with httpx.Client(base_url=console_server.url, timeout=TIMEOUT_S) as client:
-        for path, body in (("/api/pause", None), ("/api/reset", None), ("/api/params/reset", None),
-                           ("/api/seek", {"frame": 0})):
-            client.post(path, json=body).raise_for_status()
+        reset_console(client)
         yield client
 
 

@@ -20,6 +20,8 @@ from app.console_probe import ViserReader
 from bevpf_core.geo import GeoMap
 from bevpf_core.geo.bench_map import write_bench_map
 
+from .conftest import wait_until
+
 TIMEOUT_S = 60.0
 FOV, ASPECT, HEIGHT_PX = 1.0, 1.6, 1000
 
@@ -171,11 +173,7 @@ class _MapOnly:
 
 
 def _wait(probe, what: str, timeout_s: float = TIMEOUT_S):
-    deadline = time.monotonic() + timeout_s
-    while not (value := probe()):
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
-    return value
+    return wait_until(probe, timeout_s, what)
 
 
 def _tile_nodes(reader: ViserReader) -> set[str]:

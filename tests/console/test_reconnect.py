@@ -17,7 +17,7 @@ from urllib.parse import urlsplit
 
 import httpx
 
-from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll, reset_console
 
 TIMEOUT_S = 60.0
 CUT_S = 10.0
@@ -97,9 +97,7 @@ def _close(sock: socket.socket) -> None:
 
 def test_after_a_link_cut_the_page_resyncs_from_one_snapshot(browser, console_server):
     http = httpx.Client(base_url=console_server.url, timeout=TIMEOUT_S)  # the test's own way in: never cut
-    for path, body in (("/api/pause", None), ("/api/reset", None), ("/api/params/reset", None),
-                       ("/api/seek", {"frame": 0})):
-        http.post(path, json=body).raise_for_status()
+    reset_console(http)
     gt = http.get("/api/state").json()["gt"]
     http.post("/api/init", json={"x": gt["x"], "y": gt["y"], "theta": gt["theta"]}).raise_for_status()
     proxy = LinkProxy(urlsplit(console_server.url).port)

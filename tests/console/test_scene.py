@@ -32,6 +32,8 @@ from app.console.scene_geometry import (
 from app.console.scene_views import IDLE_PROBE_S, ClientView, schedule
 from app.console_probe import ViserReader, encode_viser_message
 
+from .conftest import poll
+
 TIMEOUT_S = 60.0
 
 
@@ -128,14 +130,8 @@ def connect():
         reader.stop()
 
 
-def _wait(probe, what: str, timeout_s: float = TIMEOUT_S, interval_s: float = 0.02):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = probe()
-        if value is not None and value is not False:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(interval_s)
+def _wait(probe, what: str, timeout_s: float = TIMEOUT_S):
+    return poll(probe, what, timeout_s, interval_s=0.02)
 
 
 def _newest(reader: ViserReader) -> int:

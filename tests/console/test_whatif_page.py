@@ -20,7 +20,7 @@ import httpx
 import pytest
 import yaml
 
-from .conftest import BROWSER_TESTS, SCREENSHOTS, poll
+from .conftest import BROWSER_TESTS, SCREENSHOTS, poll, reset_console
 
 TIMEOUT_S = 60.0
 STEPS = 4
@@ -38,10 +38,7 @@ pytestmark = BROWSER_TESTS
 def http(console_server):
     """An HTTP client on the console, reset to a known state (no what-if, the config's parameters, frame 0)."""
     with httpx.Client(base_url=console_server.url, timeout=TIMEOUT_S) as client:
-        for method, path, body in (("POST", "/api/pause", None), ("POST", "/api/reset", None),
-                                   ("POST", "/api/params/reset", None), ("DELETE", "/api/whatif", None),
-                                   ("POST", "/api/seek", {"frame": 0})):
-            client.request(method, path, json=body).raise_for_status()
+        reset_console(client, whatif=True)
         yield client
         client.post("/api/params/reset")
         client.delete("/api/whatif")

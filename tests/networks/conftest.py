@@ -8,8 +8,8 @@ from typing import Any
 
 import pytest
 import torch
-from torch.profiler import ProfilerActivity, profile
 
+from bevpf_core.localization.module_bench import cpu_tensor_peak_bytes as peak_cpu_bytes
 from bevpf_core.networks.patch_sampler import feature_transform
 
 
@@ -23,25 +23,6 @@ def seeded():
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         yield
-
-
-def peak_cpu_bytes(fn: Callable[[], Any]) -> tuple[Any, int]:
-    """Run `fn` and return its result and the peak of CPU tensor memory it allocated (bytes).
-
-    Replays the profiler's allocation / free events in time order; memory allocated before the call
-    (inputs, weights) is not counted.
-    """
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-        result = fn()
-    events = sorted(
-        (e for e in prof.profiler.kineto_results.events() if e.name() == "[memory]" and e.device_type().name == "CPU"),
-        key=lambda e: e.start_ns(),
-    )
-    current = peak = 0
-    for event in events:
-        current += event.nbytes()
-        peak = max(peak, current)
-    return result, peak
 
 
 def scoring_inputs(

@@ -265,8 +265,7 @@ class DrapeRenderer:
         frac = torch.linspace(0.0, 1.0, steps)[None, :]
         ts = a * (b / a) ** frac  # (M, K) geometric samples
         g = self._gap(o, dt, ts)
-        hit, t_final = first_crossing(lambda rays, t: self._gap(o, rays, t), dt, ts, g, _REFINE_STEPS, above_first)
-        sel = torch.nonzero(hit)[:, 0]
+        _, sel, t_final = first_crossing(lambda rays, t: self._gap(o, rays, t), dt, ts, g, _REFINE_STEPS, above_first)
         if sel.numel() == 0:
             return t_out, found
         rows = idx[sel.numpy()]

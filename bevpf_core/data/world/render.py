@@ -136,7 +136,7 @@ class Camera:
 
 def first_crossing(
     gap: Callable[[Tensor, Tensor], Tensor], d: Tensor, ts: Tensor, g: Tensor, refine_steps: int, above_first: bool
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """The first crossing of a surface along each ray, from samples of its gap, refined by regula falsi.
 
     Shared by the world's and the drape's ray marchers: a bracket between the last sample above the
@@ -152,15 +152,15 @@ def first_crossing(
             the ray's start counts as above it.
 
     Returns:
-        found (M,) bool (a crossing was bracketed), and t (S, 1) float32 of the rays where found, in
-        their order.
+        found (M,) bool (a crossing was bracketed), the indices (S,) of those rays, and t (S, 1) float32
+        of their crossings.
     """
     below = g <= 0.0
     k = torch.argmax(below.to(torch.uint8), dim=1)
     found = below.any(dim=1) & ((k > 0) if above_first else torch.ones_like(k, dtype=torch.bool))
     sel = torch.nonzero(found)[:, 0]
     if sel.numel() == 0:
-        return found, torch.empty(0, 1, dtype=ts.dtype)
+        return found, sel, torch.empty(0, 1, dtype=ts.dtype)
     k = k[sel]
     first = (k == 0)[:, None]
     km1 = torch.clamp(k - 1, min=0)
@@ -177,7 +177,7 @@ def first_crossing(
         g_lo = torch.where(above, g_mid, g_lo)
         t_hi = torch.where(above, t_hi, t_mid)
         g_hi = torch.where(above, g_hi, g_mid)
-    return found, t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.0, 1.0)
+    return found, sel, t_lo + (t_hi - t_lo) * torch.clamp(g_lo / torch.clamp(g_lo - g_hi, min=1e-6), 0.0, 1.0)
 
 
 def robot_attitude(world: World, pose_local: np.ndarray) -> np.ndarray:
@@ -302,11 +302,10 @@ class GroundRenderer:
         dt = torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32))
         ts = ts.expand(m, -1) if ts.ndim == 1 else ts
         g, _ = self._gap(o, dt, ts)
-        found, t_final = first_crossing(lambda rays, t: self._gap(o, rays, t)[0], dt, ts, g, refine_steps,
-                                        above_first)
+        found, sel, t_final = first_crossing(lambda rays, t: self._gap(o, rays, t)[0], dt, ts, g, refine_steps,
+                                             above_first)
         t_out = np.full(m, np.inf, np.float32)
         far = np.zeros(m, bool)
-        sel = torch.nonzero(found)[:, 0]
         if sel.numel() == 0:
             return t_out, far, found.numpy()
         ds = dt[sel]
